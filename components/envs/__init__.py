@@ -1,0 +1,38 @@
+"""Environments: finite MDPs that carry their model, the lectures' built-in tasks, grid worlds.
+
+* :class:`FiniteModel` -- the tensors ``P[s, a, s']``, ``R[s, a, s']``, terminal mask, start distribution, γ.
+* :class:`FiniteMDP` -- a batched TorchRL environment sampling from a model.
+* :class:`GridWorld` -- a FiniteMDP built from a text map, which prints and draws itself.
+* :func:`make_env` / :func:`list_tasks` -- the built-in tasks by name.
+"""
+
+from components.envs.blackjack import blackjack_decode, blackjack_model, blackjack_state
+from components.envs.finite_mdp import FiniteMDP
+from components.envs.grid_world import GridLayout, GridWorld, build_grid_model
+from components.envs.model import FiniteModel, check_discount
+from components.envs.tasks import (
+    TASKS,
+    double_bandit_model,
+    list_tasks,
+    make_env,
+    random_walk_model,
+    short_corridor_model,
+)
+
+__all__ = [
+    "FiniteModel",
+    "FiniteMDP",
+    "GridWorld",
+    "GridLayout",
+    "build_grid_model",
+    "check_discount",
+    "make_env",
+    "list_tasks",
+    "TASKS",
+    "blackjack_model",
+    "blackjack_state",
+    "blackjack_decode",
+    "random_walk_model",
+    "short_corridor_model",
+    "double_bandit_model",
+]

@@ -1,0 +1,225 @@
+"""`FiniteMDP`: a batched TorchRL environment that samples from a :class:`FiniteModel`.
+
+Every step of every copy is one vectorised draw ``s' ~ P[s, a, :]`` (inverse-CDF sampling with
+``torch.searchsorted``), so ``batch_size=[1000]`` steps a thousand independent copies -- a thousand
+independent runs of an experiment -- for the price of one tensor operation, with no Python loop.
+
+The environment is a plain :class:`torchrl.envs.EnvBase`, so TorchRL's rollouts, collectors, transforms
+and ``check_env_specs`` work on it. Its model stays readable: ``env.P``, ``env.R``, ``env.terminal``,
+``env.initial``, ``env.gamma`` and ``env.model`` (the :class:`FiniteModel`) are what planners and tests
+use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from components.envs.model import FiniteModel
+
+__all__ = ["FiniteMDP"]
+
+
+class FiniteMDP(EnvBase):
+    """A finite MDP as a TorchRL environment with ``batch_size`` independent copies.
+
+    Keys (TorchRL's): ``observation`` is the integer state index (``int64``, ``[*batch]``),
+    ``action`` the integer action index (``[*batch]``), ``("next", "reward")`` ``[*batch, 1]``,
+    ``done``/``terminated``/``truncated`` ``[*batch, 1]``. An episode terminates when it enters a
+    terminal state; it is truncated only by a time limit (``max_steps`` or a
+    :class:`torchrl.envs.StepCounter` transform).
+
+    Args:
+        model: the MDP's tensors (``FiniteModel``, unbatched). Use :meth:`from_tensors` to build the
+            env straight from ``P``, ``R``, ... tensors.
+        batch_size: shape of the batch of independent copies, e.g. ``[100]`` for 100 runs.
+        max_steps: optional time limit; the step that reaches it is marked ``truncated``.
+        seed: seed of the env's own random generator (the same seed gives the same episodes).
+        render_fn: optional ``render_fn(env, values=None, policy=None, trajectory=None, ax=None)``
+            returning a matplotlib Figure; grid tasks pass their drawing function.
+        name: task name shown in messages and plots.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        model: FiniteModel,
+        batch_size: Sequence[int] | torch.Size = (),
+        *,
+        max_steps: int | None = None,
+        seed: int | None = 0,
+        render_fn=None,
+        name: str = "finite-mdp",
+        device=None,
+    ):
+        if not isinstance(model, FiniteModel):
+            raise TypeError(f"model must be a FiniteModel, got {type(model).__name__}")
+        if model.batch_shape:
+            raise ValueError(
+                "FiniteMDP takes one model (no batch dimensions); its copies come from batch_size. "
+                f"Got a model with batch shape {tuple(model.batch_shape)}"
+            )
+        if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
+            raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}")
+        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        self.model = model
+        self.max_steps = max_steps
+        self.name = name
+        self._render_fn = render_fn
+        self._cdf = model.P.cumsum(-1).contiguous()
+        self._cdf[..., -1] = 1.0  # guard against round-off: every uniform draw lands in some s'
+        self._initial_cdf = model.initial.cumsum(-1).contiguous()
+        self._initial_cdf[-1] = 1.0
+        self._state = torch.zeros(self.batch_size, dtype=torch.long)
+        self._steps = torch.zeros(self.batch_size, dtype=torch.long)
+        self._rng = torch.Generator()
+        self._make_specs()
+        self.set_seed(0 if seed is None else seed)
+
+    @classmethod
+    def from_tensors(cls, P, R, terminal=None, initial=None, gamma=1.0, *, state_names=None,
+                     action_names=None, **env_kwargs) -> "FiniteMDP":
+        """Check the tensors (see :meth:`FiniteModel.from_tensors`) and build the environment."""
+        model = FiniteModel.from_tensors(
+            P, R, terminal, initial, gamma, state_names=state_names, action_names=action_names
+        )
+        return cls(model, **env_kwargs)
+
+    # ------------------------------------------------------------------ the model, readable
+    @property
+    def P(self) -> torch.Tensor:
+        """Transition probabilities ``P[s, a, s']``."""
+        return self.model.P
+
+    @property
+    def R(self) -> torch.Tensor:
+        """Rewards ``R[s, a, s']``."""
+        return self.model.R
+
+    @property
+    def terminal(self) -> torch.Tensor:
+        """Terminal-state mask ``[S]``."""
+        return self.model.terminal
+
+    @property
+    def initial(self) -> torch.Tensor:
+        """Start-state distribution ``[S]``."""
+        return self.model.initial
+
+    @property
+    def gamma(self) -> float:
+        """The task's discount factor."""
+        return self.model.gamma
+
+    @property
+    def n_states(self) -> int:
+        return self.model.n_states
+
+    @property
+    def n_actions(self) -> int:
+        return self.model.n_actions
+
+    @property
+    def state(self) -> torch.Tensor:
+        """The current state of every copy (a copy of the internal tensor)."""
+        return self._state.clone()
+
+    def set_state(self, state) -> None:
+        """Put every copy into the given state (e.g. exploring starts, or testing one transition).
+
+        ``state`` is an integer or a tensor broadcastable to ``batch_size``; terminal states are refused.
+        """
+        state = torch.as_tensor(state, dtype=torch.long).expand(self.batch_size).clone()
+        if ((state < 0) | (state >= self.n_states)).any():
+            raise ValueError(f"state must lie in [0, {self.n_states - 1}], got {state.unique().tolist()}")
+        if self.terminal[state].any():
+            raise ValueError("state must not be terminal: an episode cannot continue from a terminal state")
+        self._state = state
+        self._steps = torch.zeros_like(self._steps)
+
+    def render(self, values=None, policy=None, trajectory=None, ax=None):
+        """Draw the task (values, greedy-policy arrows, a trajectory) if it knows how; returns a Figure."""
+        if self._render_fn is None:
+            raise NotImplementedError(f"task {self.name!r} has no picture; only grid tasks draw themselves")
+        return self._render_fn(self, values=values, policy=policy, trajectory=trajectory, ax=ax)
+
+    # ------------------------------------------------------------------ TorchRL plumbing
+    def _make_specs(self) -> None:
+        batch = self.batch_size
+        self.observation_spec = Composite(
+            observation=Categorical(self.n_states, shape=batch, dtype=torch.long), shape=batch
+        )
+        self.action_spec = Categorical(self.n_actions, shape=batch, dtype=torch.long)
+        reward_low = float(self.R.min())
+        reward_high = float(self.R.max())
+        if reward_low < reward_high:
+            self.reward_spec = Bounded(reward_low, reward_high, shape=(*batch, 1))
+        else:
+            self.reward_spec = Unbounded(shape=(*batch, 1))
+        done = Categorical(2, shape=(*batch, 1), dtype=torch.bool)
+        self.done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=batch)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng.manual_seed(int(seed))
+
+    def _sample(self, cdf: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+        """Inverse-CDF draw of indices of shape ``shape``.
+
+        ``cdf`` is either one cumulative distribution ``[S]`` shared by all draws or one per draw,
+        ``[*shape, S]``.
+        """
+        uniform = torch.rand(shape + (1,), generator=self._rng, dtype=cdf.dtype)
+        index = torch.searchsorted(cdf, uniform, right=True)
+        return index.squeeze(-1).clamp_max(cdf.shape[-1] - 1)
+
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        fresh = self._sample(self._initial_cdf, self.batch_size)
+        reset_mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            reset_mask = tensordict.get("_reset").reshape(self.batch_size)
+        if reset_mask is None:
+            self._state = fresh
+            self._steps = torch.zeros_like(self._steps)
+        else:
+            self._state = torch.where(reset_mask, fresh, self._state)
+            self._steps = torch.where(reset_mask, torch.zeros_like(self._steps), self._steps)
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict(
+            {"observation": self._state.clone(), "done": false, "terminated": false.clone(),
+             "truncated": false.clone()},
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").reshape(self.batch_size).long()
+        state = self._state
+        next_state = self._sample(self._cdf[state, action], self.batch_size)
+        reward = self.R[state, action, next_state]
+        self._state = next_state
+        self._steps = self._steps + 1
+        terminated = self.terminal[next_state]
+        if self.max_steps is None:
+            truncated = torch.zeros_like(terminated)
+        else:
+            truncated = (self._steps >= self.max_steps) & ~terminated
+        return TensorDict(
+            {
+                "observation": next_state.clone(),
+                "reward": reward.unsqueeze(-1).to(torch.get_default_dtype()),
+                "done": (terminated | truncated).unsqueeze(-1),
+                "terminated": terminated.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1),
+            },
+            batch_size=self.batch_size,
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"FiniteMDP(name={self.name!r}, n_states={self.n_states}, n_actions={self.n_actions}, "
+            f"gamma={self.gamma}, batch_size={tuple(self.batch_size)}, max_steps={self.max_steps})"
+        )
