@@ -233,8 +233,12 @@ def test_grid_draws_and_prints():
     assert len(ax.lines) == 1  # the trajectory
     text = env.format_policy(policy)
     assert text.splitlines()[1].split() == ["↑", "#", "↑", "-1"]
-    with pytest.raises(NotImplementedError):
-        make_env("blackjack").render()
+    env = make_env("blackjack")
+    fig = env.render(values=torch.zeros(env.n_states), policy=torch.ones(env.n_states, dtype=torch.long))
+    assert len(fig.axes) == 6  # policy and value, with and without a usable ace, plus two colour bars
+    env = make_env("random-walk-5")
+    fig = env.render(values=torch.arange(7.0), policy=torch.zeros(7, dtype=torch.long))
+    assert [p.get_height() for p in fig.axes[0].patches] == [1.0, 2.0, 3.0, 4.0, 5.0]  # terminals skipped
 
 
 # --------------------------------------------------------------------------- bad input

@@ -39,8 +39,9 @@ class FiniteMDP(EnvBase):
         batch_size: shape of the batch of independent copies, e.g. ``[100]`` for 100 runs.
         max_steps: optional time limit; the step that reaches it is marked ``truncated``.
         seed: seed of the env's own random generator (the same seed gives the same episodes).
-        render_fn: optional ``render_fn(env, values=None, policy=None, trajectory=None, ax=None)``
-            returning a matplotlib Figure; grid tasks pass their drawing function.
+        render_fn: optional ``render_fn(env, values=None, policy=None, trajectory=None, ax=None, title=None)``
+            returning a matplotlib Figure; default: a bar chart of the values
+            (:func:`~components.envs.drawing.draw_state_values`).
         name: task name shown in messages and plots.
     """
 
@@ -142,11 +143,12 @@ class FiniteMDP(EnvBase):
         self._state = state
         self._steps = torch.zeros_like(self._steps)
 
-    def render(self, values=None, policy=None, trajectory=None, ax=None):
-        """Draw the task (values, greedy-policy arrows, a trajectory) if it knows how; returns a Figure."""
-        if self._render_fn is None:
-            raise NotImplementedError(f"task {self.name!r} has no picture; only grid tasks draw themselves")
-        return self._render_fn(self, values=values, policy=policy, trajectory=trajectory, ax=ax)
+    def render(self, values=None, policy=None, trajectory=None, ax=None, title=None):
+        """Draw the task's values, greedy policy and a trajectory; returns a matplotlib Figure."""
+        render_fn = self._render_fn
+        if render_fn is None:
+            from components.envs.drawing import draw_state_values as render_fn
+        return render_fn(self, values=values, policy=policy, trajectory=trajectory, ax=ax, title=title)
 
     # ------------------------------------------------------------------ TorchRL plumbing
     def _make_specs(self) -> None:
