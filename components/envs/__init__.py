@@ -6,7 +6,7 @@
 * :func:`make_env` / :func:`list_tasks` -- the built-in tasks by name.
 """
 
-from components.envs.blackjack import blackjack_decode, blackjack_model, blackjack_state
+from components.envs.blackjack import Blackjack, blackjack_decode, blackjack_model, blackjack_state
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.grid_world import GridLayout, GridWorld, build_grid_model
 from components.envs.model import FiniteModel, check_discount
@@ -29,6 +29,7 @@ __all__ = [
     "make_env",
     "list_tasks",
     "TASKS",
+    "Blackjack",
     "blackjack_model",
     "blackjack_state",
     "blackjack_decode",

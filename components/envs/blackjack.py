@@ -20,9 +20,11 @@ import functools
 
 import torch
 
+from components.envs.finite_mdp import FiniteMDP
 from components.envs.model import FiniteModel
 
 __all__ = [
+    "Blackjack",
     "blackjack_model",
     "blackjack_state",
     "blackjack_decode",
@@ -139,3 +141,37 @@ def blackjack_model() -> FiniteModel:
         P.to(dtype), R.to(dtype), terminal, initial.to(dtype), gamma=1.0,
         state_names=names, action_names=["stick", "hit"],
     )
+
+
+class Blackjack(FiniteMDP):
+    """The blackjack task: a :class:`FiniteMDP` on :func:`blackjack_model` that draws and prints itself
+    in the book's layout (player sum × dealer card, with and without a usable ace)."""
+
+    def __init__(self, **env_kwargs):
+        super().__init__(blackjack_model(), **env_kwargs)
+
+    def render(self, values=None, policy=None, trajectory=None, ax=None, title=None):
+        from components.envs.drawing import draw_blackjack
+
+        return draw_blackjack(self, values=values, policy=policy, title=title)
+
+    def describe(self, values=None, policy=None, decimals: int = 2) -> str:
+        """Text grids: rows = player sum 21..12, columns = dealer showing A..10."""
+        header = "sum | " + " ".join(f"{'A' if d == 1 else d:>6}" for d in DEALER_CARDS)
+        parts = []
+        for usable in (True, False):
+            label = "usable ace" if usable else "no usable ace"
+            for name, table in (("policy (S = stick, H = hit)", policy), ("values", values)):
+                if table is None:
+                    continue
+                table = torch.as_tensor(table).reshape(-1)
+                lines = [f"{name}, {label}:", header]
+                for player in reversed(PLAYER_SUMS):
+                    cells = []
+                    for dealer in DEALER_CARDS:
+                        x = table[blackjack_state(player, dealer, usable)]
+                        cells.append(("S" if int(x) == STICK else "H") if name.startswith("policy")
+                                     else f"{x.item():.{decimals}f}")
+                    lines.append(f"{player:>3} | " + " ".join(f"{c:>6}" for c in cells))
+                parts.append("\n".join(lines))
+        return "\n\n".join(parts)

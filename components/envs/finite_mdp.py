@@ -150,6 +150,28 @@ class FiniteMDP(EnvBase):
             from components.envs.drawing import draw_state_values as render_fn
         return render_fn(self, values=values, policy=policy, trajectory=trajectory, ax=ax, title=title)
 
+    def describe(self, values=None, policy=None, decimals: int = 3) -> str:
+        """A text table of the state values and the greedy actions (terminal states left out).
+
+        Grid worlds and blackjack override this with pictures in text (grids of numbers and arrows).
+        """
+        from components.runtime.tables import format_table
+
+        live = (~self.terminal).nonzero().squeeze(-1).tolist()
+        header, rows = ["state"], [[self.model.state_names[s] if self.model.state_names else str(s)] for s in live]
+        if values is not None:
+            values = torch.as_tensor(values).reshape(-1)
+            header.append("value")
+            for row, s in zip(rows, live):
+                row.append(f"{values[s].item():.{decimals}f}")
+        if policy is not None:
+            policy = torch.as_tensor(policy).reshape(-1)
+            header.append("greedy action")
+            for row, s in zip(rows, live):
+                a = int(policy[s])
+                row.append(self.model.action_names[a] if self.model.action_names else str(a))
+        return format_table(rows, header=header)
+
     # ------------------------------------------------------------------ TorchRL plumbing
     def _make_specs(self) -> None:
         batch = self.batch_size

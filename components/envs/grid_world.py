@@ -86,6 +86,11 @@ class GridLayout:
     def kind(self, row: int, col: int) -> str:
         return self.rows[row][col]
 
+    def _terminal_label(self, row: int, col: int) -> str:
+        """A terminal cell's reward ("+1", "-1"), or its map character when it pays nothing ("G")."""
+        reward = self.terminal_rewards[(row, col)]
+        return f"{reward:+g}" if reward != 0 else self.rows[row][col]
+
     # ------------------------------------------------------------------ text output
     def format_values(self, values, decimals: int = 3) -> str:
         """The values as a text grid (walls '#', cliff 'C'), rows as in the map."""
@@ -98,7 +103,7 @@ class GridLayout:
                 if (r, c) in self.cells:
                     state = self.cells.index((r, c))
                     if (r, c) in self.terminal_rewards and not self.exit_action:
-                        text = f"[{self.terminal_rewards[(r, c)]:+g}]"
+                        text = f"[{self._terminal_label(r, c)}]"
                     else:
                         text = f"{values[state].item():.{decimals}f}"
                 else:
@@ -115,7 +120,7 @@ class GridLayout:
             out = []
             for c, ch in enumerate(line):
                 if (r, c) in self.terminal_rewards:
-                    out.append("exit" if self.exit_action else f"{self.terminal_rewards[(r, c)]:+g}")
+                    out.append("exit" if self.exit_action else self._terminal_label(r, c))
                 elif (r, c) in self.cells:
                     out.append(_ARROWS[self.action_names[policy[self.cells.index((r, c))].item()]])
                 else:
@@ -170,8 +175,7 @@ class GridLayout:
                 ax.add_patch(plt.Rectangle((c, y), 1, 1, facecolor=face, edgecolor="0.2", linewidth=1))
                 label = None
                 if (r, c) in self.terminal_rewards:
-                    reward = self.terminal_rewards[(r, c)]
-                    label = f"{reward:+g}" if reward != 0 else ch
+                    label = self._terminal_label(r, c)
                     if self.exit_action and (r, c) in value_of:
                         label = f"{value_of[(r, c)]:.{decimals}f}\nexit"
                 elif (r, c) in value_of:
@@ -383,6 +387,15 @@ class GridWorld(FiniteMDP):
 
     def format_values(self, values, decimals: int = 3) -> str:
         return self.layout.format_values(values, decimals)
+
+    def describe(self, values=None, policy=None, decimals: int = 3) -> str:
+        """The values and the greedy policy as text grids, laid out like the map."""
+        parts = []
+        if values is not None:
+            parts.append("values:\n" + self.format_values(values, decimals))
+        if policy is not None:
+            parts.append("greedy policy:\n" + self.format_policy(policy))
+        return "\n\n".join(parts)
 
     def format_policy(self, policy) -> str:
         return self.layout.format_policy(policy)

@@ -77,8 +77,8 @@ class FiniteModel:
                 non-negative and sum to 1; rows of terminal states are ignored (replaced by self-loops).
             R: ``[*B, S, A, S]`` rewards ``r(s, a, s')`` or ``[*B, S, A]`` rewards ``r(s, a)``
                 (broadcast over ``s'``).
-            terminal: ``[*B, S]`` boolean mask; default: no terminal state.
-            initial: ``[*B, S]`` start distribution; default: uniform over non-terminal states.
+            terminal: ``[*B, S]`` (or ``[S]``, shared by the batch) boolean mask; default: no terminal state.
+            initial: ``[*B, S]`` (or ``[S]``) start distribution; default: uniform over non-terminal states.
             gamma: discount factor in [0, 1].
 
         Raises:
@@ -111,6 +111,8 @@ class FiniteModel:
         if terminal is None:
             terminal = torch.zeros(*batch, n_states, dtype=torch.bool)
         terminal = torch.as_tensor(terminal, dtype=torch.bool)
+        if terminal.shape == (n_states,):  # one mask for the whole batch
+            terminal = terminal.expand(*batch, n_states)
         if terminal.shape != batch + (n_states,):
             raise ValueError(
                 f"terminal must have shape {tuple(batch + (n_states,))}, got {tuple(terminal.shape)}"
@@ -142,6 +144,8 @@ class FiniteModel:
             if (initial.sum(-1) == 0).any():
                 raise ValueError("every state is terminal: there is nowhere to start an episode")
         initial = torch.as_tensor(initial, dtype=P.dtype)
+        if initial.shape == (n_states,):  # one start distribution for the whole batch
+            initial = initial.expand(*batch, n_states)
         if initial.shape != batch + (n_states,):
             raise ValueError(
                 f"initial must have shape {tuple(batch + (n_states,))}, got {tuple(initial.shape)}"

@@ -11,8 +11,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from components.envs.blackjack import blackjack_model
-from components.envs.drawing import draw_blackjack
+from components.envs.blackjack import Blackjack
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.grid_world import GridWorld
 from components.envs.model import FiniteModel
@@ -126,9 +125,9 @@ def _grid(rows, **kwargs):
     return build
 
 
-def _tensors(model_fn, render_fn=None):
+def _tensors(model_fn):
     def build(**env_kwargs):
-        return FiniteMDP(model_fn(), render_fn=render_fn, **env_kwargs)
+        return FiniteMDP(model_fn(), **env_kwargs)
 
     return build
 
@@ -159,7 +158,7 @@ _ALL_TASKS = [
     TaskInfo("double-bandit", "note 003's double bandit: blue $1 or red $2 w.p. 0.75, 100 steps, no discount",
              _tensors(double_bandit_model), max_steps=100),
     TaskInfo("blackjack", "Sutton & Barto Example 5.1, infinite deck, exact model (player sum, dealer card, usable ace)",
-             _tensors(blackjack_model, draw_blackjack)),
+             Blackjack),
 ]
 TASKS: dict[str, TaskInfo] = {task.name: task for task in _ALL_TASKS}
 

@@ -1,0 +1,49 @@
+"""What every recipe shares: config -> CLI, seeding, the output folder, metrics, plots, checks.
+
+A recipe's ``main`` reads, top to bottom::
+
+    def main(argv=None) -> dict:
+        config = parse_config(Config, argv)
+        generator = seed_everything(config.seed)
+        with RunDir.create("my_recipe", config) as run:
+            bar = run.progress(total=config.episodes, desc="episodes")
+            for episode in range(config.episodes):
+                ...
+                check_finite(episode, loss=loss)
+                run.log(episode=episode, ret=episode_return)
+                bar.update()
+            run.save_figure(plot_curves(None, {"return": returns}, "episode", "return"), "returns")
+            return run.write_summary(env_steps=steps, episodes=config.episodes, final_return=...)
+
+Modules:
+
+* :mod:`.config` -- :class:`BaseConfig` (``--task --seed --out --progress``), :func:`parse_config`.
+* :mod:`.seeding` -- :func:`seed_everything`.
+* :mod:`.rundir` -- :class:`RunDir` (``config.json``, ``metrics.csv``, ``summary.json``, figures),
+  :class:`Timer`, :func:`to_jsonable`.
+* :mod:`.plots` -- :func:`plot_curves` (mean ± standard error over runs), :func:`use_agg_backend`.
+* :mod:`.tables` -- :func:`format_table`.
+* :mod:`.checks` -- :func:`check_finite`, :class:`NonFiniteError`.
+"""
+
+from .checks import NonFiniteError, check_finite
+from .config import BaseConfig, parse_config
+from .plots import plot_curves, use_agg_backend
+from .rundir import RUNS_ROOT, RunDir, Timer, to_jsonable
+from .seeding import seed_everything
+from .tables import format_table
+
+__all__ = [
+    "BaseConfig",
+    "NonFiniteError",
+    "RUNS_ROOT",
+    "RunDir",
+    "Timer",
+    "check_finite",
+    "format_table",
+    "parse_config",
+    "plot_curves",
+    "seed_everything",
+    "to_jsonable",
+    "use_agg_backend",
+]

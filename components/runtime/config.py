@@ -1,0 +1,98 @@
+"""Recipe configuration: the fields every recipe shares, and config -> command line.
+
+A recipe declares its settings as a dataclass that subclasses :class:`BaseConfig`,
+with a docstring under each field::
+
+    @dataclasses.dataclass
+    class Config(BaseConfig):
+        task: str = "gridworld"
+        max_sweeps: int = 1000
+        \"\"\"Stop after this many sweeps over the states.\"\"\"
+
+        def __post_init__(self):
+            if self.max_sweeps < 1:
+                raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
+
+:func:`parse_config` turns it into a command line with ``tyro``: ``max_sweeps`` becomes
+``--max-sweeps`` (``--max_sweeps`` is accepted too), and the field docstrings become the
+``--help`` text.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+
+import tyro
+
+__all__ = ["BaseConfig", "parse_config"]
+
+
+@dataclasses.dataclass
+class BaseConfig:
+    """Fields every recipe shares."""
+
+    task: str = ""
+    """Which task (environment) to run on. Each recipe sets its own default."""
+
+    seed: int = 0
+    """Random seed. The same seed on the same machine gives the same numbers."""
+
+    out: pathlib.Path | None = None
+    """Output folder. Default: runs/<recipe>/<task>-seed<seed>. A used folder is never overwritten: the run goes to <folder>-1, <folder>-2, ... instead."""
+
+    progress: bool = True
+    """Show progress bars (on stderr)."""
+
+
+def _default_prog(config_cls: type) -> str | None:
+    """``python -m recipes <name>`` when the config lives in ``recipes.<name>``, else None.
+
+    None lets tyro use its own default (the script name).
+    """
+    module = getattr(config_cls, "__module__", "") or ""
+    if module.startswith("recipes."):
+        return "python -m recipes " + module.split(".", 1)[1]
+    return None
+
+
+def parse_config(
+    config_cls: type,
+    argv: list[str] | None = None,
+    *,
+    prog: str | None = None,
+    description: str | None = None,
+):
+    """Build a ``config_cls`` instance from command-line arguments.
+
+    Args:
+        config_cls: a dataclass, usually a subclass of :class:`BaseConfig`.
+        argv: the arguments, without the program name, e.g. ``["--seed", "3"]``.
+            ``None`` reads ``sys.argv[1:]``.
+        prog: program name shown in ``--help``. Default: ``python -m recipes <name>`` for a
+            config defined in ``recipes/<name>.py``.
+        description: text at the top of ``--help``. Default: the dataclass docstring.
+
+    Returns:
+        The config instance.
+
+    Raises:
+        SystemExit: code 0 after ``--help``; code 2 for an unknown flag, a value of the wrong
+            type, or a ``ValueError`` raised by the config's ``__post_init__``. The error is
+            printed as a short message, not a traceback. Write ``__post_init__`` messages so
+            they name the flag, e.g. ``"--gamma must be in [0, 1], got 1.5"``.
+    """
+    if argv is None:
+        argv = sys.argv[1:]
+    if prog is None:
+        prog = _default_prog(config_cls)
+    try:
+        # tyro itself catches ValueError from the dataclass constructor (__post_init__),
+        # prints it in a box naming the config, and exits with code 2.
+        return tyro.cli(config_cls, args=list(argv), prog=prog, description=description)
+    except ValueError as error:
+        # Safety net in case a tyro version lets the ValueError through.
+        name = prog or "recipe"
+        print(f"{name}: error: {error}\nFor the list of flags, see {name} --help", file=sys.stderr)
+        raise SystemExit(2) from error

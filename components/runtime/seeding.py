@@ -1,0 +1,32 @@
+"""Seeding: one call that makes a run reproducible on the same machine."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import torch
+
+__all__ = ["seed_everything"]
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed Python's ``random``, NumPy's global generator and torch's global generator.
+
+    Args:
+        seed: any Python int. NumPy only accepts ``0 <= seed < 2**32``, so it gets
+            ``seed % 2**32``.
+
+    Returns:
+        A fresh ``torch.Generator`` seeded with ``seed``. Pass it to the parts that draw random
+        numbers (``torch.rand(..., generator=g)``) when you want their stream to be independent
+        of everything else that uses the global generator.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}: {seed!r}")
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    generator = torch.Generator()
+    generator.manual_seed(seed)
+    return generator

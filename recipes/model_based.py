@@ -1,0 +1,134 @@
+"""Model-based learning: estimate T̂ and R̂ from random-policy experience, then plan on them (note 003).
+
+    T̂(s,a,s') = N(s,a,s') / N(s,a)        R̂(s,a,s') = mean reward observed on s --a--> s'
+
+"Learn an approximate model based on experiences; solve for values as if the learned model were
+correct." Every `--runs` independent agent collects `--frames` steps with a uniformly random policy;
+at log-spaced points each solves its estimated MDP by value iteration, and the greedy policy it finds is
+scored on the *true* model. The curve shows how that policy's true value approaches the optimum.
+
+    python -m recipes model_based --task gridworld-4x3 --frames 20000 --runs 20
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import RandomPolicy
+
+from components.envs import TASKS, make_env
+from components.planning import ModelEstimate, greedy_action_mask, policy_evaluation, value_iteration
+from components.runtime import BaseConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime.reporting import report_solution
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Model-based learning from random-policy experience on a built-in finite MDP."""
+
+    task: str = "gridworld-4x3"
+    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, cliff-walking, double-bandit, blackjack, ..."""
+
+    frames: int = 20_000
+    """Budget: environment steps of experience per run."""
+
+    runs: int = 20
+    """Independent runs (agents), stepped as one batch; curves show their mean ± standard error."""
+
+    evaluations: int = 15
+    """How many times (log-spaced in experience) to plan on the estimate and score the policy."""
+
+    chunk: int = 100
+    """Steps per run collected between two updates of the counts."""
+
+    eval_sweeps: int = 1000
+    """Sweeps when scoring a planned policy on the true model. A policy that never ends an episode
+    (possible early on) is scored by its value over this many steps."""
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
+        for flag, value in (("--frames", self.frames), ("--runs", self.runs), ("--evaluations", self.evaluations),
+                            ("--chunk", self.chunk), ("--eval-sweeps", self.eval_sweeps)):
+            if value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
+
+
+def evaluation_points(frames: int, chunk: int, count: int) -> list[int]:
+    """Log-spaced multiples of ``chunk`` up to ``frames`` (always including the last)."""
+    chunks = max(1, frames // chunk)
+    points = torch.logspace(0, torch.log10(torch.tensor(float(chunks))).item(), count).round().long()
+    return sorted({int(p) * chunk for p in points})
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    true_model, S, A = env.model, env.n_states, env.n_actions
+    horizon = env.max_steps or 10_000  # finite-horizon tasks are planned over their horizon
+
+    # The optimum, for reference: planned on the true model.
+    optimal = value_iteration(true_model, max_sweeps=horizon)
+    optimal_actions = greedy_action_mask(optimal.q_values, atol=1e-6)
+    optimal_value = float(true_model.initial @ optimal.values)
+    live = ~true_model.terminal
+
+    with RunDir.create("model_based", config) as run:
+        estimate = ModelEstimate(S, A, run_shape=[config.runs])
+        collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=config.runs * config.chunk,
+                              total_frames=config.runs * config.frames)
+        points = set(evaluation_points(config.frames, config.chunk, config.evaluations))
+        bar = run.progress(total=config.frames, desc="experience", unit="step")
+        steps, episodes, curve_steps, curve_values = 0, 0, [], []
+        for batch in collector:  # [runs, chunk] transitions, continuing across batches
+            estimate.update(batch)
+            steps += config.chunk
+            episodes += int(batch["next", "done"].sum())
+            bar.update(config.chunk)
+            if steps not in points:
+                continue
+            # Plan on each run's estimate as if it were correct, then score the plan on the true MDP.
+            learned = estimate.to_model(gamma=true_model.gamma, initial=true_model.initial)
+            planned = value_iteration(learned, max_sweeps=horizon)
+            scored = policy_evaluation(true_model, planned.policy, max_sweeps=min(horizon, config.eval_sweeps))
+            value = scored.values @ true_model.initial  # [runs]
+            chosen_is_optimal = optimal_actions.expand(config.runs, S, A).gather(-1, planned.policy.unsqueeze(-1)).squeeze(-1)
+            fraction_optimal = (chosen_is_optimal | ~live).all(-1).float().mean().item()
+            model_error = 0.5 * (learned.P - true_model.P).abs().sum(-1)[:, live].mean().item()
+            curve_steps.append(steps)
+            curve_values.append(value)
+            run.log(env_steps=steps, planned_policy_value=value.mean().item(),
+                    planned_policy_value_se=(value.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+                    optimal_value=optimal_value, fraction_runs_optimal=fraction_optimal,
+                    model_total_variation=model_error)
+            bar.set_postfix(value=f"{value.mean().item():.3f}", optimal=f"{fraction_optimal:.2f}")
+        collector.shutdown()
+        bar.close()
+
+        values = torch.stack(curve_values, dim=1)  # [runs, evaluations]
+        fig = plot_curves(curve_steps, {"planned policy (true value)": values}, "env steps of experience per run",
+                          "value of the start distribution", f"model-based learning: {config.task}")
+        fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal")
+        fig.axes[0].set_xscale("log")
+        fig.axes[0].legend()
+        run.save_figure(fig, "learning_curve.png")
+
+        final = values[:, -1]
+        print(f"after {steps} steps per run: planned policy's true value {final.mean().item():.4f} "
+              f"± {(final.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0:.4f} "
+              f"(optimum {optimal_value:.4f}); {fraction_optimal:.0%} of {config.runs} runs plan an optimal policy\n")
+        print("run 0's plan on its estimated model:")
+        single = make_env(config.task, seed=config.seed)
+        report_solution(run, single, planned.values[0], planned.policy[0], title=f"model-based plan (run 0): {config.task}")
+        return run.write_summary(
+            env_steps=steps * config.runs, episodes=episodes, runs=config.runs, frames_per_run=steps,
+            planned_policy_value=final.mean().item(), optimal_value=optimal_value,
+            fraction_runs_optimal=fraction_optimal, model_total_variation=model_error,
+        )
+
+
+if __name__ == "__main__":
+    main()

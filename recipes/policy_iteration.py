@@ -1,0 +1,74 @@
+"""Policy iteration: evaluate the policy, make it greedy, repeat until it is stable (notes 001, 003, 004).
+
+    evaluate:  V^π(s) = Σ_s' P(s'|s,π(s)) [R(s,π(s),s') + γ V^π(s')]    (Sutton & Barto §4.1, §4.3)
+    improve:   π'(s)  = argmax_a Σ_s' P(s'|s,a) [R(s,a,s') + γ V^π(s')]
+
+Prints the values and the policy, and writes them with a picture and the per-iteration value change.
+
+    python -m recipes policy_iteration --task gridworld-4x3
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from components.envs import TASKS, check_discount, make_env
+from components.planning import policy_iteration
+from components.runtime import BaseConfig, RunDir, parse_config, seed_everything
+from components.runtime.reporting import report_solution
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Policy iteration on a built-in finite MDP, starting from "action 0 everywhere"."""
+
+    task: str = "gridworld-4x3"
+    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, windy-gridworld, cliff-walking, blackjack, ..."""
+
+    gamma: float | None = None
+    """Discount factor in [0, 1]. Default: the task's own."""
+
+    tol: float = 1e-8
+    """Accuracy of each policy evaluation, and the margin by which an action must be better to switch."""
+
+    max_iterations: int = 1000
+    """Budget: at most this many evaluate-improve iterations."""
+
+    max_sweeps: int = 10_000
+    """At most this many sweeps in each policy evaluation. With γ = 1 a policy that never reaches a
+    terminal state has no finite value; its evaluation stops here and the next improvement fixes it."""
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+        if self.tol <= 0:
+            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        if self.max_iterations < 1 or self.max_sweeps < 1:
+            raise ValueError("--max-iterations and --max-sweeps must be at least 1, "
+                             f"got {self.max_iterations} and {self.max_sweeps}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    env = make_env(config.task, seed=config.seed)
+
+    with RunDir.create("policy_iteration", config) as run:
+        result = policy_iteration(env.model, gamma=config.gamma, tol=config.tol,
+                                  max_iterations=config.max_iterations, max_sweeps=config.max_sweeps)
+        for iteration, change in enumerate(result.deltas, start=1):
+            run.log(iteration=iteration, max_value_change=change)
+
+        gamma = env.gamma if config.gamma is None else config.gamma
+        status = "policy stable" if result.converged else "stopped before the policy was stable"
+        print(f"policy iteration on {config.task} (γ = {gamma:g}): {result.sweeps} iterations, {status}\n")
+        shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas, xlabel="iteration",
+                                title=f"policy iteration: {config.task}, γ = {gamma:g}")
+        print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+        return run.write_summary(iterations=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+
+
+if __name__ == "__main__":
+    main()

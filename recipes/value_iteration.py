@@ -1,0 +1,70 @@
+"""Value iteration: solve a known finite MDP by repeated Bellman optimality backups (notes 001, 003, 004).
+
+    V_{k+1}(s) = max_a Σ_s' P(s'|s,a) [R(s,a,s') + γ V_k(s')]          (Sutton & Barto §4.4)
+
+then extract the greedy policy π(s) = argmax_a Q(s, a). Prints the values and the policy, and writes
+them with a picture and the convergence curve into the run folder.
+
+    python -m recipes value_iteration --task gridworld-4x3
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from components.envs import TASKS, check_discount, make_env
+from components.planning import value_iteration
+from components.runtime import BaseConfig, RunDir, parse_config, seed_everything
+from components.runtime.reporting import report_solution
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Value iteration on a built-in finite MDP (see `python -m recipes list` and the docs' task list)."""
+
+    task: str = "gridworld-4x3"
+    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, windy-gridworld, cliff-walking, blackjack, ..."""
+
+    gamma: float | None = None
+    """Discount factor in [0, 1]. Default: the task's own (1 for the 4x3 grid, 0.9 for its exit variant)."""
+
+    tol: float = 1e-8
+    """Stop when no state's value changes by more than this in one sweep."""
+
+    max_sweeps: int | None = None
+    """Budget: at most this many sweeps. Default: 10000, or the task's horizon if it has one
+    (double-bandit: 100 sweeps give the exact 100-step values)."""
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+        if self.tol <= 0:
+            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        if self.max_sweeps is not None and self.max_sweeps < 1:
+            raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    env = make_env(config.task, seed=config.seed)
+    max_sweeps = config.max_sweeps or env.max_steps or 10_000
+
+    with RunDir.create("value_iteration", config) as run:
+        result = value_iteration(env.model, gamma=config.gamma, tol=config.tol, max_sweeps=max_sweeps)
+        for sweep, change in enumerate(result.deltas, start=1):
+            run.log(sweep=sweep, max_value_change=change)
+
+        gamma = env.gamma if config.gamma is None else config.gamma
+        status = "converged" if result.converged else "stopped at the sweep budget"
+        print(f"value iteration on {config.task} (γ = {gamma:g}): {result.sweeps} sweeps, {status}\n")
+        shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas,
+                                title=f"value iteration: {config.task}, γ = {gamma:g}")
+        print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+        return run.write_summary(sweeps=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Tests for the recipe command line (recipes/__init__.py, recipes/__main__.py).
+
+The dispatcher is tested on a throwaway recipe written into a temporary folder that is added
+to the ``recipes`` package path, so no file is added to ``recipes/``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import subprocess
+import sys
+
+import pytest
+
+import recipes
+from recipes.__main__ import main
+
+FAKE_RECIPE = '''
+"""Fake sweeping recipe used by the CLI tests.
+
+More text that `list` must not show.
+"""
+
+import dataclasses
+
+from components.runtime import BaseConfig, RunDir, parse_config
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Config of the fake recipe."""
+
+    task: str = "tiny"
+    max_sweeps: int = 2
+    """How many fake sweeps to run."""
+    interrupt: bool = False
+    """Pretend the user pressed Ctrl-C after the first sweep."""
+
+    def __post_init__(self):
+        if self.max_sweeps < 1:
+            raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
+
+
+def main(argv=None):
+    config = parse_config(Config, argv)
+    with RunDir.create("fake_recipe", config) as run:
+        for sweep in range(config.max_sweeps):
+            run.log(sweep=sweep)
+            if config.interrupt:
+                raise KeyboardInterrupt
+        return run.write_summary(sweeps=config.max_sweeps)
+'''
+
+
+def _clear_fake_modules():
+    for name in ["recipes.fake_recipe", "recipes._helper"]:
+        sys.modules.pop(name, None)
+
+
+@pytest.fixture
+def fake_recipes(tmp_path, monkeypatch):
+    """A folder with one recipe and one helper module, on the recipes package path."""
+    package_dir = tmp_path / "extra_recipes"
+    package_dir.mkdir()
+    (package_dir / "fake_recipe.py").write_text(FAKE_RECIPE)
+    (package_dir / "_helper.py").write_text('"""Not a recipe."""\n')
+    monkeypatch.setattr(recipes, "__path__", [*recipes.__path__, str(package_dir)])
+    monkeypatch.chdir(tmp_path)  # the default runs/ folder goes here
+    importlib.invalidate_caches()
+    _clear_fake_modules()
+    yield tmp_path
+    _clear_fake_modules()
+
+
+def test_available_recipes_lists_modules_with_their_first_docstring_line(fake_recipes):
+    available = recipes.available_recipes()
+    assert available["fake_recipe"] == "Fake sweeping recipe used by the CLI tests."
+    assert "_helper" not in available
+
+
+def test_list_prints_names_and_descriptions(fake_recipes, capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    line = next(line for line in out.splitlines() if "fake_recipe" in line)
+    assert "Fake sweeping recipe used by the CLI tests." in line
+    assert "More text" not in out
+    assert "_helper" not in out
+
+
+def test_list_with_no_recipes(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(recipes, "__path__", [str(tmp_path)])  # an empty package
+    assert recipes.available_recipes() == {}
+    assert main(["list"]) == 0
+    assert "No recipes found" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv", [[], ["--help"], ["-h"]])
+def test_no_arguments_or_help_prints_usage_and_the_list(fake_recipes, capsys, argv):
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "usage: python -m recipes" in out
+    assert "fake_recipe" in out
+
+
+def test_dispatch_runs_the_recipe_with_its_flags(fake_recipes):
+    out_dir = fake_recipes / "my_run"
+    assert main(["fake_recipe", "--max-sweeps", "3", "--no-progress", "--out", str(out_dir)]) == 0
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["recipe"] == "fake_recipe"
+    assert summary["task"] == "tiny"
+    assert summary["sweeps"] == 3
+    assert summary["status"] == "finished"
+
+
+def test_run_recipe_returns_the_summary_and_accepts_hyphens(fake_recipes):
+    summary = recipes.run_recipe("fake-recipe", ["--seed", "7", "--no-progress"])
+    assert summary["seed"] == 7
+    assert summary["sweeps"] == 2
+    assert (fake_recipes / "runs" / "fake_recipe" / "tiny-seed7" / "summary.json").exists()
+
+
+def test_unknown_recipe_exits_2_and_names_it(fake_recipes, capsys):
+    assert main(["fake_recipee", "--seed", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "'fake_recipee'" in err
+    assert "Did you mean 'fake_recipe'?" in err
+    assert "fake_recipe" in err.split("Available recipes:")[1]
+
+
+def test_unknown_recipe_from_python_raises(fake_recipes):
+    with pytest.raises(recipes.UnknownRecipeError, match="'nope'"):
+        recipes.run_recipe("nope", [])
+
+
+def test_recipe_help_shows_flags_and_docstrings(fake_recipes, capsys):
+    assert main(["fake_recipe", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "python -m recipes fake_recipe" in out  # prog derived from the module name
+    assert "--max-sweeps" in out
+    assert "How many fake sweeps to run." in out
+    assert "--seed" in out and "--task" in out and "--out" in out
+
+
+def test_bad_recipe_flag_exits_2(fake_recipes, capsys):
+    assert main(["fake_recipe", "--max-sweeps", "0"]) == 2
+    assert "--max-sweeps must be at least 1" in capsys.readouterr().err
+    assert main(["fake_recipe", "--no-such-flag"]) == 2
+
+
+def test_ctrl_c_exits_130_and_the_summary_says_interrupted(fake_recipes):
+    out_dir = fake_recipes / "stopped"
+    assert main(["fake_recipe", "--interrupt", "--no-progress", "--out", str(out_dir)]) == 130
+    assert json.loads((out_dir / "summary.json").read_text())["status"] == "interrupted"
+    assert (out_dir / "metrics.csv").read_text().splitlines() == ["sweep", "0"]
+
+
+# --- the real command, in a subprocess ---------------------------------------------------------
+
+
+def run_cli(*args, cwd):
+    return subprocess.run(
+        [sys.executable, "-m", "recipes", *args], capture_output=True, text=True, cwd=cwd, timeout=60
+    )
+
+
+def test_python_m_recipes_list_works(tmp_path):
+    """Works whatever recipes exist (none yet is fine): every listed line has a description."""
+    result = run_cli("list", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert lines, "`list` printed nothing"
+    if "No recipes found" not in result.stdout:
+        for line, name in zip(lines, recipes.available_recipes()):
+            assert line.split()[0] == name
+
+
+def test_python_m_recipes_unknown_name(tmp_path):
+    result = run_cli("definitely_not_a_recipe", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "definitely_not_a_recipe" in result.stderr
+    assert "Traceback" not in result.stderr

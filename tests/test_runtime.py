@@ -1,0 +1,387 @@
+"""Tests for components.runtime: run folder, config parsing, seeding, plots, checks, tables."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import pathlib
+import random
+import sys
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+import torch
+from matplotlib.collections import PolyCollection
+from tensordict import TensorDict
+
+from components.runtime import (
+    BaseConfig,
+    NonFiniteError,
+    RunDir,
+    check_finite,
+    format_table,
+    parse_config,
+    plot_curves,
+    seed_everything,
+    to_jsonable,
+)
+
+REQUIRED_SUMMARY_KEYS = {"recipe", "task", "seed", "env_steps", "episodes", "wall_time_s", "status"}
+
+
+@dataclasses.dataclass
+class SweepConfig(BaseConfig):
+    """A config like a planning recipe's."""
+
+    task: str = "gridworld"
+    max_sweeps: int = 100
+    """Stop after this many sweeps."""
+    gamma: float = 0.9
+    """Discount factor, in [0, 1]."""
+
+    def __post_init__(self):
+        if self.max_sweeps < 1:
+            raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"--gamma must be in [0, 1], got {self.gamma}")
+
+
+def read_json(path: pathlib.Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def read_metrics(run_path: pathlib.Path) -> tuple[list[str], list[dict]]:
+    with open(run_path / "metrics.csv", newline="") as file:
+        reader = csv.DictReader(file)
+        rows = list(reader)
+        return list(reader.fieldnames), rows
+
+
+# --- RunDir ------------------------------------------------------------------------------------
+
+
+def test_rundir_writes_config_metrics_and_summary(tmp_path):
+    config = SweepConfig(seed=3, out=tmp_path / "run", max_sweeps=7)
+    with RunDir.create("fake", config) as run:
+        assert run.path == tmp_path / "run"
+        logged = [
+            dict(sweep=0, delta=0.123456789012345, label="a"),
+            dict(sweep=1, delta=torch.tensor(1e-7, dtype=torch.float64), label="b"),
+            dict(sweep=2, delta=np.float32(0.5), label="c"),
+        ]
+        for row in logged:
+            run.log(**row)
+        summary = run.write_summary(env_steps=12, sweeps=3, values=torch.tensor([1.0, 2.0]))
+
+    assert read_json(run.path / "config.json") == {
+        "task": "gridworld", "seed": 3, "out": str(tmp_path / "run"), "progress": True,
+        "max_sweeps": 7, "gamma": 0.9,
+    }
+
+    header, rows = read_metrics(run.path)
+    assert header == ["sweep", "delta", "label"]
+    assert [int(row["sweep"]) for row in rows] == [0, 1, 2]
+    assert [float(row["delta"]) for row in rows] == [0.123456789012345, 1e-7, 0.5]
+    assert [row["label"] for row in rows] == ["a", "b", "c"]
+
+    on_disk = read_json(run.path / "summary.json")
+    assert on_disk == summary
+    assert REQUIRED_SUMMARY_KEYS <= on_disk.keys()
+    assert on_disk["recipe"] == "fake"
+    assert on_disk["task"] == "gridworld"
+    assert on_disk["seed"] == 3
+    assert on_disk["status"] == "finished"
+    assert on_disk["env_steps"] == 12
+    assert on_disk["episodes"] == 0  # not given -> 0
+    assert on_disk["sweeps"] == 3
+    assert on_disk["values"] == [1.0, 2.0]
+    assert on_disk["wall_time_s"] >= 0
+
+
+def test_summary_written_on_normal_exit_without_write_summary(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        run.results["best"] = 1.5
+    summary = read_json(run.path / "summary.json")
+    assert summary["status"] == "finished"
+    assert summary["best"] == 1.5
+
+
+def test_later_rows_may_add_columns(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        run.log(step=0, loss=1.0)
+        run.log(step=1, loss=0.5, accuracy=0.25)
+        run.log(step=2)
+    header, rows = read_metrics(run.path)
+    assert header == ["step", "loss", "accuracy"]
+    assert rows == [
+        {"step": "0", "loss": "1.0", "accuracy": ""},
+        {"step": "1", "loss": "0.5", "accuracy": "0.25"},
+        {"step": "2", "loss": "", "accuracy": ""},
+    ]
+
+
+def test_metrics_rows_are_on_disk_before_the_run_ends(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        run.log(step=0, loss=1.0)
+        _, rows = read_metrics(run.path)  # read while the file is still open
+        assert rows == [{"step": "0", "loss": "1.0"}]
+
+
+def test_log_rejects_a_tensor_with_many_entries(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        with pytest.raises(ValueError, match="'q'.*shape \\(3,\\)"):
+            run.log(q=torch.zeros(3))
+
+
+def test_default_folder_is_never_overwritten(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    config = SweepConfig(seed=5)
+    with RunDir.create("fake", config) as first:
+        first.write_summary(result="first")
+    with RunDir.create("fake", config) as second:
+        second.write_summary(result="second")
+    with RunDir.create("fake", config) as third:
+        pass
+
+    assert first.path == pathlib.Path("runs/fake/gridworld-seed5")
+    assert second.path == pathlib.Path("runs/fake/gridworld-seed5-1")
+    assert third.path == pathlib.Path("runs/fake/gridworld-seed5-2")
+    assert read_json(first.path / "summary.json")["result"] == "first"
+    assert read_json(second.path / "summary.json")["result"] == "second"
+
+
+def test_explicit_out_is_never_overwritten_but_an_empty_folder_is_used(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with RunDir.create("fake", SweepConfig(out=empty)) as run:
+        pass
+    assert run.path == empty
+
+    with RunDir.create("fake", SweepConfig(out=empty)) as again:
+        pass
+    assert again.path == tmp_path / "empty-1"
+
+
+def test_keyboard_interrupt_leaves_an_interrupted_summary_and_the_rows_so_far(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            run.log(step=0, ret=1.0)
+            run.log(step=1, ret=2.0)
+            run.results["episodes"] = 2
+            run.results["best_return"] = 2.0
+            raise KeyboardInterrupt
+
+    summary = read_json(run.path / "summary.json")
+    assert summary["status"] == "interrupted"
+    assert summary["episodes"] == 2
+    assert summary["best_return"] == 2.0
+    assert REQUIRED_SUMMARY_KEYS <= summary.keys()
+    _, rows = read_metrics(run.path)
+    assert [float(row["ret"]) for row in rows] == [1.0, 2.0]
+
+
+def test_an_exception_leaves_a_failed_summary_with_the_error(tmp_path):
+    with pytest.raises(RuntimeError, match="boom"):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            run.write_summary(early=1)  # a failure after write_summary still counts as failed
+            raise RuntimeError("boom")
+    summary = read_json(run.path / "summary.json")
+    assert summary["status"] == "failed"
+    assert summary["error"] == "RuntimeError: boom"
+    assert summary["early"] == 1
+
+
+def test_save_json_text_and_figure(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        json_path = run.save_json(
+            "values.json",
+            {"v": torch.arange(3.0), "n": np.int64(4), "a": np.ones((2, 2)), "p": pathlib.Path("x"), 1: 0.5},
+        )
+        text_path = run.save_text("policy.txt", "> > v\n")
+        fig, ax = plt.subplots()
+        ax.plot([0, 1], [1, 0])
+        figure_path = run.save_figure(fig, "curve")
+
+    assert read_json(json_path) == {"v": [0.0, 1.0, 2.0], "n": 4, "a": [[1.0, 1.0], [1.0, 1.0]], "p": "x", "1": 0.5}
+    assert text_path.read_text() == "> > v\n"
+    assert figure_path == run.path / "curve.png"
+    assert figure_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not plt.fignum_exists(fig.number)  # closed
+    assert not list(run.path.glob("*.tmp")) and not list(run.path.glob(".*"))  # no temp files left
+
+
+def test_to_jsonable_rejects_unknown_types():
+    with pytest.raises(TypeError, match="object"):
+        to_jsonable({"x": object()})
+
+
+def test_checkpoint_round_trip(tmp_path):
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        path = run.save_checkpoint({"q": torch.arange(4.0)})
+    assert torch.equal(torch.load(path)["q"], torch.arange(4.0))
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_bar_respects_config(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "stderr", _Terminal())
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "quiet", progress=False)) as run:
+        bar = run.progress(total=3, desc="sweeps")
+        bar.update()
+        assert bar.disable
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "loud", progress=True)) as run:
+        bar = run.progress(total=3, desc="sweeps")
+        bar.update(2)
+        assert not bar.disable
+        assert bar.n == 2
+    assert "sweeps" in sys.stderr.getvalue()
+
+
+def test_progress_bar_hidden_when_stderr_is_not_a_terminal(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "stderr", io.StringIO())  # a pipe or a CI log
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "piped", progress=True)) as run:
+        assert run.progress(total=3, desc="sweeps").disable
+
+
+# --- parse_config --------------------------------------------------------------------------------
+
+
+def test_parse_config_defaults():
+    config = parse_config(SweepConfig, [])
+    assert config == SweepConfig()
+    assert config.out is None and config.progress is True
+
+
+def test_parse_config_maps_flags():
+    config = parse_config(
+        SweepConfig,
+        ["--task", "cliff", "--seed", "4", "--out", "some/dir", "--max-sweeps", "9", "--no-progress"],
+    )
+    assert config.task == "cliff"
+    assert config.seed == 4
+    assert config.out == pathlib.Path("some/dir")
+    assert config.max_sweeps == 9
+    assert config.progress is False
+    assert parse_config(SweepConfig, ["--max_sweeps", "3"]).max_sweeps == 3  # underscores work too
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [(["--max-sweeps", "0"], "--max-sweeps"), (["--gamma", "1.5"], "--gamma"), (["--seed", "abc"], "--seed")],
+)
+def test_parse_config_rejects_bad_values_with_exit_code_2(argv, flag, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_config(SweepConfig, argv)
+    assert exit_info.value.code == 2
+    captured = capsys.readouterr()
+    assert flag in captured.err
+    assert "Traceback" not in captured.err
+
+
+def test_parse_config_help_shows_field_docstrings(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_config(SweepConfig, ["--help"], prog="fake-recipe")
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for expected in ["fake-recipe", "--max-sweeps", "Stop after this many sweeps.", "--seed", "Random seed", "--out"]:
+        assert expected in text
+
+
+# --- seeding -----------------------------------------------------------------------------------
+
+
+def test_seed_everything_makes_random_numbers_reproducible():
+    def draw(seed):
+        generator = seed_everything(seed)
+        return (
+            torch.rand(5),
+            torch.rand(5, generator=generator),
+            np.random.rand(3),
+            random.random(),
+        )
+
+    first, again, other = draw(11), draw(11), draw(12)
+    assert torch.equal(first[0], again[0]) and torch.equal(first[1], again[1])
+    assert np.array_equal(first[2], again[2]) and first[3] == again[3]
+    assert not torch.equal(first[0], other[0])
+    assert not torch.equal(first[1], other[1])
+
+
+def test_seed_everything_rejects_non_ints():
+    with pytest.raises(TypeError, match="seed must be an int"):
+        seed_everything(1.5)
+
+
+# --- plots -------------------------------------------------------------------------------------
+
+
+def bands(fig) -> list:
+    return [c for c in fig.axes[0].collections if isinstance(c, PolyCollection)]
+
+
+def test_plot_curves_draws_mean_and_standard_error_band_for_several_runs():
+    runs = torch.tensor([[0.0, 1.0, 2.0], [2.0, 3.0, 4.0]])  # mean [1, 2, 3], s.e. 1 everywhere
+    fig = plot_curves(torch.arange(3), {"Q-learning": runs, "single": [0.0, 0.5, 1.0]}, "episode", "return", "t")
+    ax = fig.axes[0]
+    assert [line.get_label() for line in ax.get_lines()] == ["Q-learning", "single"]
+    assert np.allclose(ax.get_lines()[0].get_ydata(), [1.0, 2.0, 3.0])
+    (band,) = bands(fig)  # only the multi-run curve gets a band
+    ys = band.get_paths()[0].vertices[:, 1]
+    assert np.isclose(ys.min(), 0.0) and np.isclose(ys.max(), 4.0)  # mean ± 1 s.e.
+    assert ax.get_xlabel() == "episode" and ax.get_ylabel() == "return" and ax.get_title() == "t"
+    plt.close(fig)
+
+
+def test_plot_curves_single_run_has_no_band_and_checks_shapes():
+    fig = plot_curves(None, {"a": np.arange(4.0)})
+    assert bands(fig) == []
+    plt.close(fig)
+    with pytest.raises(ValueError, match="'a' has 4 points"):
+        plot_curves([0, 1, 2], {"a": np.arange(4.0)})
+    with pytest.raises(ValueError, match="shape"):
+        plot_curves(None, {"a": np.zeros((2, 2, 2))})
+    plt.close("all")
+
+
+# --- check_finite ------------------------------------------------------------------------------
+
+
+def test_check_finite_passes_finite_values():
+    check_finite(0, loss=torch.tensor(1.0), q=np.zeros(3), count=torch.arange(3), lr=0.1)
+
+
+def test_check_finite_names_the_step_and_the_key():
+    with pytest.raises(NonFiniteError, match="'target'.*step 42") as error_info:
+        check_finite(42, loss=torch.tensor(0.5), target=torch.tensor([1.0, float("nan"), float("inf")]))
+    assert error_info.value.step == 42
+    assert error_info.value.key == "target"
+    assert "2 of 3" in str(error_info.value)
+    assert isinstance(error_info.value, ValueError)
+
+
+def test_check_finite_names_nested_tensordict_keys():
+    batch = TensorDict({"next": {"reward": torch.tensor([0.0, float("inf")])}}, batch_size=[2])
+    with pytest.raises(NonFiniteError, match="step 3") as error_info:
+        check_finite(3, batch=batch)
+    assert "reward" in error_info.value.key and "batch" in error_info.value.key
+
+
+def test_check_finite_on_python_floats():
+    with pytest.raises(NonFiniteError, match="'lr' at step 1"):
+        check_finite(1, lr=float("nan"))
+
+
+# --- format_table ------------------------------------------------------------------------------
+
+
+def test_format_table_aligns_columns():
+    text = format_table([["a", 1.0], ["bcd", 2]], header=["name", "value"])
+    assert text.splitlines() == ["name  value", "----  -----", "a     1.0", "bcd   2"]
+    assert format_table([["x"], ["long", "y"]]).splitlines() == ["x", "long  y"]
+    assert format_table([]) == ""
