@@ -1,11 +1,13 @@
 """Model-based learning: estimate T̂ and R̂ from random-policy experience, then plan on them (note 003).
 
+The learned model, from counts N of observed transitions::
+
     T̂(s,a,s') = N(s,a,s') / N(s,a)        R̂(s,a,s') = mean reward observed on s --a--> s'
 
 "Learn an approximate model based on experiences; solve for values as if the learned model were
 correct." Every `--runs` independent agent collects `--frames` steps with a uniformly random policy;
 at log-spaced points each solves its estimated MDP by value iteration, and the greedy policy it finds is
-scored on the *true* model. The curve shows how that policy's true value approaches the optimum.
+scored on the *true* model. The curve shows how that policy's true value approaches the optimum::
 
     python -m recipes model_based --task gridworld-4x3 --frames 20000 --runs 20
 """
@@ -64,6 +66,7 @@ def evaluation_points(frames: int, chunk: int, count: int) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
     env = make_env(config.task, batch_size=[config.runs], seed=config.seed)

@@ -1,9 +1,11 @@
 """Policy iteration: evaluate the policy, make it greedy, repeat until it is stable (notes 001, 003, 004).
 
+The two alternating steps::
+
     evaluate:  V^π(s) = Σ_s' P(s'|s,π(s)) [R(s,π(s),s') + γ V^π(s')]    (Sutton & Barto §4.1, §4.3)
     improve:   π'(s)  = argmax_a Σ_s' P(s'|s,a) [R(s,a,s') + γ V^π(s')]
 
-Prints the values and the policy, and writes them with a picture and the per-iteration value change.
+Prints the values and the policy, and writes them with a picture and the per-iteration value change::
 
     python -m recipes policy_iteration --task gridworld-4x3
 """
@@ -51,6 +53,7 @@ class Config(BaseConfig):
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
     env = make_env(config.task, seed=config.seed)

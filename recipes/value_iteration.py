@@ -1,9 +1,11 @@
 """Value iteration: solve a known finite MDP by repeated Bellman optimality backups (notes 001, 003, 004).
 
+The backup, applied to every state at once until no value changes::
+
     V_{k+1}(s) = max_a Σ_s' P(s'|s,a) [R(s,a,s') + γ V_k(s')]          (Sutton & Barto §4.4)
 
 then extract the greedy policy π(s) = argmax_a Q(s, a). Prints the values and the policy, and writes
-them with a picture and the convergence curve into the run folder.
+them with a picture and the convergence curve into the run folder::
 
     python -m recipes value_iteration --task gridworld-4x3
 """
@@ -47,6 +49,7 @@ class Config(BaseConfig):
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
     env = make_env(config.task, seed=config.seed)

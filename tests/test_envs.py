@@ -289,3 +289,18 @@ def test_reward_table_r_s_a_is_accepted_and_terminal_rows_absorb():
 def test_random_model_env_matches_P():
     env = FiniteMDP(random_model(6, 3, seed=5), batch_size=[5000], seed=7)
     assert_matches_model(env, [(s, a) for s in range(5) for a in range(3)], n=5000)
+
+
+def test_model_keeps_float64_and_stack_checks_gamma():
+    P = torch.full((3, 2, 3), 1 / 3, dtype=torch.float64)
+    model = FiniteModel.from_tensors(P, torch.zeros(3, 2), gamma=0.9)
+    assert model.P.dtype == model.R.dtype == model.initial.dtype == torch.float64
+    other = FiniteModel.from_tensors(P, torch.zeros(3, 2), gamma=0.5)
+    with pytest.raises(ValueError, match="share one gamma"):
+        FiniteModel.stack([model, other])
+    batch = FiniteModel.stack([model, model])
+    assert batch.batch_shape == (2,) and torch.equal(batch[1].P, model.P)
+    bad = torch.full((2, 3, 2, 3), 1 / 3)
+    bad[1, 2, 0] = torch.tensor([1.5, -0.5, 0.0])
+    with pytest.raises(ValueError, match=r"state 2 of batch element \(1,\)"):
+        FiniteModel.from_tensors(bad, torch.zeros(2, 3, 2))

@@ -86,7 +86,9 @@ class FiniteModel:
                 probabilities, non-finite rewards, a start distribution on terminal states, or γ
                 outside [0, 1].
         """
-        P = torch.as_tensor(P, dtype=torch.get_default_dtype())
+        P = torch.as_tensor(P)
+        if not P.is_floating_point():  # keep float64 models float64; integers become the default dtype
+            P = P.to(torch.get_default_dtype())
         if P.ndim < 3:
             raise ValueError(f"P must have shape [*batch, S, A, S], got shape {tuple(P.shape)}")
         n_states, n_actions = P.shape[-3], P.shape[-2]
@@ -97,7 +99,7 @@ class FiniteModel:
             )
         batch = P.shape[:-3]
 
-        R = torch.as_tensor(R, dtype=P.dtype)
+        R = torch.as_tensor(R, dtype=P.dtype, device=P.device)
         if R.shape == batch + (n_states, n_actions):
             R = R.unsqueeze(-1).expand(*batch, n_states, n_actions, n_states)
         elif R.shape != P.shape:
@@ -109,8 +111,8 @@ class FiniteModel:
             raise ValueError("R contains NaN or infinite rewards")
 
         if terminal is None:
-            terminal = torch.zeros(*batch, n_states, dtype=torch.bool)
-        terminal = torch.as_tensor(terminal, dtype=torch.bool)
+            terminal = torch.zeros(*batch, n_states, dtype=torch.bool, device=P.device)
+        terminal = torch.as_tensor(terminal, dtype=torch.bool, device=P.device)
         if terminal.shape == (n_states,):  # one mask for the whole batch
             terminal = terminal.expand(*batch, n_states)
         if terminal.shape != batch + (n_states,):
@@ -122,8 +124,9 @@ class FiniteModel:
             raise ValueError("P contains NaN or infinite probabilities")
         live = ~terminal[..., :, None, None].expand_as(P)
         if (P[live] < 0).any():
-            s = _first_bad_state((P < 0).any(-1).any(-1) & ~terminal)
-            raise ValueError(f"P has negative probabilities (first in state {s})")
+            where = ((P < 0).any(-1).any(-1) & ~terminal).nonzero()[0].tolist()
+            batch_text = f" of batch element {tuple(where[:-1])}" if where[:-1] else ""
+            raise ValueError(f"P has negative probabilities (first in state {where[-1]}{batch_text})")
         row_sums = P.sum(-1)
         bad_rows = ((row_sums - 1).abs() > _ATOL) & ~terminal[..., :, None]
         if bad_rows.any():
@@ -134,7 +137,7 @@ class FiniteModel:
             )
 
         # Terminal states absorb with reward 0, so any planner may sweep over them unchanged.
-        eye = torch.eye(n_states, dtype=P.dtype)[:, None, :].expand(n_states, n_actions, n_states)
+        eye = torch.eye(n_states, dtype=P.dtype, device=P.device)[:, None, :].expand(n_states, n_actions, n_states)
         term3 = terminal[..., :, None, None]
         P = torch.where(term3, eye, P / row_sums.clamp_min(1e-12).unsqueeze(-1)).contiguous()
         R = torch.where(term3, torch.zeros_like(R), R).contiguous()
@@ -143,7 +146,7 @@ class FiniteModel:
             initial = (~terminal).to(P.dtype)
             if (initial.sum(-1) == 0).any():
                 raise ValueError("every state is terminal: there is nowhere to start an episode")
-        initial = torch.as_tensor(initial, dtype=P.dtype)
+        initial = torch.as_tensor(initial, dtype=P.dtype, device=P.device)
         if initial.shape == (n_states,):  # one start distribution for the whole batch
             initial = initial.expand(*batch, n_states)
         if initial.shape != batch + (n_states,):
@@ -206,6 +209,9 @@ class FiniteModel:
         shapes = {tuple(m.P.shape) for m in models}
         if len(shapes) != 1:
             raise ValueError(f"models must all have the same P shape, got {sorted(shapes)}")
+        gammas = {m.gamma for m in models}
+        if len(gammas) != 1:
+            raise ValueError(f"models must share one gamma to be stacked, got {sorted(gammas)}")
         return dataclasses.replace(
             first,
             P=torch.stack([m.P for m in models]),
@@ -224,6 +230,3 @@ class FiniteModel:
             initial=self.initial.expand(*batch, *self.initial.shape),
         )
 
-
-def _first_bad_state(mask: torch.Tensor) -> str:
-    return ", ".join(map(str, mask.nonzero()[0].tolist()))

@@ -1,0 +1,39 @@
+"""Dynamic programming on a known or estimated finite model.
+
+* :mod:`components.planning.dp` -- Bellman backups, policy evaluation, policy iteration, value
+  iteration, Q-value iteration and policy extraction (Sutton & Barto, 2nd ed., chapter 4; lecture
+  notes 001, 003, 004). All work on a batch of MDPs at once and return a :class:`PlanningResult`.
+* :mod:`components.planning.model_learning` -- model-based learning (note 003): count transitions,
+  normalise to ``T̂`` and ``R̂``, and plan on the estimate.
+"""
+
+from components.planning.dp import (
+    PlanningResult,
+    bellman_expectation_backup,
+    bellman_optimality_backup,
+    greedy_action_mask,
+    greedy_policy_from_q,
+    greedy_policy_from_v,
+    policy_evaluation,
+    policy_iteration,
+    q_from_v,
+    q_value_iteration,
+    value_iteration,
+)
+from components.planning.model_learning import ModelEstimate, estimate_model
+
+__all__ = [
+    "PlanningResult",
+    "q_from_v",
+    "bellman_expectation_backup",
+    "bellman_optimality_backup",
+    "policy_evaluation",
+    "policy_iteration",
+    "value_iteration",
+    "q_value_iteration",
+    "greedy_policy_from_v",
+    "greedy_policy_from_q",
+    "greedy_action_mask",
+    "ModelEstimate",
+    "estimate_model",
+]
