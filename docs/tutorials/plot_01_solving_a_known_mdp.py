@@ -33,6 +33,10 @@ print(env)
 print("P has shape [S, A, S'] =", tuple(env.P.shape), "and R too:", tuple(env.R.shape))
 
 # %%
+# ``P[s, a, s']`` is indexed state, action, next state. (Lecture note 004 writes the same tensor as
+# ``T[i, j, k] = p(s' = i | s = j, a = k)``, next state first; ``env.P.permute(2, 0, 1)`` is that.)
+
+# %%
 # The model is just tensors. States are named by their (row, column), row 0 at the top. Here is
 # where "up" can lead from the cell just left of the -1 exit:
 
