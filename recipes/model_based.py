@@ -20,18 +20,15 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import RandomPolicy
 
-from components.envs import TASKS, make_env
+from components.envs import make_env
 from components.planning import ModelEstimate, greedy_action_mask, policy_evaluation, value_iteration
-from components.runtime import BaseConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything
 from components.runtime.reporting import report_solution
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(FiniteTaskConfig):
     """Model-based learning from random-policy experience on a built-in finite MDP."""
-
-    task: str = "gridworld-4x3"
-    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, cliff-walking, double-bandit, blackjack, ..."""
 
     frames: int = 20_000
     """Budget: environment steps of experience per run."""
@@ -50,8 +47,7 @@ class Config(BaseConfig):
     (possible early on) is scored by its value over this many steps."""
 
     def __post_init__(self):
-        if self.task not in TASKS:
-            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
+        super().__post_init__()
         for flag, value in (("--frames", self.frames), ("--runs", self.runs), ("--evaluations", self.evaluations),
                             ("--chunk", self.chunk), ("--eval-sweeps", self.eval_sweeps)):
             if value < 1:
@@ -72,9 +68,10 @@ def main(argv: list[str] | None = None) -> dict:
     env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
     true_model, S, A = env.model, env.n_states, env.n_actions
     horizon = env.max_steps or 10_000  # finite-horizon tasks are planned over their horizon
+    gamma = true_model.gamma if config.gamma is None else config.gamma
 
     # The optimum, for reference: planned on the true model.
-    optimal = value_iteration(true_model, max_sweeps=horizon)
+    optimal = value_iteration(true_model, gamma=gamma, max_sweeps=horizon)
     optimal_actions = greedy_action_mask(optimal.q_values, atol=1e-6)
     optimal_value = float(true_model.initial @ optimal.values)
     live = ~true_model.terminal
@@ -94,9 +91,10 @@ def main(argv: list[str] | None = None) -> dict:
             if steps not in points:
                 continue
             # Plan on each run's estimate as if it were correct, then score the plan on the true MDP.
-            learned = estimate.to_model(gamma=true_model.gamma, initial=true_model.initial)
+            learned = estimate.to_model(gamma=gamma, initial=true_model.initial)
             planned = value_iteration(learned, max_sweeps=horizon)
-            scored = policy_evaluation(true_model, planned.policy, max_sweeps=min(horizon, config.eval_sweeps))
+            scored = policy_evaluation(true_model, planned.policy, gamma=gamma,
+                                       max_sweeps=min(horizon, config.eval_sweeps))
             value = scored.values @ true_model.initial  # [runs]
             chosen_is_optimal = optimal_actions.expand(config.runs, S, A).gather(-1, planned.policy.unsqueeze(-1)).squeeze(-1)
             fraction_optimal = (chosen_is_optimal | ~live).all(-1).float().mean().item()
@@ -129,7 +127,7 @@ def main(argv: list[str] | None = None) -> dict:
         return run.write_summary(
             env_steps=steps * config.runs, episodes=episodes, runs=config.runs, frames_per_run=steps,
             planned_policy_value=final.mean().item(), optimal_value=optimal_value,
-            fraction_runs_optimal=fraction_optimal, model_total_variation=model_error,
+            fraction_runs_optimal=fraction_optimal, model_total_variation=model_error, gamma=gamma,
         )
 
 

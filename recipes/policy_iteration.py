@@ -14,24 +14,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from components.envs import TASKS, check_discount, make_env
+from components.envs import make_env
 from components.planning import policy_iteration
-from components.runtime import BaseConfig, RunDir, parse_config, seed_everything
+from components.runtime import PlanningConfig, RunDir, parse_config, seed_everything
 from components.runtime.reporting import report_solution
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(PlanningConfig):
     """Policy iteration on a built-in finite MDP, starting from "action 0 everywhere"."""
-
-    task: str = "gridworld-4x3"
-    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, windy-gridworld, cliff-walking, blackjack, ..."""
-
-    gamma: float | None = None
-    """Discount factor in [0, 1]. Default: the task's own."""
-
-    tol: float = 1e-8
-    """Accuracy of each policy evaluation, and the margin by which an action must be better to switch."""
 
     max_iterations: int = 1000
     """Budget: at most this many evaluate-improve iterations."""
@@ -41,12 +32,7 @@ class Config(BaseConfig):
     terminal state has no finite value; its evaluation stops here and the next improvement fixes it."""
 
     def __post_init__(self):
-        if self.task not in TASKS:
-            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
-        if self.gamma is not None:
-            check_discount(self.gamma, "--gamma")
-        if self.tol <= 0:
-            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        super().__post_init__()
         if self.max_iterations < 1 or self.max_sweeps < 1:
             raise ValueError("--max-iterations and --max-sweeps must be at least 1, "
                              f"got {self.max_iterations} and {self.max_sweeps}")

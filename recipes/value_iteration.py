@@ -14,36 +14,22 @@ from __future__ import annotations
 
 import dataclasses
 
-from components.envs import TASKS, check_discount, make_env
+from components.envs import make_env
 from components.planning import value_iteration
-from components.runtime import BaseConfig, RunDir, parse_config, seed_everything
+from components.runtime import PlanningConfig, RunDir, parse_config, seed_everything
 from components.runtime.reporting import report_solution
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(PlanningConfig):
     """Value iteration on a built-in finite MDP (see `python -m recipes list` and the docs' task list)."""
-
-    task: str = "gridworld-4x3"
-    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, windy-gridworld, cliff-walking, blackjack, ..."""
-
-    gamma: float | None = None
-    """Discount factor in [0, 1]. Default: the task's own (1 for the 4x3 grid, 0.9 for its exit variant)."""
-
-    tol: float = 1e-8
-    """Stop when no state's value changes by more than this in one sweep."""
 
     max_sweeps: int | None = None
     """Budget: at most this many sweeps. Default: 10000, or the task's horizon if it has one
     (double-bandit: 100 sweeps give the exact 100-step values)."""
 
     def __post_init__(self):
-        if self.task not in TASKS:
-            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
-        if self.gamma is not None:
-            check_discount(self.gamma, "--gamma")
-        if self.tol <= 0:
-            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        super().__post_init__()
         if self.max_sweeps is not None and self.max_sweeps < 1:
             raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
 

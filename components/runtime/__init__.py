@@ -27,7 +27,7 @@ Modules:
 """
 
 from .checks import NonFiniteError, check_finite
-from .config import BaseConfig, parse_config
+from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, parse_config
 from .plots import plot_curves, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, Timer, to_jsonable
 from .seeding import seed_everything
@@ -35,6 +35,8 @@ from .tables import format_table
 
 __all__ = [
     "BaseConfig",
+    "FiniteTaskConfig",
+    "PlanningConfig",
     "NonFiniteError",
     "RUNS_ROOT",
     "RunDir",

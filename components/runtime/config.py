@@ -26,7 +26,7 @@ import sys
 
 import tyro
 
-__all__ = ["BaseConfig", "parse_config"]
+__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "parse_config"]
 
 
 @dataclasses.dataclass
@@ -44,6 +44,38 @@ class BaseConfig:
 
     progress: bool = True
     """Show progress bars (on stderr)."""
+
+
+@dataclasses.dataclass
+class FiniteTaskConfig(BaseConfig):
+    """Fields of recipes that run on a built-in finite MDP (``components.envs.list_tasks()``)."""
+
+    task: str = "gridworld-4x3"
+    """Finite-MDP task: gridworld-4x3, gridworld-4x3-exit, windy-gridworld, cliff-walking, random-walk-19, blackjack, ..."""
+
+    gamma: float | None = None
+    """Discount factor in [0, 1]. Default: the task's own (1 for the 4x3 grid, 0.9 for its exit variant)."""
+
+    def __post_init__(self):
+        from components.envs import TASKS, check_discount
+
+        if self.task not in TASKS:
+            raise ValueError(f"--task {self.task!r} is not a finite-MDP task; choose one of {', '.join(TASKS)}")
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+
+
+@dataclasses.dataclass
+class PlanningConfig(FiniteTaskConfig):
+    """Fields of the dynamic-programming recipes."""
+
+    tol: float = 1e-8
+    """Stop when no state's value changes by more than this in one sweep."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.tol <= 0:
+            raise ValueError(f"--tol must be > 0, got {self.tol}")
 
 
 def _default_prog(config_cls: type) -> str | None:
