@@ -385,3 +385,22 @@ def test_format_table_aligns_columns():
     assert text.splitlines() == ["name  value", "----  -----", "a     1.0", "bcd   2"]
     assert format_table([["x"], ["long", "y"]]).splitlines() == ["x", "long  y"]
     assert format_table([]) == ""
+
+
+# --- EpisodeStats --------------------------------------------------------------------------------
+
+
+def test_episode_stats_records_each_runs_episodes_in_order():
+    from components.runtime.episodes import EpisodeStats
+
+    stats = EpisodeStats(n_runs=2, max_episodes=2)
+    rewards = [[1.0, -1.0], [2.0, -1.0], [3.0, -1.0], [4.0, -1.0], [5.0, -1.0]]
+    dones = [[False, True], [True, False], [False, True], [True, True], [False, False]]
+    for reward, done in zip(rewards, dones):
+        stats.update(torch.tensor(reward), torch.tensor(done))
+    # Run 0: episodes of 1+2 and 3+4; run 1: three episodes (the third is not recorded: max 2).
+    assert stats.returns.tolist() == [[3.0, 7.0], [-1.0, -2.0]]
+    assert stats.lengths.tolist() == [[2, 2], [1, 2]]
+    assert stats.finished.tolist() == [2, 3]
+    assert stats.all_finished and stats.steps == 5
+    assert stats.completed_returns().shape == (2, 2)

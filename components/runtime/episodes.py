@@ -1,0 +1,85 @@
+"""Per-run episode bookkeeping for batched runs: returns, lengths and counts, without a Python loop.
+
+Learning curves in the book average "sum of rewards during episode" over many independent runs, episode
+by episode (Figure 6.4), or count completed episodes against time steps (Figure 6.3). With the runs as a
+batch dimension, every run finishes its episodes at its own time; :class:`EpisodeStats` records each
+run's k-th episode in column k of a ``[n_runs, max_episodes]`` table so that the mean over runs of
+column k is the book's curve.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["EpisodeStats"]
+
+
+class EpisodeStats:
+    """Running episode returns and lengths of ``n_runs`` independent runs.
+
+    Call :meth:`update` after every batched env step with that step's rewards and done flags.
+
+    Attributes:
+        returns: ``[n_runs, max_episodes]`` undiscounted return of each run's k-th finished episode
+            (NaN where a run has not finished that many episodes).
+        lengths: ``[n_runs, max_episodes]`` number of steps of those episodes (0 where unfinished).
+        finished: ``[n_runs]`` number of episodes each run has finished.
+        steps: total env steps taken by each run (all runs step together, so one number).
+    """
+
+    def __init__(self, n_runs: int, max_episodes: int):
+        if n_runs < 1 or max_episodes < 1:
+            raise ValueError(f"n_runs and max_episodes must be >= 1, got {n_runs} and {max_episodes}")
+        self.n_runs = int(n_runs)
+        self.max_episodes = int(max_episodes)
+        self.returns = torch.full((self.n_runs, self.max_episodes), float("nan"), dtype=torch.float64)
+        self.lengths = torch.zeros(self.n_runs, self.max_episodes, dtype=torch.long)
+        self.finished = torch.zeros(self.n_runs, dtype=torch.long)
+        self.steps = 0
+        self._current_return = torch.zeros(self.n_runs, dtype=torch.float64)
+        self._current_length = torch.zeros(self.n_runs, dtype=torch.long)
+
+    def update(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """Add one step of every run; returns the ``[n_runs]`` mask of runs whose episode just ended.
+
+        Args:
+            reward: ``[n_runs]`` or ``[n_runs, 1]`` rewards of this step.
+            done: ``[n_runs]`` or ``[n_runs, 1]`` episode-ended flags (terminated or truncated).
+        """
+        reward = reward.reshape(self.n_runs).to(torch.float64)
+        done = done.reshape(self.n_runs).bool()
+        self.steps += 1
+        self._current_return += reward
+        self._current_length += 1
+        recorded = done & (self.finished < self.max_episodes)
+        runs = recorded.nonzero().squeeze(-1)
+        column = self.finished[runs]
+        self.returns[runs, column] = self._current_return[runs]
+        self.lengths[runs, column] = self._current_length[runs]
+        self.finished += done.long()
+        self._current_return = torch.where(done, torch.zeros_like(self._current_return), self._current_return)
+        self._current_length = torch.where(done, torch.zeros_like(self._current_length), self._current_length)
+        return done
+
+    @property
+    def all_finished(self) -> bool:
+        """Whether every run has finished ``max_episodes`` episodes."""
+        return bool((self.finished >= self.max_episodes).all())
+
+    @property
+    def total_episodes(self) -> int:
+        return int(self.finished.sum())
+
+    def completed_returns(self) -> torch.Tensor:
+        """``[n_runs, K]`` returns of the first K episodes, K = the fewest any run has finished."""
+        k = int(self.finished.min().clamp_max(self.max_episodes))
+        return self.returns[:, :k]
+
+    def state_dict(self) -> dict:
+        return {"returns": self.returns, "lengths": self.lengths, "finished": self.finished, "steps": self.steps,
+                "current_return": self._current_return, "current_length": self._current_length}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.returns, self.lengths, self.finished = state["returns"], state["lengths"], state["finished"]
+        self.steps = state["steps"]
+        self._current_return, self._current_length = state["current_return"], state["current_length"]
