@@ -1,0 +1,32 @@
+"""TensorDict modules: tabular value heads, the ε-greedy actor and its exploration schedules.
+
+* :class:`QTable` / :class:`VTable` -- lookup tables ``Q(s, a)`` / ``V(s)`` as ``nn.Parameter`` s, one per
+  independent run (``batch_shape=[n_runs]``), writing TorchRL's ``action_value`` / ``state_value``.
+* :class:`EpsilonGreedyActor` -- reads ``action_value``, writes ``action`` and ``action_log_prob`` (the
+  behaviour policy's log-probability), with random tie-breaking and a per-run ε;
+  :func:`epsilon_greedy_probabilities` is the same distribution as a pure function.
+* Schedules for ε: :class:`ConstantSchedule`, :class:`LinearSchedule`, :class:`ExponentialSchedule`,
+  :class:`GlieSchedule` (ε_k = 1/k), all subclasses of :class:`EpsilonSchedule`.
+"""
+
+from components.modules.epsilon_greedy import EpsilonGreedyActor, epsilon_greedy_probabilities
+from components.modules.schedules import (
+    ConstantSchedule,
+    EpsilonSchedule,
+    ExponentialSchedule,
+    GlieSchedule,
+    LinearSchedule,
+)
+from components.modules.tables import QTable, VTable
+
+__all__ = [
+    "QTable",
+    "VTable",
+    "EpsilonGreedyActor",
+    "epsilon_greedy_probabilities",
+    "EpsilonSchedule",
+    "ConstantSchedule",
+    "LinearSchedule",
+    "ExponentialSchedule",
+    "GlieSchedule",
+]

@@ -1,0 +1,258 @@
+"""ε-greedy action selection: the probabilities (a pure function) and the actor (a TensorDict module).
+
+With ``A`` actions, action values ``Q(s, ·)`` and ``G(s) = argmax_a Q(s, a)`` the set of greedy actions
+(all actions tied at the maximum), the ε-greedy policy is
+
+    ``π(a|s) = ε / A + (1 − ε) · 1[a ∈ G(s)] / |G(s)|``
+
+"with probability 1 − ε choose the greedy action, with probability ε choose an action at random" (lecture
+note 000, "ε-Greedy Exploration"; Sutton & Barto, 2nd ed., §2.2 and §5.4). The random action is drawn from
+*all* ``A`` actions, so a greedy action gets ``ε/A + (1 − ε)/|G(s)|``. Ties between greedy actions are
+broken uniformly at random: they share the greedy mass. Breaking them by the lowest index instead would
+bias an agent whose table starts at 0 towards action 0 (Sutton & Barto break ties randomly throughout).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from components.modules.schedules import ConstantSchedule, EpsilonSchedule, _check_in_range
+
+__all__ = ["epsilon_greedy_probabilities", "EpsilonGreedyActor"]
+
+
+def epsilon_greedy_probabilities(q_values: torch.Tensor, epsilon: float | torch.Tensor) -> torch.Tensor:
+    """The ε-greedy distribution over actions: ``π(a|s) = ε/A + (1 − ε) · 1[a ∈ G(s)] / |G(s)|``.
+
+    ``G(s)`` is the set of actions whose value equals the row's maximum exactly, so tied greedy actions share
+    the greedy probability ``1 − ε`` equally (see the module docstring; Sutton & Barto, 2nd ed., §2.2, §5.4).
+    With ``ε = 0`` this is the greedy policy with uniform tie-breaking, with ``ε = 1`` the uniform policy.
+    Used to act (:class:`EpsilonGreedyActor`), for Expected SARSA targets ``Σ_a π(a|s') Q(s', a)`` and for
+    importance ratios ``π(a|s) / μ(a|s)``.
+
+    Args:
+        q_values: action values ``[*B, A]`` (floating; an integer tensor is converted to the default dtype).
+        epsilon: in [0, 1]; a number, or a tensor whose dimensions line up with the *leading* dimensions of
+            ``q_values`` -- the kit's convention that runs come first: ε of shape ``[n_runs]`` applies to
+            ``q_values`` of shape ``[n_runs, A]`` and to a trajectory ``[n_runs, T, A]`` alike. (This differs
+            from torch's right-aligned broadcasting, under which ``[n_runs]`` would meet ``T``.)
+
+    Returns:
+        probabilities ``[*B, A]`` in ``q_values``' dtype, each row summing to 1. Not differentiable in
+        ``q_values`` (the greedy set is piecewise constant). A row containing NaN gives NaN probabilities.
+
+    Raises:
+        ValueError: ``epsilon`` outside [0, 1], or its shape does not fit the leading dims of ``q_values``.
+    """
+    q_values = torch.as_tensor(q_values)
+    if q_values.ndim == 0:
+        raise ValueError("q_values must have a trailing action dimension, shape [*B, A]; got a scalar")
+    if not q_values.is_floating_point():
+        q_values = q_values.to(torch.get_default_dtype())
+    epsilon = _check_in_range(epsilon, "epsilon", 0.0, 1.0).to(q_values.device, q_values.dtype)
+    epsilon = _align_with_leading_dims(epsilon, q_values.shape[:-1], "epsilon").unsqueeze(-1)
+    n_actions = q_values.shape[-1]
+    is_greedy = q_values == q_values.amax(-1, keepdim=True)
+    n_greedy = is_greedy.sum(-1, keepdim=True)
+    return epsilon / n_actions + (1.0 - epsilon) * is_greedy / n_greedy
+
+
+class EpsilonGreedyActor(TensorDictModuleBase):
+    """ε-greedy actor over action values, with a per-run ε schedule and the behaviour log-probability.
+
+    Reads ``action_value`` ``[*batch_shape, *extra, A]`` (e.g. written by :class:`QTable`) and writes
+
+    * ``action``: int64 index ``[*batch_shape, *extra]``, drawn from ``π(·|s)`` of
+      :func:`epsilon_greedy_probabilities` -- one ``torch.multinomial`` draw per batch element, so ties
+      between greedy actions are broken uniformly at random;
+    * ``action_log_prob``: ``log π(action|s)`` ``[*batch_shape, *extra]``, the log-probability of the action
+      under the policy that took it (the behaviour policy μ). Stored with every transition, it makes
+      importance ratios ``π(a|s)/μ(a|s)`` computable later, after μ's ε has moved on (lecture note 000,
+      "Importance Sampling for Off-Policy TD"; Sutton & Barto, 2nd ed., §5.5, §7.3);
+    * ``action_probs`` (only when ``probs_key`` is set): the whole distribution ``[*batch_shape, *extra, A]``.
+
+    Run ``i`` uses its own ``ε_i`` from ``schedule.value()``, broadcast over the extra dimensions. Outputs carry
+    no gradient: acting is not differentiated.
+
+    **Exploration type.** Like TorchRL's exploration modules it follows
+    :func:`torchrl.envs.utils.exploration_type`: under ``ExplorationType.RANDOM`` or when none is set (the
+    default of ``env.rollout``; collectors set ``RANDOM``) it samples as above. Under any other type --
+    ``DETERMINISTIC`` (e.g. ``with set_exploration_type(ExplorationType.DETERMINISTIC):`` for evaluation),
+    ``MODE``, ``MEAN``, ``MEDIAN`` -- it acts greedily with ties going to the lowest index, so evaluation is
+    reproducible, and writes ``action_log_prob = 0`` (and a one-hot ``action_probs``): the log-probability
+    of the deterministic greedy policy that actually chose the action. This keeps the one rule "the
+    log-probability stored is that of the policy that took the action" in both modes; an evaluation
+    trajectory is therefore never mistaken for ε-greedy data.
+
+    **Why not** :class:`torchrl.modules.EGreedyModule`\\ ? TorchRL's module runs after a greedy
+    ``QValueModule`` and, with probability ε, overwrites the action by a ``spec.rand()`` sample. It has one
+    scalar ε for the whole batch, annealed linearly by ``step()`` (in a Python loop over frames); it
+    draws from the global RNG; it keeps ``argmax``'s lowest-index tie-breaking; and it writes no
+    log-probability of the behaviour policy. A course needs per-run schedules (including GLIE's ε = 1/k,
+    counted in episodes per run), random tie-breaking, a seeded generator of its own, and ``log μ(a|s)``
+    for off-policy corrections, hence this actor. It reuses TorchRL where it can: it is a
+    ``TensorDictModuleBase`` (so ``TensorDictSequential(QTable(...), EpsilonGreedyActor(...))`` is a policy
+    for ``env.rollout`` and collectors), accepts a TorchRL ``Categorical`` spec for the action space, honours
+    TorchRL's exploration type, and mirrors ``EGreedyModule.step(frames)``.
+
+    Args:
+        n_actions: number of actions ``A``, or a TorchRL :class:`~torchrl.data.Categorical` spec
+            (e.g. ``env.action_spec``) whose ``n`` is used.
+        schedule: an :class:`~components.modules.schedules.EpsilonSchedule`, or a number in [0, 1] for a
+            :class:`~components.modules.schedules.ConstantSchedule`. Its ``batch_shape`` must broadcast to
+            the actor's (a schedule with ``batch_shape=()`` is one ε shared by all runs).
+        batch_shape: independent runs, e.g. ``[n_runs]``; ``action_value`` must start with these dims.
+        action_value_key: key read.
+        action_key: key of the action written.
+        log_prob_key: key of ``log π(action|s)`` written; ``None`` to not write it.
+        probs_key: key of the whole distribution; ``None`` (default) to not write it.
+        generator: a ``torch.Generator`` used for every draw (the same seed gives the same actions);
+            ``None`` uses torch's global generator. Its state is saved in ``state_dict()``.
+
+    Example:
+        >>> env = make_env("cliff-walking", batch_size=[10])
+        >>> policy = TensorDictSequential(
+        ...     QTable(env.n_states, env.n_actions, [10]),
+        ...     EpsilonGreedyActor(env.n_actions, GlieSchedule(batch_shape=[10]), [10]),
+        ... )
+        >>> trajectory = env.rollout(100, policy)          # [10, T]: action, action_log_prob, ...
+        >>> policy[1].step(1)                              # per env step, or...
+        >>> policy[1].episode_done(trajectory["next", "done"][:, -1])   # ...per finished episode
+    """
+
+    def __init__(
+        self,
+        n_actions: int | Categorical,
+        schedule: EpsilonSchedule | float = 0.1,
+        batch_shape: Sequence[int] | torch.Size = (),
+        *,
+        action_value_key: NestedKey = "action_value",
+        action_key: NestedKey = "action",
+        log_prob_key: NestedKey | None = "action_log_prob",
+        probs_key: NestedKey | None = None,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.n_actions = _n_actions_from(n_actions)
+        self.batch_shape = torch.Size(batch_shape)
+        if not isinstance(schedule, EpsilonSchedule):
+            schedule = ConstantSchedule(schedule, self.batch_shape)
+        try:
+            broadcast = torch.broadcast_shapes(schedule.batch_shape, self.batch_shape)
+        except RuntimeError:
+            broadcast = None
+        if broadcast != self.batch_shape:
+            raise ValueError(
+                f"the schedule's batch_shape {list(schedule.batch_shape)} must broadcast to the actor's "
+                f"batch_shape {list(self.batch_shape)}; build it with batch_shape={list(self.batch_shape)}"
+            )
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        self.schedule = schedule
+        self.generator = generator
+        self.action_value_key = action_value_key
+        self.action_key = action_key
+        self.log_prob_key = log_prob_key
+        self.probs_key = probs_key
+        self.in_keys = [action_value_key]
+        self.out_keys = [key for key in (action_key, log_prob_key, probs_key) if key is not None]
+
+    # -------------------------------------------------------------- the schedule, for the training loop
+    @property
+    def epsilon(self) -> torch.Tensor:
+        """Current ε of every run, shape ``batch_shape``."""
+        return self.schedule.value().expand(self.batch_shape)
+
+    def step(self, n: int | torch.Tensor = 1) -> None:
+        """Advance the schedule by ``n`` environment steps per run (as ``EGreedyModule.step(frames)``)."""
+        self.schedule.step(n)
+
+    def episode_done(self, mask: torch.Tensor) -> None:
+        """Tell the schedule which runs finished an episode (bool ``[*batch_shape]`` or ``[*batch_shape, 1]``)."""
+        self.schedule.episode_done(mask)
+
+    # -------------------------------------------------------------- acting
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q_values = self._checked_action_values(tensordict.get(self.action_value_key)).detach()
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            probabilities = epsilon_greedy_probabilities(q_values, self.epsilon)
+            flat = probabilities.reshape(-1, self.n_actions)
+            action = torch.multinomial(flat, 1, generator=self.generator).reshape(probabilities.shape[:-1])
+        else:
+            action = q_values.argmax(-1)  # documented: the first maximal index
+            probabilities = torch.nn.functional.one_hot(action, self.n_actions).to(q_values.dtype)
+        tensordict.set(self.action_key, action)
+        if self.log_prob_key is not None:
+            chosen_probability = probabilities.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+            tensordict.set(self.log_prob_key, chosen_probability.log())
+        if self.probs_key is not None:
+            tensordict.set(self.probs_key, probabilities)
+        return tensordict
+
+    def _checked_action_values(self, q_values: torch.Tensor) -> torch.Tensor:
+        key = self.action_value_key
+        if q_values.ndim < len(self.batch_shape) + 1 or q_values.shape[-1] != self.n_actions:
+            raise ValueError(
+                f"{key!r} must have shape [*batch_shape, ..., n_actions] with n_actions={self.n_actions}, "
+                f"got {list(q_values.shape)}"
+            )
+        if q_values.shape[: len(self.batch_shape)] != self.batch_shape:
+            raise ValueError(
+                f"{key!r} must start with the actor's batch_shape {list(self.batch_shape)} (one ε per run), "
+                f"got shape {list(q_values.shape)}"
+            )
+        if not q_values.is_floating_point():
+            raise ValueError(f"{key!r} must be a floating tensor, got dtype {q_values.dtype}")
+        if q_values.isnan().any():
+            raise ValueError(f"{key!r} contains NaN: cannot choose a greedy action")
+        return q_values
+
+    # -------------------------------------------------------------- checkpoints: the generator's state too
+    def get_extra_state(self) -> dict:
+        return {"generator_state": None if self.generator is None else self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        generator_state = state.get("generator_state") if state else None
+        if generator_state is not None and self.generator is not None:
+            self.generator.set_state(generator_state)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(n_actions={self.n_actions}, schedule={self.schedule!r}, "
+            f"batch_shape={list(self.batch_shape)}, in_keys={self.in_keys}, out_keys={self.out_keys})"
+        )
+
+
+def _n_actions_from(n_actions) -> int:
+    if isinstance(n_actions, Categorical):
+        return int(n_actions.n)
+    if hasattr(n_actions, "shape") and hasattr(n_actions, "rand"):  # some other TorchRL spec
+        raise TypeError(
+            f"the ε-greedy actor writes integer action indices: give n_actions as an int or a Categorical "
+            f"spec, got {type(n_actions).__name__}"
+        )
+    if isinstance(n_actions, bool) or not isinstance(n_actions, int) or n_actions < 1:
+        raise ValueError(f"n_actions must be a positive integer or a Categorical spec, got {n_actions!r}")
+    return n_actions
+
+
+def _align_with_leading_dims(value: torch.Tensor, batch_shape: torch.Size, name: str) -> torch.Tensor:
+    """Expand ``value`` to ``batch_shape``, lining its dims up with the leading ones (runs first)."""
+    if value.ndim <= len(batch_shape):
+        lined_up = value.reshape(value.shape + (1,) * (len(batch_shape) - value.ndim))
+        try:
+            return lined_up.expand(batch_shape)
+        except RuntimeError:
+            pass
+    raise ValueError(
+        f"{name} of shape {list(value.shape)} must line up with the leading dims of the batch "
+        f"{list(batch_shape)} (e.g. one value per run)"
+    )
