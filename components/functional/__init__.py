@@ -1,0 +1,87 @@
+"""The math of the lectures as plain tensor functions: returns, TD targets, eligibility traces.
+
+No TensorDict and no ``nn.Module`` here: every function takes and returns ``torch`` tensors, and each is
+tested against a slow, obvious Python loop (``tests/test_functional.py``). The modules and losses of
+:mod:`components.modules` and :mod:`components.objectives` read TensorDict keys and call these.
+
+* :mod:`~components.functional.td` -- one-step TD errors and the TD(0), SARSA, Expected SARSA and
+  Q-learning targets; :func:`expected_values` and :func:`greedy_probabilities`.
+* :mod:`~components.functional.returns` -- Monte-Carlo, n-step and λ-returns.
+* :mod:`~components.functional.traces` -- accumulating, replacing and dutch eligibility traces.
+
+Conventions
+-----------
+
+**Time is the last dim.** A trajectory is a tensor of shape ``[*B, T]``: any batch ``*B`` (independent
+runs, parallel envs), then time, as TorchRL rollouts give it once the trailing dim of size 1 of
+``("next", "reward")`` and ``("next", "done")`` is squeezed. All per-step inputs of a call have exactly
+that shape; action values and probabilities are ``[*B, T, A]``.
+
+**Index t is one transition** ``s_t --a_t--> s_{t+1}``. ``rewards[..., t]`` is the reward of that
+transition, ``r_t`` here and ``R_{t+1}`` in Sutton & Barto. ``next_values[..., t]`` is the bootstrap value
+of ``s_{t+1}``: ``V(s_{t+1})`` for TD, ``Q(s_{t+1}, a_{t+1})`` for SARSA, ``Σ_a π(a|s_{t+1}) Q(s_{t+1}, a)``
+for Expected SARSA, ``max_a Q(s_{t+1}, a)`` for Q-learning. So the book's ``V(S_{t+n})`` is
+``next_values[..., t+n-1]``.
+
+**Flags.** ``terminated[..., t]`` is True if ``s_{t+1}`` is terminal: its value is 0, and
+``next_values[..., t]`` is ignored there (it may be NaN). ``done[..., t]`` is True if the episode ended
+after step ``t`` for any reason, terminated or truncated by a time limit; a terminated step counts as
+done even if ``done`` says otherwise. Flags are bool tensors (0/1 numbers are accepted).
+
+**Termination zeroes the bootstrap, truncation does not.** A truncated step (``done & ~terminated``)
+bootstraps from ``next_values[..., t]``. So does the last step of the trajectory when it is not done:
+the trajectory was cut, the episode goes on.
+
+**Episodes are concatenated.** Steps after a ``done`` belong to the next episode. Returns never flow
+across a ``done``: no reward or value of the next episode enters a return of the previous one.
+
+**Numbers.** ``gamma`` and ``lmbda`` are Python floats in [0, 1] (``lmbda`` of :func:`lambda_returns`
+may also be a ``[*B, T]`` tensor); ``n`` is an integer >= 1. Any floating dtype works and is kept: a
+target has the wider dtype of its value inputs, a trace keeps the dtype of ``trace`` (integer inputs
+become the default dtype). Bad input raises ``ValueError`` naming the argument and what is allowed.
+
+**Loops.** Nothing loops over batch elements. λ-returns and Monte-Carlo returns loop backwards over
+``T``; n-step returns loop over ``n``; one-step targets and traces are single tensor expressions.
+
+Why not TorchRL's ``torchrl.objectives.value.functional``
+----------------------------------------------------------
+
+Its ``td0_return_estimate``, ``td1_return_estimate`` and ``td_lambda_return_estimate`` compute the same
+numbers as :func:`td_targets`, :func:`discounted_returns` (with ``next_values``) and
+:func:`lambda_returns` (the tests check this), but it zeroes terminal bootstraps by multiplying with
+``1 - terminated``, so a NaN or inf stored for a terminal next state turns the targets of the whole
+episode into NaN; it wants time at dim -2 with a trailing feature dim; and it has no n-step return,
+no SARSA / Expected SARSA / Q-learning targets and no eligibility traces.
+"""
+
+from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
+from components.functional.td import (
+    expected_sarsa_targets,
+    expected_values,
+    greedy_probabilities,
+    q_learning_targets,
+    sarsa_targets,
+    td_errors,
+    td_targets,
+)
+from components.functional.traces import accumulating_trace, dutch_trace, replacing_trace, reset_traces
+
+__all__ = [
+    # td
+    "td_targets",
+    "td_errors",
+    "sarsa_targets",
+    "expected_sarsa_targets",
+    "q_learning_targets",
+    "expected_values",
+    "greedy_probabilities",
+    # returns
+    "discounted_returns",
+    "n_step_returns",
+    "lambda_returns",
+    # traces
+    "accumulating_trace",
+    "replacing_trace",
+    "dutch_trace",
+    "reset_traces",
+]
