@@ -114,7 +114,16 @@ napoleon_use_rtype = True  # one "Return type" field, whether the type is annota
 napoleon_attr_annotations = True
 
 # The packages the API page documents, in the order it shows them.
-API_PACKAGES = ("components.envs", "components.planning", "components.runtime", "recipes")
+API_PACKAGES = (
+    "components.envs",
+    "components.planning",
+    "components.functional",
+    "components.modules",
+    "components.objectives",
+    "components.data",
+    "components.runtime",
+    "recipes",
+)
 
 
 def _api_owners(packages: tuple[str, ...]) -> dict[str, dict[str, str]]:
