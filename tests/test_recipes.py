@@ -95,3 +95,30 @@ def test_default_command_of_the_readme(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "0.812" in done.stdout and "greedy policy" in done.stdout
     assert (tmp_path / "vi" / "summary.json").exists()
+
+
+@pytest.mark.parametrize("recipe,extra", [
+    ("sarsa", ["--task", "windy-gridworld"]),
+    ("q_learning", ["--task", "cliff-walking"]),
+    ("q_learning", ["--task", "cliff-walking", "--no-compare"]),
+    ("expected_sarsa", ["--task", "gridworld-4x3"]),
+    ("nstep_sarsa", ["--task", "cliff-walking", "--n-steps", "3"]),
+])
+def test_td_control_recipes_smoke(recipe, extra, tmp_path):
+    summary = run_recipe(recipe, extra + ["--episodes", "4", "--runs", "2", "--out", str(tmp_path), "--no-progress"])
+    summary_file, config, rows = read_outputs(tmp_path)
+    assert REQUIRED_SUMMARY_KEYS <= set(summary_file) and summary_file["status"] == "finished"
+    assert summary["env_steps"] > 0 and summary["episodes"] >= 8
+    assert len(rows) == 4  # one row per episode index
+    pictures = {p.name for p in tmp_path.glob("*.png")}
+    assert ("comparison.png" in pictures) if "--no-compare" not in extra and recipe == "q_learning" \
+        else {"returns.png", "episodes_vs_steps.png", "policy.png"} <= pictures
+
+
+def test_td_control_flags_are_checked(tmp_path, capsys):
+    for argv, flag in ((["--target", "watkins"], "--target"), (["--alpha", "0"], "--alpha"),
+                       (["--epsilon", "1.5"], "--epsilon"), (["--n-steps", "0"], "--n-steps")):
+        with pytest.raises(SystemExit) as exit_info:
+            run_recipe("sarsa", argv + ["--out", str(tmp_path / "x")])
+        assert exit_info.value.code == 2
+        assert flag in capsys.readouterr().err

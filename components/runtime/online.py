@@ -1,0 +1,124 @@
+"""The online agent-environment loop of TD control, for a batch of independent runs.
+
+Lecture 000's SARSA box, with the runs as a batch dimension::
+
+    Initialise Q(s, a); for each episode: initialise S, choose A from S (ε-greedy in Q)
+        repeat: take A, observe R, S'
+                choose A' from S' (ε-greedy in Q)                      <- before the update (SARSA)
+                Q(S, A) ← Q(S, A) + α [R + γ Q(S', A') − Q(S, A)]       <- loss.backward(); optimizer.step()
+                S ← S'; A ← A'
+        until S is terminal
+
+Q-learning and Expected SARSA do not need ``A'`` for their target, and the book chooses the next
+action *after* the update; :func:`run_online_control` does the same (``loss.needs_next_action`` says
+which). With ``n_steps > 1`` the transitions wait in an :class:`~components.data.NStepWindow` until
+their n-step return is complete.
+
+Each run stops learning when it has finished its ``episodes``; the batch steps on until every run is
+done (the extra steps of early finishers change nothing and are not recorded).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+
+from components.data.window import NStepWindow
+from components.runtime.checks import check_finite
+from components.runtime.episodes import EpisodeStats
+
+__all__ = ["run_online_control"]
+
+
+def run_online_control(env, value_network, actor, loss_module, optimizer, *, episodes: int, n_steps: int = 1,
+                       progress=None, max_steps: int | None = None, after_update=None) -> EpisodeStats:
+    """Run online TD control until every run has finished ``episodes`` episodes.
+
+    Args:
+        env: a batched environment, ``batch_size = [n_runs]``, with integer or feature observations.
+        value_network: writes ``action_value`` from ``observation`` (QTable, linear head, ...).
+        actor: reads ``action_value``, writes ``action`` (e.g. :class:`~components.modules.EpsilonGreedyActor`);
+            its ``step()`` and ``episode_done(mask)`` are called to advance its ε schedule.
+        loss_module: a :class:`~components.objectives.TDControlLoss` (or any loss with the same keys and a
+            ``needs_next_action`` attribute) whose ``loss_td`` is minimised.
+        optimizer: a torch optimizer over the value network's parameters; SGD with ``lr = α`` gives
+            the lecture's update. Ignored if ``after_update`` takes over the update.
+        episodes: episodes per run (the budget).
+        n_steps: n of n-step methods (1 = one-step).
+        progress: an optional tqdm-like bar; it is advanced by finished episodes (of the slowest run).
+        max_steps: optional cap on batched env steps, a safety net for policies that never finish.
+        after_update: optional ``after_update(batch, loss_output)`` called after each update, e.g. to
+            apply eligibility traces instead of the plain gradient step.
+
+    Returns:
+        the :class:`~components.runtime.episodes.EpisodeStats` of all runs.
+    """
+    n_runs = env.batch_size[0]
+    policy = TensorDictSequential(value_network, actor)
+    stats = EpisodeStats(n_runs, episodes)
+    window = NStepWindow(n_steps, n_runs)
+    choose_first = getattr(loss_module, "needs_next_action", False)
+
+    td = env.reset()
+    with torch.no_grad():
+        policy(td)
+    shown = 0
+    while not stats.all_finished:
+        if max_steps is not None and stats.steps >= max_steps:
+            break
+        td = env.step(td)
+        next_td = td.get("next")
+        if choose_first:
+            with torch.no_grad():
+                policy(next_td)  # A' from S', written to ("next", "action")
+        window.push(td)
+        batch = window.data.copy()  # shallow: the loss writes td_error, the window keeps its keys
+        due = window.due()
+        learning = (stats.finished < episodes)[:, None]  # runs past their budget stop learning
+        due_and_learning = due & learning
+        if due_and_learning.any():
+            batch.set("update_mask", due_and_learning)
+            output = loss_module(batch)
+            check_finite(stats.steps, loss=output["loss_td"])
+            if after_update is None:
+                optimizer.zero_grad()
+                output["loss_td"].backward()
+                optimizer.step()
+            else:
+                after_update(batch, output)
+        window.discard(due)
+
+        done = next_td.get("done").reshape(n_runs)
+        stats.update(next_td.get("reward"), done)
+        actor.step()
+        actor.episode_done(done)
+
+        # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
+        root = next_td.exclude("reward").clone()
+        if done.any():
+            reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
+                                         batch_size=[n_runs]))
+            root.set("observation", reset.get("observation"))
+            for key in ("done", "terminated", "truncated"):
+                root.set(key, reset.get(key))
+        if choose_first:  # A' was chosen before the update; only runs that restarted need a new action
+            if done.any():
+                with torch.no_grad():
+                    fresh = policy(root.clone())
+                for key in fresh.keys():
+                    if key not in ("observation", "done", "terminated", "truncated"):
+                        old, new = root.get(key), fresh.get(key)
+                        restarted = done.reshape(n_runs, *([1] * (old.ndim - 1)))
+                        root.set(key, torch.where(restarted, new, old))
+        else:
+            with torch.no_grad():
+                root = policy(root)
+        td = root
+
+        if progress is not None:
+            slowest = int(stats.finished.min().clamp_max(episodes))
+            if slowest > shown:
+                progress.update(slowest - shown)
+                shown = slowest
+    return stats

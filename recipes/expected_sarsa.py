@@ -1,0 +1,37 @@
+"""Expected SARSA: bootstrap from the expected value of the next state under the ε-greedy policy
+(lecture 002, Sutton & Barto §6.6).
+
+    Q(S, A) ← Q(S, A) + α [R + γ Σ_a π(a|S') Q(S', a) − Q(S, A)]
+
+Averaging over the next action removes SARSA's sampling noise in A', so larger step sizes work;
+with a greedy π it is Q-learning::
+
+    python -m recipes expected_sarsa --task cliff-walking --episodes 500 --runs 10
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from components.runtime import parse_config
+from recipes.sarsa import Config as SarsaConfig
+from recipes.sarsa import run
+
+
+@dataclasses.dataclass
+class Config(SarsaConfig):
+    """Expected SARSA with an ε-greedy target policy (the behaviour policy itself)."""
+
+    task: str = "cliff-walking"
+    target: str = "expected_sarsa"
+    episodes: int = 300
+    runs: int = 10
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    return run(parse_config(Config, argv), "expected_sarsa")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+"""Q-learning: off-policy TD control, bootstrapping from the greedy action (lecture 000, Sutton & Barto §6.5).
+
+    Q(S, A) ← Q(S, A) + α [R + γ max_a Q(S', a) − Q(S, A)]
+
+By default it reproduces the notes' cliff-walking comparison (Example 6.6): Q-learning learns the
+optimal path along the cliff edge but, exploring with ε = 0.1, falls off now and then, so its online
+return is worse than SARSA's safer path; Expected SARSA does better than both. `--no-compare` trains
+Q-learning alone::
+
+    python -m recipes q_learning --task cliff-walking --episodes 500 --runs 10
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from components.runtime import parse_config
+from recipes.sarsa import Config as SarsaConfig
+from recipes.sarsa import compare_targets, run
+
+
+@dataclasses.dataclass
+class Config(SarsaConfig):
+    """Q-learning, and by default its comparison with SARSA and Expected SARSA on cliff walking."""
+
+    task: str = "cliff-walking"
+    target: str = "q_learning"
+    episodes: int = 300
+    runs: int = 10
+    compare: bool = True
+    """Also train SARSA and Expected SARSA with the same settings and plot the three together."""
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    return compare_targets(config, "q_learning") if config.compare else run(config, "q_learning")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""SARSA: on-policy TD control with an ε-greedy policy (lecture 000, Sutton & Barto §6.4).
+
+After every step the visited pair moves towards the SARSA target, the reward plus the value of the
+action actually chosen next::
+
+    Q(S, A) ← Q(S, A) + α [R + γ Q(S', A') − Q(S, A)]
+
+`--target expected_sarsa` or `q_learning` swaps the bootstrap value for Σ π(a|S') Q(S', a) or
+max_a Q(S', a); `--n-steps n` uses the n-step return. `--runs N` trains N independent agents in one
+batched run; the plots show their mean and standard error::
+
+    python -m recipes sarsa --task windy-gridworld --episodes 170 --runs 10
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from components.envs import make_env
+from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
+from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
+from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime.online import run_online_control
+from components.runtime.reporting import report_solution
+
+
+@dataclasses.dataclass
+class Config(FiniteTaskConfig):
+    """Tabular TD control (SARSA, Expected SARSA, Q-learning; one-step or n-step) with ε-greedy exploration."""
+
+    task: str = "windy-gridworld"
+    """Finite-MDP task: windy-gridworld (Example 6.5), cliff-walking (Example 6.6), gridworld-4x3, ..."""
+
+    target: str = "sarsa"
+    """Bootstrap of the TD target: sarsa, expected_sarsa or q_learning."""
+
+    n_steps: int = 1
+    """n of the n-step return (1 = one-step TD)."""
+
+    episodes: int = 170
+    """Budget: episodes per run."""
+
+    runs: int = 10
+    """Independent runs (agents), stepped as one batch."""
+
+    alpha: float = 0.5
+    """Step size α."""
+
+    epsilon: float = 0.1
+    """Exploration rate ε of the ε-greedy behaviour policy."""
+
+    init: float = 0.0
+    """Initial value of every Q(s, a) (positive values explore optimistically)."""
+
+    max_steps: int = 1_000_000
+    """Safety cap on batched env steps (a policy that never reaches the goal stops here)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.target not in TD_CONTROL_TARGETS:
+            raise ValueError(f"--target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {self.target!r}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"--epsilon must lie in [0, 1], got {self.epsilon}")
+        for flag, value in (("--n-steps", self.n_steps), ("--episodes", self.episodes), ("--runs", self.runs),
+                            ("--max-steps", self.max_steps)):
+            if value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
+
+
+def train(config: Config):
+    """Build the env, the Q-table, the ε-greedy actor and the loss, and run online TD control.
+
+    Returns ``(env, q_table, stats)``.
+    """
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    gamma = env.gamma if config.gamma is None else config.gamma
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init)
+    actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
+                               generator=torch.Generator().manual_seed(config.seed))
+    loss = TDControlLoss(q_table, target=config.target, gamma=gamma, n_steps=config.n_steps,
+                         target_policy=lambda q: epsilon_greedy_probabilities(q, actor.epsilon))
+    optimizer = torch.optim.SGD(q_table.parameters(), lr=config.alpha)
+    return env, q_table, actor, loss, optimizer
+
+
+def run(config: Config, recipe: str) -> dict:
+    """Train, then log, plot and summarise; shared by the sarsa, expected_sarsa, q_learning and nstep_sarsa recipes."""
+    seed_everything(config.seed)
+    env, q_table, actor, loss, optimizer = train(config)
+    with RunDir.create(recipe, config) as run_dir:
+        bar = run_dir.progress(total=config.episodes, desc=f"{config.target} episodes", unit="ep")
+        stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
+                                   n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
+        returns, lengths = stats.completed_returns(), stats.lengths[:, : stats.completed_returns().shape[1]]
+        steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
+        for k in range(returns.shape[1]):
+            run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(),
+                        return_se=(returns[:, k].std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+                        mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
+
+        label = config.target if config.n_steps == 1 else f"{config.n_steps}-step {config.target}"
+        run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
+                                        f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
+        run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
+
+        greedy_values, greedy_policy = q_table.values[0].max(-1)
+        single = make_env(config.task, seed=config.seed)
+        print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
+        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
+
+        last = returns[:, -min(100, returns.shape[1]):].mean(1)  # per-run mean of the last (up to) 100 episodes
+        episodes_in_8000 = (steps_so_far <= 8000).sum(1).double()
+        summary = dict(
+            env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
+            target=config.target, n_steps=config.n_steps,
+            final_mean_return=last.mean().item(),
+            final_mean_return_se=(last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+            episodes_in_first_8000_steps=episodes_in_8000.mean().item(),
+        )
+        print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f} "
+              f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
+              f"{summary['episodes_in_first_8000_steps']:.1f}")
+        return run_dir.write_summary(**summary)
+
+
+def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:
+    """Train one batch of runs per target on the same task and seed; one figure with all curves
+    (the book's Figure 6.4 comparison on cliff walking)."""
+    seed_everything(config.seed)
+    with RunDir.create(recipe, config) as run_dir:
+        curves, results = {}, {}
+        for target in targets:
+            variant = dataclasses.replace(config, target=target)
+            env, q_table, actor, loss, optimizer = train(variant)
+            bar = run_dir.progress(total=config.episodes, desc=f"{target} episodes", unit="ep")
+            stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
+                                       n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
+            returns = stats.completed_returns()
+            curves[target] = returns
+            last = returns[:, -min(100, returns.shape[1]):].mean(1)
+            results[f"{target}_final_mean_return"] = last.mean().item()
+            results[f"{target}_final_mean_return_se"] = (last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0
+            results[f"{target}_env_steps"] = stats.steps * config.runs
+            single = make_env(config.task, seed=config.seed)
+            greedy_values, greedy_policy = q_table.values[0].max(-1)
+            run_dir.save_figure(single.render(values=greedy_values, policy=greedy_policy,
+                                              title=f"{target} (run 0): greedy policy"), f"policy_{target}")
+            print(f"{target:>15}: mean return over the last {min(100, returns.shape[1])} episodes "
+                  f"{results[f'{target}_final_mean_return']:.2f} ± {results[f'{target}_final_mean_return_se']:.2f}")
+        k = min(c.shape[1] for c in curves.values())
+        for episode in range(k):
+            run_dir.log(episode=episode + 1, **{f"{t}_mean_return": c[:, episode].mean().item() for t, c in curves.items()})
+        fig = plot_curves(None, {t: smooth(c[:, :k]) for t, c in curves.items()}, "episode",
+                          "sum of rewards during episode (10-episode moving average)",
+                          f"{config.task}: α={config.alpha}, ε={config.epsilon}, {config.runs} runs")
+        fig.axes[0].set_ylim(-100, 0)
+        run_dir.save_figure(fig, "comparison")
+        env_steps = sum(v for key, v in results.items() if key.endswith("_env_steps"))
+        return run_dir.write_summary(env_steps=env_steps, episodes=config.episodes * config.runs * len(targets),
+                                     runs=config.runs, **results)
+
+
+def smooth(returns: torch.Tensor, window: int = 10) -> torch.Tensor:
+    """Moving average over episodes (the book smooths its Figure 6.4 curves the same way)."""
+    kernel = torch.ones(1, 1, window, dtype=returns.dtype) / window
+    padded = torch.nn.functional.pad(returns.unsqueeze(1), (window - 1, 0), mode="replicate")
+    return torch.nn.functional.conv1d(padded, kernel).squeeze(1)
+
+
+def episodes_vs_steps(steps_so_far: torch.Tensor, label: str, task: str):
+    """Book Figure 6.3: episodes completed (y) against time steps (x), mean over runs."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    episodes = torch.arange(1, steps_so_far.shape[1] + 1)
+    ax.plot(steps_so_far.mean(0).numpy(), episodes.numpy(), label=label)
+    ax.set_xlabel("time steps")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"{label} on {task}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    return run(parse_config(Config, argv), "sarsa")
+
+
+if __name__ == "__main__":
+    main()
