@@ -1,3 +1,5 @@
 """Data containers for batched runs: online n-step windows, episode buffers, replay (on ``torchrl.data``)."""
 
-__all__: list[str] = []
+from components.data.window import NStepWindow
+
+__all__ = ["NStepWindow"]

@@ -5,4 +5,6 @@ Every loss is the squared error ``½ (target − estimate)²`` of one lecture's 
 step with step size α is that rule, for tables, linear features and networks alike.
 """
 
-__all__: list[str] = []
+from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
+
+__all__ = ["TDControlLoss", "TD_CONTROL_TARGETS"]
