@@ -7,14 +7,14 @@ Every schedule keeps two counters per run, tensors of shape ``batch_shape`` (e.g
 
 and computes ε for every run from them with :meth:`EpsilonSchedule.value`:
 
-===========================  =====================================================  ==================
-schedule                     ε for a run                                             clock
-===========================  =====================================================  ==================
-:class:`ConstantSchedule`    ``ε``                                                   --
-:class:`LinearSchedule`      ``start + (end − start) · min(t, steps) / steps``       env steps ``t``
-:class:`ExponentialSchedule` ``max(end, start · decay^t)``                           env steps ``t``
-:class:`GlieSchedule`        ``min(1, scale / k)``, ``k`` = current episode, from 1  episodes
-===========================  =====================================================  ==================
+==============================  ======================================================  ================
+schedule                        ε for a run                                             clock
+==============================  ======================================================  ================
+:class:`ConstantSchedule`       ``ε``                                                   --
+:class:`LinearSchedule`         ``start + (end − start) · min(t, steps) / steps``       env steps ``t``
+:class:`ExponentialSchedule`    ``max(end, start · decay^t)``                           env steps ``t``
+:class:`GlieSchedule`           ``min(1, scale / k)``, ``k`` = current episode, from 1  episodes
+==============================  ======================================================  ================
 
 ``GlieSchedule`` is the lecture's ε_k = 1/k of GLIE Monte-Carlo control (lecture note 000, "GLIE";
 Sutton & Barto, 2nd ed., §5.3-5.4): ε → 0, so the policy becomes greedy in the limit, while every action

@@ -3,13 +3,13 @@
 The three algorithms of lecture notes 000 and 002 differ only in the value they bootstrap from at the
 next state ``s'`` (Sutton & Barto §6.4-6.6, §7.2):
 
-=================  ===========================================  ==========================
-target             bootstrap value of ``s'``                    policy learned about
-=================  ===========================================  ==========================
-``sarsa``          ``Q(s', a')``, ``a'`` the action taken next  the behaviour policy
-``expected_sarsa`` ``Σ_a π(a|s') Q(s', a)``                     any target policy π
-``q_learning``     ``max_a Q(s', a)``                           the greedy policy
-=================  ===========================================  ==========================
+==================  ===========================================  ==========================
+target              bootstrap value of ``s'``                    policy learned about
+==================  ===========================================  ==========================
+``sarsa``           ``Q(s', a')``, ``a'`` the action taken next  the behaviour policy
+``expected_sarsa``  ``Σ_a π(a|s') Q(s', a)``                     any target policy π
+``q_learning``      ``max_a Q(s', a)``                           the greedy policy
+==================  ===========================================  ==========================
 
 and the update of all three is the lecture's ``Q(s, a) ← Q(s, a) + α [target − Q(s, a)]``, which is one
 gradient step of ``½ (target − Q(s, a))²`` with step size α (the target is held fixed: semi-gradient).
