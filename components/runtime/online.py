@@ -32,7 +32,8 @@ __all__ = ["run_online_control"]
 
 
 def run_online_control(env, value_network, actor, loss_module, optimizer, *, episodes: int, n_steps: int = 1,
-                       progress=None, max_steps: int | None = None, after_update=None) -> EpisodeStats:
+                       progress=None, max_steps: int | None = None, after_update=None,
+                       choose_next_first: bool | None = None) -> EpisodeStats:
     """Run online TD control until every run has finished ``episodes`` episodes.
 
     Args:
@@ -50,6 +51,8 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
         max_steps: optional cap on batched env steps, a safety net for policies that never finish.
         after_update: optional ``after_update(batch, loss_output)`` called after each update, e.g. to
             apply eligibility traces instead of the plain gradient step.
+        choose_next_first: choose ``A'`` before the update (default: ``loss_module.needs_next_action``,
+            i.e. for SARSA). Watkins's Q(λ) also needs it first, to know whether ``A'`` is greedy.
 
     Returns:
         the :class:`~components.runtime.episodes.EpisodeStats` of all runs.
@@ -58,7 +61,7 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
     policy = TensorDictSequential(value_network, actor)
     stats = EpisodeStats(n_runs, episodes)
     window = NStepWindow(n_steps, n_runs)
-    choose_first = getattr(loss_module, "needs_next_action", False)
+    choose_first = getattr(loss_module, "needs_next_action", False) if choose_next_first is None else choose_next_first
 
     td = env.reset()
     with torch.no_grad():
