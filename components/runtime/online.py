@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictSequential
 from components.data.window import NStepWindow
 from components.runtime.checks import check_finite
 from components.runtime.episodes import EpisodeStats
+from components.runtime.threads import single_thread
 
 __all__ = ["run_online_control"]
 
@@ -63,6 +64,15 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
     window = NStepWindow(n_steps, n_runs)
     choose_first = getattr(loss_module, "needs_next_action", False) if choose_next_first is None else choose_next_first
 
+    with single_thread():
+        _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, choose_first, progress,
+              max_steps, after_update)
+    return stats
+
+
+def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, choose_first, progress,
+          max_steps, after_update) -> None:
+    n_runs = env.batch_size[0]
     td = env.reset()
     with torch.no_grad():
         policy(td)
@@ -124,4 +134,3 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
             if slowest > shown:
                 progress.update(slowest - shown)
                 shown = slowest
-    return stats
