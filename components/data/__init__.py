@@ -1,5 +1,10 @@
-"""Data containers for batched runs: online n-step windows, episode buffers, replay (on ``torchrl.data``)."""
+"""Data containers for batched runs: online n-step windows and per-run episode buffers.
 
+* :class:`NStepWindow` -- the last n transitions of every run, for online n-step updates.
+* :class:`EpisodeBuffer` -- each run's current episode; finished episodes come out padded with a mask.
+"""
+
+from components.data.episodes import EPISODE_KEYS, EpisodeBuffer
 from components.data.window import NStepWindow
 
-__all__ = ["NStepWindow"]
+__all__ = ["NStepWindow", "EpisodeBuffer", "EPISODE_KEYS"]

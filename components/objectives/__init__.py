@@ -2,9 +2,31 @@
 :mod:`components.functional` for the math.
 
 Every loss is the squared error ``½ (target − estimate)²`` of one lecture's update rule, so one SGD
-step with step size α is that rule, for tables, linear features and networks alike.
+step with step size α is that rule, for tables, linear features and networks alike. Backward-view
+eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdater`).
+
+* :mod:`~components.objectives.prediction` -- MC prediction (first/every visit, 1/N or constant α),
+  TD(0), n-step TD and offline λ-return prediction.
+* :mod:`~components.objectives.mc_control` -- GLIE Monte-Carlo control (and MC with exploring starts).
+* :mod:`~components.objectives.td_control` -- SARSA, Expected SARSA and Q-learning, one-step or n-step.
+* :mod:`~components.objectives.traces` -- backward-view traces (accumulating, replacing, dutch) and
+  true online TD(λ), for TD(λ), SARSA(λ) and Watkins's Q(λ).
 """
 
+from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
+from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss, n_step_transitions
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
+from components.objectives.traces import EligibilityTraceUpdater, TrueOnlineTDLambda
 
-__all__ = ["TDControlLoss", "TD_CONTROL_TARGETS"]
+__all__ = [
+    "MCPredictionLoss",
+    "TDPredictionLoss",
+    "n_step_transitions",
+    "MCControlLoss",
+    "first_visit_mask",
+    "sample_average_weights",
+    "TDControlLoss",
+    "TD_CONTROL_TARGETS",
+    "EligibilityTraceUpdater",
+    "TrueOnlineTDLambda",
+]

@@ -1,0 +1,260 @@
+"""GLIE Monte-Carlo control: learn Q from complete episodes, ε_k = 1/k per run (note 000; S&B §5.3-5.4).
+
+Every episode of every run, with the ε-greedy policy of the current Q (lecture note 000)::
+
+    sample the k-th episode S_1, A_1, R_2, ..., S_T with π = ε-greedy(Q)
+    for each (S_t, A_t) in it (first visits, or every visit):
+        N(S_t, A_t) ← N(S_t, A_t) + 1
+        Q(S_t, A_t) ← Q(S_t, A_t) + (1 / N(S_t, A_t)) (G_t − Q(S_t, A_t))
+    ε ← 1/k
+
+`--exploring-starts` is Monte-Carlo ES (Sutton & Barto §5.3) instead: every episode starts from a
+uniformly random state and first action, and the agent is greedy after that. The learned greedy policy
+is compared with the exact optimum (value iteration on the task's model): on blackjack, the book's
+Figure 5.2::
+
+    python -m recipes mc_control                        # blackjack: 10 agents x 500 000 episodes
+    python -m recipes mc_control --exploring-starts     # the book's method for Figure 5.2
+    python -m recipes mc_control --task gridworld-4x3 --every-visit --envs-per-run 10 --episodes 20000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+import tyro
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import StepCounter, TransformedEnv
+
+from components.data.episodes import EpisodeBuffer
+from components.envs import make_env
+from components.modules import ConstantSchedule, EpsilonGreedyActor, GlieSchedule, QTable
+from components.objectives.mc_control import MCControlLoss
+from components.planning import greedy_action_mask, policy_evaluation, value_iteration
+from components.runtime import FiniteTaskConfig, RunDir, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime.reporting import report_solution
+
+# What the buffer keeps of every transition: what the loss reads, and the behaviour log-probability.
+EPISODE_KEYS_USED = ["observation", "action", "action_log_prob", ("next", "reward"), ("next", "done"),
+                     ("next", "terminated"), ("next", "truncated")]
+
+
+@dataclasses.dataclass
+class Config(FiniteTaskConfig):
+    """GLIE Monte-Carlo control (or Monte-Carlo ES) on a built-in finite MDP."""
+
+    task: str = "blackjack"
+    """Finite-MDP task: blackjack (default), gridworld-4x3, cliff-walking, ... (see the docs' task list)."""
+
+    episodes: int = 500_000
+    """Budget: episodes per run (each agent learns from exactly this many)."""
+
+    runs: int = 10
+    """Independent agents, stepped as one batch; curves show their mean ± standard error."""
+
+    envs_per_run: int = 1000
+    """Episodes each agent plays at the same time (parallel copies of the env). 1 is the lecture's loop:
+    one episode, one update. With more, every update averages the returns of all the agent's episodes
+    that ended at that step (exactly: the weights are 1/N), and ε_k counts all of its episodes, so the
+    first envs-per-run episodes are played with ε = 1. Use fewer for tasks with long episodes."""
+
+    first_visit: tyro.conf.FlagCreatePairsOff[bool] = False
+    """First-visit Monte-Carlo: only the first visit of a pair in an episode counts (the default)."""
+
+    every_visit: tyro.conf.FlagCreatePairsOff[bool] = False
+    """Every-visit Monte-Carlo: every visit counts. (Blackjack never revisits a state: the same there.)"""
+
+    exploring_starts: bool = False
+    """Monte-Carlo ES (book §5.3): start every episode from a uniformly random state and first action,
+    then act greedily (ε = 0), instead of GLIE ε-greedy from the task's start distribution."""
+
+    epsilon_scale: float = 1.0
+    """GLIE schedule ε_k = min(1, scale / k) in a run's k-th episode; 1 is the lecture's 1/k."""
+
+    alpha: float | None = None
+    """Constant step size in (0, 1]; default: the sample average 1/N(s, a) of GLIE Monte-Carlo."""
+
+    max_steps: int | None = None
+    """Time limit per episode (the episode is truncated). Default: the task's own, else 1000."""
+
+    near_tie: float = 0.02
+    """States whose two best optimal actions differ by less than this in Q* are near-ties: the headline
+    agreement leaves them out (on blackjack 5 of 200 states at 0.02)."""
+
+    evaluations: int = 50
+    """Points on the learning curves."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        for flag, value in (("--episodes", self.episodes), ("--runs", self.runs), ("--envs-per-run", self.envs_per_run),
+                            ("--evaluations", self.evaluations)):
+            if value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
+        if self.first_visit and self.every_visit:
+            raise ValueError("--first-visit and --every-visit exclude each other: give one of them")
+        if self.epsilon_scale <= 0:
+            raise ValueError(f"--epsilon-scale must be > 0, got {self.epsilon_scale}")
+        if self.alpha is not None and not 0 < self.alpha <= 1:
+            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"--max-steps must be at least 1, got {self.max_steps}")
+        if self.near_tie < 0:
+            raise ValueError(f"--near-tie must be >= 0, got {self.near_tie}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
+    config = parse_config(Config, argv)
+    generator = seed_everything(config.seed)
+    n, E, budget = config.runs, config.envs_per_run, config.episodes
+    base = make_env(config.task, batch_size=[n, E], seed=config.seed)
+    S, A, model = base.n_states, base.n_actions, base.model
+    gamma = base.gamma if config.gamma is None else config.gamma
+    time_limit = config.max_steps or base.max_steps or 1000
+    # StepCounter keeps its count in the tensordict, so set_state (exploring starts) cannot disturb it.
+    env = TransformedEnv(base, StepCounter(max_steps=time_limit))
+
+    # The optimum, for reference: Q* by value iteration on the task's exact model.
+    optimal = value_iteration(model, gamma=gamma, max_sweeps=base.max_steps or 10_000)
+    optimal_actions = greedy_action_mask(optimal.q_values, atol=1e-6)  # [S, A]; ties: either action is optimal
+    decision = ~model.terminal
+    top2 = optimal.q_values.topk(min(2, A), dim=-1).values
+    clear = decision & ((top2[:, 0] - top2[:, -1]) >= config.near_tie) if A > 1 else decision
+    live_states, clear_states = decision.nonzero().squeeze(-1), clear.nonzero().squeeze(-1)
+    optimal_value = float(model.initial @ optimal.values)
+
+    def agreement(q_values: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """[runs] fraction of the given states where the greedy action of Q [runs, S, A] is optimal."""
+        greedy = q_values[:, states].argmax(-1)  # ties go to the lowest action
+        chosen_is_optimal = optimal_actions[states].expand(len(greedy), -1, -1).gather(-1, greedy.unsqueeze(-1))
+        return chosen_is_optimal.squeeze(-1).float().mean(-1)
+
+    # Modules: a Q-table per run, the ε-greedy actor (GLIE ε_k = scale/k, or greedy for exploring starts),
+    # the loss, and SGD with lr 1 (the loss's weights 1/N are the step sizes).
+    q = QTable(S, A, batch_shape=[n])
+    schedule = ConstantSchedule(0.0, [n]) if config.exploring_starts else GlieSchedule(config.epsilon_scale, [n])
+    actor = EpsilonGreedyActor(A, schedule, [n], generator=generator)
+    policy = TensorDictSequential(q, actor)
+    loss_module = MCControlLoss(q, gamma=gamma, first_visit=not config.every_visit, alpha=config.alpha)
+    optimizer = torch.optim.SGD(q.parameters(), lr=1.0)
+    buffer = EpisodeBuffer([n, E], max_len=time_limit, keys=EPISODE_KEYS_USED)
+
+    # Learning curves: each run's greedy policy when it has learned from `point` episodes, and the mean
+    # return of the episodes it played in each window of episodes.
+    window = max(1, budget // config.evaluations)
+    points = torch.arange(window, budget + 1, window)
+    curve_all, curve_clear = torch.full((n, len(points)), float("nan")), torch.full((n, len(points)), float("nan"))
+    return_sum, return_count = torch.zeros(n, len(points), dtype=torch.float64), torch.zeros(n, len(points))
+    next_point = torch.zeros(n, dtype=torch.long)
+    finished = torch.zeros(n, dtype=torch.long)  # episodes each run has learned from
+    episode_return = torch.zeros(n, E, dtype=torch.float64)
+
+    def exploring_start(td, starting):
+        """Put the episodes that start now into a uniformly random live state; return random first actions."""
+        state = live_states[torch.randint(len(live_states), (n, E), generator=generator)]
+        base.set_state(torch.where(starting, state, base.state))
+        td["observation"] = base.state
+        return torch.randint(A, (n, E), generator=generator)
+
+    with RunDir.create("mc_control", config) as run:
+        bar = run.progress(total=budget, desc="episodes per run", unit="ep")
+        td = env.reset()
+        starting = torch.ones(n, E, dtype=torch.bool)
+        steps = updates = 0
+        while (finished < budget).any():
+            first_action = exploring_start(td, starting) if config.exploring_starts else None
+            with torch.no_grad():
+                policy(td)
+            if first_action is not None:  # MC-ES: the first action is forced, uniformly random
+                td["action"] = torch.where(starting, first_action, td["action"])
+                uniform = torch.full_like(td["action_log_prob"], -math.log(A))  # log μ(a|s) = log(1/A)
+                td["action_log_prob"] = torch.where(starting, uniform, td["action_log_prob"])
+            td, next_td = env.step_and_maybe_reset(td)
+            steps += 1
+            done = td["next", "done"].reshape(n, E)
+            episode_return += td["next", "reward"].reshape(n, E)
+            episodes = buffer.add(td)
+            if episodes is not None:
+                # Each run learns from exactly `budget` episodes: later ones (and their returns) do not count.
+                counted = done & (done.long().cumsum(-1) <= budget - finished.unsqueeze(-1))
+                episodes["mask"] &= counted.unsqueeze(-1)
+                optimizer.zero_grad()
+                loss = loss_module(episodes)["loss_mc"]
+                check_finite(steps, loss=loss)
+                loss.backward()
+                optimizer.step()
+                updates += 1
+                bins = (finished // window).clamp_max(len(points) - 1).unsqueeze(-1).expand(n, E)
+                return_sum.scatter_add_(1, bins, torch.where(counted, episode_return, 0.0))
+                return_count.scatter_add_(1, bins, counted.float())
+                finished += counted.sum(-1)
+                actor.schedule.episodes += counted.sum(-1)  # GLIE's k: the episodes this run has finished
+                for _ in range(len(points)):  # record the runs that reached their next point(s) of the curve
+                    hit = (next_point < len(points)) & (finished >= points[next_point.clamp_max(len(points) - 1)])
+                    if not hit.any():
+                        break
+                    rows, cols = hit.nonzero().squeeze(-1), next_point[hit]
+                    values = q.table.detach()[rows]
+                    curve_all[rows, cols], curve_clear[rows, cols] = agreement(values, live_states), agreement(values, clear_states)
+                    next_point += hit.long()
+                bar.update(int(finished.min()) - bar.n)
+            episode_return = torch.where(done, 0.0, episode_return)
+            starting = done
+            td = next_td
+        bar.close()
+
+        # Metrics: one row per point of the curves (means over runs).
+        returns = (return_sum / return_count.clamp_min(1)).float()
+        for j, episode in enumerate(points.tolist()):
+            run.log(episodes=episode, policy_agreement=curve_all[:, j].mean().item(),
+                    policy_agreement_clear=curve_clear[:, j].mean().item(), mean_return=returns[:, j].mean().item(),
+                    mean_return_se=(returns[:, j].std() / n ** 0.5).item() if n > 1 else 0.0)
+        fig = plot_curves(points, {"all decision states": curve_all,
+                                   f"clear-cut states (Q* gap ≥ {config.near_tie:g})": curve_clear},
+                          "episodes per run", "greedy action optimal (fraction of states)",
+                          f"Monte-Carlo control: {config.task}")
+        run.save_figure(fig, "policy_agreement.png")
+        fig = plot_curves(points, {"episodes played (ε-greedy)": returns}, "episodes per run",
+                          f"mean return per episode (windows of {window})", f"Monte-Carlo control: {config.task}")
+        fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal policy")
+        fig.axes[0].legend(loc="lower right")
+        run.save_figure(fig, "returns.png")
+
+        # The learned greedy policies, valued exactly on the task's model; run 0's drawn and printed.
+        values = q.values
+        greedy = values.argmax(-1)
+        greedy_value = policy_evaluation(model, greedy, gamma=gamma, max_sweeps=base.max_steps or 1000).values @ model.initial
+        final_all, final_clear = agreement(values, live_states), agreement(values, clear_states)
+        single = make_env(config.task, seed=config.seed)
+        print(f"\nrun 0 after {budget} episodes: greedy policy and max_a Q (compare the book's Figure 5.2)")
+        report_solution(run, single, values[0].max(-1).values, greedy[0],
+                        title=f"Monte-Carlo control, run 0, {budget} episodes: {config.task}")
+        run.save_figure(single.render(values=optimal.values, policy=optimal.policy,
+                                      title=f"optimal (value iteration): {config.task}"), "optimal_policy.png")
+        run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})
+
+        def mean_se(x):
+            return x.mean().item(), (x.std() / n ** 0.5).item() if n > 1 else 0.0
+
+        (agree, agree_se), (agree_clear, agree_clear_se) = mean_se(final_all), mean_se(final_clear)
+        value_mean, value_se = mean_se(greedy_value.float())
+        print(f"\ngreedy action optimal in {agree:.1%} ± {agree_se:.1%} of {len(live_states)} decision states, "
+              f"{agree_clear:.1%} ± {agree_clear_se:.1%} of the {len(clear_states)} without near-ties "
+              f"(mean ± s.e. over {n} runs)\nvalue of the greedy policy {value_mean:.4f} ± {value_se:.4f}, "
+              f"optimal {optimal_value:.4f}   (outputs in {run.path})")
+        return run.write_summary(
+            env_steps=steps * n * E, episodes=int(finished.sum()), runs=n, envs_per_run=E, episodes_per_run=budget,
+            policy_agreement_clear=agree_clear, policy_agreement_clear_se=agree_clear_se,
+            policy_agreement=agree, policy_agreement_se=agree_se,
+            fraction_runs_optimal_clear=(final_clear == 1).float().mean().item(),
+            near_tie=config.near_tie, clear_states=len(clear_states), decision_states=len(live_states),
+            greedy_policy_value=value_mean, greedy_policy_value_se=value_se, optimal_value=optimal_value,
+            final_mean_return=returns[:, -1].mean().item(), gamma=gamma, first_visit=not config.every_visit,
+            exploring_starts=config.exploring_starts, updates=updates,
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,166 @@
+"""Monte-Carlo prediction: learn V^π from complete episodes, first- or every-visit, 1/N or constant α (notes 001, 002, 004).
+
+For every episode of every run, once it has ended (Sutton & Barto §5.1; "direct evaluation" in note 001)::
+
+    G ← return following each visit of s (the first visit only, with --first-visit)
+    N(s) ← N(s) + 1,   V(s) ← V(s) + (1/N(s)) (G − V(s))     the incremental mean (the default)
+    V(s) ← V(s) + α (G − V(s))                               constant-α MC, with --alpha α (§6.1)
+
+The policy evaluated is the task's only action on the random walks and the uniformly random policy on
+other tasks. `--runs` independent agents learn in one batch; the RMS error against the exact values
+(policy evaluation on the task's model) is averaged over states and shown as mean ± standard error over
+runs, and the final estimates are drawn against the true values (the book's Example 6.2, left)::
+
+    python -m recipes mc_prediction                                  # random-walk-5, 100 episodes, 100 runs
+    python -m recipes mc_prediction --no-first-visit --alpha 0.02
+    python -m recipes mc_prediction --task gridworld-4x3 --episodes 500
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torchrl.envs.utils import RandomPolicy
+
+from components.envs import TASKS, make_env
+from components.modules import VTable
+from components.objectives.prediction import MCPredictionLoss
+from components.planning import policy_evaluation
+from components.runtime import FiniteTaskConfig, RunDir, check_finite, parse_config, plot_curves, seed_everything
+
+
+@dataclasses.dataclass
+class Config(FiniteTaskConfig):
+    """Monte-Carlo prediction of the values of a fixed policy on a built-in finite MDP."""
+
+    task: str = "random-walk-5"
+    """Finite-MDP task whose episodes terminate: random-walk-5 (default), random-walk-19, gridworld-4x3, blackjack, ..."""
+
+    episodes: int = 100
+    """Budget: episodes per run."""
+
+    runs: int = 100
+    """Independent agents, stepped as one batch; curves show their mean ± standard error."""
+
+    first_visit: bool = True
+    """First-visit MC (only the first visit of a state in an episode counts); --no-first-visit: every-visit MC."""
+
+    alpha: float | None = None
+    """Constant step size α. Default: the sample average, step 1/N(s)."""
+
+    init: float = 0.0
+    """Initial value estimate of every state."""
+
+    max_steps: int = 10_000
+    """An episode still running after this many steps is cut; its steps have no return and are not used."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        for flag, value in (("--episodes", self.episodes), ("--runs", self.runs), ("--max-steps", self.max_steps)):
+            if value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
+        if self.alpha is not None and not 0 < self.alpha <= 1:
+            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
+        if TASKS[self.task].max_steps is not None:
+            raise ValueError(f"--task {self.task} ends its episodes by a time limit, not in a terminal state: "
+                             "Monte-Carlo prediction needs episodes that terminate")
+
+
+def collect_episodes(env, policy, max_steps: int):
+    """One episode per run, all runs at once: a trajectory ``[runs, T]`` (T = the longest episode) whose
+    ``("collector", "mask")`` is False after each run's episode has ended."""
+    batch = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+    done = batch["next", "done"].squeeze(-1).long()
+    batch.set(("collector", "mask"), done.cumsum(-1) - done == 0)
+    return batch
+
+
+def rms_error(values: torch.Tensor, true_values: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
+    """Root mean squared error over the non-terminal states, one number per run: ``[..., S] -> [...]``."""
+    return (values - true_values).pow(2)[..., live].mean(-1).sqrt()
+
+
+def plot_values(snapshots: dict, true_values, live, names, title: str):
+    """Estimated values of run 0 after some episodes, against the true values (Example 6.2, left)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    states = live.nonzero().squeeze(-1)
+    x = torch.arange(len(states))
+    for episodes, values in snapshots.items():
+        ax.plot(x, values[states], marker="o", markersize=3, label=f"after {episodes} episodes")
+    ax.plot(x, true_values[states], color="black", linewidth=2, label="true values")
+    if len(states) <= 26:
+        ax.set_xticks(x, [names[s] for s in states.tolist()] if names else states.tolist())
+    ax.set_xlabel("state")
+    ax.set_ylabel("estimated value (run 0)")
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    model, S, A = env.model, env.n_states, env.n_actions
+    gamma = model.gamma if config.gamma is None else config.gamma
+    policy = RandomPolicy(env.action_spec)  # uniform over the actions (the only one on the random walks)
+    true_values = policy_evaluation(model, torch.full((S, A), 1.0 / A, dtype=torch.float64), gamma=gamma).values
+    live = ~model.terminal
+
+    # The agents: one table per run, the MC loss, and plain SGD (lr 1 with the 1/N weights, else α).
+    V = VTable(S, batch_shape=[config.runs], init=config.init, dtype=torch.float64)
+    loss = MCPredictionLoss(V, gamma=gamma, first_visit=config.first_visit, sample_average=config.alpha is None)
+    optimizer = torch.optim.SGD(V.parameters(), lr=1.0 if config.alpha is None else config.alpha)
+
+    kind = f"{'first' if config.first_visit else 'every'}-visit MC, " + (
+        "step 1/N" if config.alpha is None else f"α = {config.alpha:g}")
+    shown_after = {k for k in (1, 10, 100, 1000, 10000) if k < config.episodes} | {config.episodes}
+    snapshots = {0: V.values[0].clone()}
+    errors = torch.zeros(config.runs, config.episodes, dtype=torch.float64)
+    env_steps = 0
+    with RunDir.create("mc_prediction", config) as run:
+        bar = run.progress(total=config.episodes, desc="episodes")
+        for episode in range(1, config.episodes + 1):
+            batch = collect_episodes(env, policy, config.max_steps)  # the k-th episode of every run
+            optimizer.zero_grad()
+            out = loss(batch)
+            out["loss"].backward()
+            optimizer.step()  # V(S_t) ← V(S_t) + w (G_t − V(S_t)) at every used step
+            check_finite(episode, loss=out["loss"], values=V.table)
+            env_steps += int(batch["collector", "mask"].sum())
+            errors[:, episode - 1] = rms_error(V.values, true_values, live)
+            mean, se = errors[:, episode - 1].mean().item(), _stderr(errors[:, episode - 1])
+            run.log(episode=episode, rms_error=mean, rms_error_se=se, returns_used=int(out["num_returns"]))
+            if episode in shown_after:
+                snapshots[episode] = V.values[0].clone()
+            bar.set_postfix(rms=f"{mean:.4f}")
+            bar.update()
+        bar.close()
+
+        fig = plot_curves(torch.arange(1, config.episodes + 1), {kind: errors}, "episodes",
+                          "RMS error (averaged over states)", f"Monte-Carlo prediction: {config.task}")
+        run.save_figure(fig, "rms_error.png")
+        run.save_figure(plot_values(snapshots, true_values, live, model.state_names,
+                                    f"{kind}: {config.task}"), "values.png")
+        final = errors[:, -1]
+        run.save_json("values.json", {"state_names": model.state_names, "true_values": true_values,
+                                      "estimates_mean_over_runs": V.values.mean(0), "estimates_run0": V.values[0]})
+        print(f"{kind} on {config.task}: RMS error after {config.episodes} episodes "
+              f"{final.mean().item():.4f} ± {_stderr(final):.4f} (mean ± standard error over {config.runs} runs)")
+        return run.write_summary(
+            env_steps=env_steps, episodes=config.episodes * config.runs, runs=config.runs, gamma=gamma,
+            method=kind, final_rms_error=final.mean().item(), final_rms_error_se=_stderr(final),
+        )
+
+
+def _stderr(x: torch.Tensor) -> float:
+    return (x.std() / x.numel() ** 0.5).item() if x.numel() > 1 else 0.0
+
+
+if __name__ == "__main__":
+    main()
