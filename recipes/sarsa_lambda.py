@@ -1,0 +1,119 @@
+"""SARSA(λ) and Watkins's Q(λ): TD control with backward-view eligibility traces (lecture 000, Sutton & Barto §12.7, §12.10).
+
+Every step credits all recently visited pairs at once, in proportion to their trace::
+
+    δ ← R + γ Q(S', A') − Q(S, A)                  (Watkins: R + γ max_a Q(S', a) − Q(S, A))
+    e ← γλ e + ∇Q(S, A)                            (for a table: e(S, A) += 1; --trace replacing: = 1)
+    Q ← Q + α δ e                                  (all pairs)
+    Watkins's Q(λ) only: e ← 0 when A' is not greedy (the trace of the greedy policy is broken)
+
+Traces are an updater, not a loss (components.objectives.EligibilityTraceUpdater): the TD error
+comes from the same TDControlLoss as SARSA's::
+
+    python -m recipes sarsa_lambda --task windy-gridworld --lmbda 0.9 --alpha 0.1
+    python -m recipes sarsa_lambda --target q_learning          # Watkins's Q(λ)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from components.envs import make_env
+from components.modules import EpsilonGreedyActor, QTable
+from components.objectives.td_control import TDControlLoss
+from components.objectives.traces import EligibilityTraceUpdater
+from components.runtime import RunDir, parse_config, plot_curves, seed_everything
+from components.runtime.online import run_online_control
+from components.runtime.reporting import report_solution
+from recipes.sarsa import Config as SarsaConfig
+from recipes.sarsa import episodes_vs_steps
+
+
+@dataclasses.dataclass
+class Config(SarsaConfig):
+    """SARSA(λ) (--target sarsa) or Watkins's Q(λ) (--target q_learning) with eligibility traces."""
+
+    lmbda: float = 0.9
+    """Trace decay λ in [0, 1] (0: one-step SARSA; 1: every visited pair shares the whole error)."""
+
+    trace: str = "accumulating"
+    """Eligibility trace: accumulating (e += ∇Q) or replacing (e = 1 for the visited pair)."""
+
+    alpha: float = 0.1
+    episodes: int = 100
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.target not in ("sarsa", "q_learning"):
+            raise ValueError(f"--target must be sarsa (SARSA(λ)) or q_learning (Watkins's Q(λ)), got {self.target!r}")
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"--lmbda must lie in [0, 1], got {self.lmbda}")
+        if self.trace not in ("accumulating", "replacing"):
+            raise ValueError(f"--trace must be accumulating or replacing, got {self.trace!r}")
+        if self.n_steps != 1:
+            raise ValueError("--n-steps must be 1: traces replace n-step returns here")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    gamma = env.gamma if config.gamma is None else config.gamma
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init)
+    actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
+                               generator=torch.Generator().manual_seed(config.seed))
+    loss = TDControlLoss(q_table, target=config.target, gamma=gamma)
+    traces = EligibilityTraceUpdater(q_table, gamma=gamma, lmbda=config.lmbda, kind=config.trace, alpha=config.alpha)
+    watkins = config.target == "q_learning"
+
+    def apply_traces(batch, output):
+        """e ← γλ e + ∇Q(S, A); Q ← Q + α δ e; reset at episode ends; Watkins: cut after exploration."""
+        step = batch[:, -1]
+        q_taken = q_table(step.select("observation").clone())["action_value"].gather(
+            -1, step["action"].unsqueeze(-1)).squeeze(-1)
+        learning = step["update_mask"]
+        traces.step(q_taken * learning, output["td_error"][:, -1])
+        done = step["next", "done"].reshape(-1)
+        traces.reset(done | ~learning)
+        if watkins:  # A' was chosen before the update: is it greedy in Q(S', ·) (ties count as greedy)?
+            next_q = step["next", "action_value"]
+            chosen = next_q.gather(-1, step["next", "action"].unsqueeze(-1)).squeeze(-1)
+            traces.cut(chosen < next_q.amax(-1))
+
+    name = "Watkins's Q(λ)" if watkins else "SARSA(λ)"
+    with RunDir.create("sarsa_lambda", config) as run_dir:
+        bar = run_dir.progress(total=config.episodes, desc=f"{name} episodes", unit="ep")
+        stats = run_online_control(env, q_table, actor, loss, None, episodes=config.episodes, progress=bar,
+                                   max_steps=config.max_steps, after_update=apply_traces, choose_next_first=True)
+        returns = stats.completed_returns()
+        lengths = stats.lengths[:, : returns.shape[1]]
+        steps_so_far = lengths.cumsum(1).double()
+        for k in range(returns.shape[1]):
+            run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(),
+                        mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
+        label = f"{name}, λ={config.lmbda}, {config.trace}"
+        run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
+                                        f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
+        run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
+        single = make_env(config.task, seed=config.seed)
+        greedy_values, greedy_policy = q_table.values[0].max(-1)
+        print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
+        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
+        last = returns[:, -min(100, returns.shape[1]):].mean(1)
+        total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
+        summary = dict(env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
+                       time_steps_mean=total_steps.mean().item(),
+                       time_steps_se=(total_steps.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+                       target=config.target, lmbda=config.lmbda, trace=config.trace,
+                       final_mean_return=last.mean().item(),
+                       final_mean_return_se=(last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+                       episodes_in_first_8000_steps=(steps_so_far <= 8000).sum(1).double().mean().item())
+        print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f}")
+        return run_dir.write_summary(**summary)
+
+
+if __name__ == "__main__":
+    main()
