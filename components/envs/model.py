@@ -17,6 +17,8 @@ from collections.abc import Sequence
 
 import torch
 
+from components.checks import check_unit_interval
+
 __all__ = ["FiniteModel", "check_discount"]
 
 _ATOL = 1e-5
@@ -24,14 +26,7 @@ _ATOL = 1e-5
 
 def check_discount(gamma: float, name: str = "gamma") -> float:
     """Return ``gamma`` as a float after checking that it lies in [0, 1]."""
-    try:
-        value = float(gamma)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number in [0, 1], got {gamma!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must lie in [0, 1], got {value}")
-    return value
-
+    return check_unit_interval(gamma, name)
 
 @dataclasses.dataclass(frozen=True)
 class FiniteModel:

@@ -20,10 +20,12 @@ shared by :mod:`~components.functional.returns` and :mod:`~components.functional
 
 from __future__ import annotations
 
-import math
-import operator
 
 import torch
+
+from components.checks import check_count as _check_count
+from components.checks import check_non_negative as _check_non_negative
+from components.checks import check_unit_interval as _check_unit_interval
 
 __all__ = [
     "td_targets",
@@ -245,38 +247,6 @@ def _check_action_values(q_values, per_step_shape: torch.Size, name: str) -> tor
             f"{tuple(per_step_shape)}, got {tuple(q_values.shape)}"
         )
     return q_values
-
-
-def _check_unit_interval(value, name: str) -> float:
-    """``value`` as a float after checking that it lies in [0, 1] (γ, λ)."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor with more than one element
-        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}") from None
-    if not 0.0 <= number <= 1.0:  # also rejects NaN
-        raise ValueError(f"{name} must lie in [0, 1], got {number}")
-    return number
-
-
-def _check_non_negative(value, name: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"{name} must be a number >= 0, got {value!r}") from None
-    if not (number >= 0 and math.isfinite(number)):
-        raise ValueError(f"{name} must be a finite number >= 0, got {number}")
-    return number
-
-
-def _check_count(value, name: str) -> int:
-    """``value`` as an int after checking that it is an integer >= 1 (``n`` of n-step returns)."""
-    try:
-        count = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}") from None
-    if isinstance(value, bool) or count < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return count
 
 
 def _as_float_tensor(x, name: str) -> torch.Tensor:

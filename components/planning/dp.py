@@ -33,10 +33,12 @@ TorchRL has no dynamic-programming planners, hence this module.
 from __future__ import annotations
 
 import dataclasses
-import operator
 
 import torch
 
+from components.checks import check_count as _check_count
+from components.checks import check_non_negative as _check_non_negative
+from components.checks import check_positive as _check_positive
 from components.envs.model import FiniteModel, check_discount
 
 __all__ = [
@@ -458,36 +460,6 @@ def _result(model, V, Q, sweeps, converged, deltas, tol) -> PlanningResult:
 
 def _resolve_gamma(model: FiniteModel, gamma: float | None) -> float:
     return check_discount(model.gamma if gamma is None else gamma, "gamma")
-
-
-def _check_positive(value, name: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number > 0, got {value!r}") from None
-    if not number > 0:  # also rejects NaN
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    return number
-
-
-def _check_non_negative(value, name: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number >= 0, got {value!r}") from None
-    if not number >= 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
-    return number
-
-
-def _check_count(value, name: str) -> int:
-    try:
-        count = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}") from None
-    if isinstance(value, bool) or count < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return count
 
 
 def _check_values(model: FiniteModel, V) -> torch.Tensor:
