@@ -129,9 +129,9 @@ def main(argv: list[str] | None = None) -> dict:
             batch = collect_episodes(env, policy, config.max_steps)  # the k-th episode of every run
             optimizer.zero_grad()
             out = loss(batch)
-            out["loss"].backward()
+            out["loss_mc"].backward()
             optimizer.step()  # V(S_t) ← V(S_t) + w (G_t − V(S_t)) at every used step
-            check_finite(episode, loss=out["loss"], values=V.table)
+            check_finite(episode, loss=out["loss_mc"], values=V.table)
             env_steps += int(batch["collector", "mask"].sum())
             errors[:, episode - 1] = rms_error(V.values, true_values, live)
             mean, se = errors[:, episode - 1].mean().item(), _stderr(errors[:, episode - 1])

@@ -137,10 +137,10 @@ def td_vs_mc(config, run, env, policy, gamma, S, errors_of) -> dict:
         td_batch = batch.expand(len(td_alphas), *batch.shape)
         for t in range(batch.shape[-1]):  # TD(0): one update per transition, online
             td_opt.zero_grad()
-            td_loss(td_batch[..., t:t + 1])["loss"].backward()
+            td_loss(td_batch[..., t:t + 1])["loss_td"].backward()
             td_opt.step()
         mc_opt.zero_grad()  # MC: one update once the episode is over
-        mc_loss(batch.expand(len(mc_alphas), *batch.shape))["loss"].backward()
+        mc_loss(batch.expand(len(mc_alphas), *batch.shape))["loss_mc"].backward()
         mc_opt.step()
         td_err[..., episode], mc_err[..., episode] = errors_of(V_td.table), errors_of(V_mc.table)
         run.log(episode=episode, **{f"td_{a:g}": e.mean().item() for a, e in zip(config.td_alphas, td_err[..., episode])},
@@ -206,7 +206,7 @@ def nstep(config, run, env, policy, gamma, S, errors_of) -> dict:
     bar = run.progress(total=trajectory.shape[-1], desc="steps")
     for tau in range(trajectory.shape[-1]):
         optimizer.zero_grad()
-        loss(steps[..., tau:tau + 1])["loss"].backward()
+        loss(steps[..., tau:tau + 1])["loss_td"].backward()
         optimizer.step()
         record_episode_ends(errors, errors_of, V.table, trajectory, episode, tau)
         bar.update()
@@ -236,7 +236,7 @@ def lambdas(config, run, env, policy, gamma, S, errors_of) -> dict:
         targets.targets(window)  # writes window["value_target"] = G^λ_t
         for t in range(window.shape[-1]):
             optimizer.zero_grad()
-            update(window[..., t:t + 1])["loss"].backward()
+            update(window[..., t:t + 1])["loss_td"].backward()
             optimizer.step()  # V(S_t) ← V(S_t) + α [G^λ_t − V(S_t)]
         offline[..., k] = errors_of(V.table)
         bar.update()

@@ -59,10 +59,15 @@ def random_walk(n_runs, steps, seed=0, task="random-walk-5"):
     return env.rollout(steps, RandomPolicy(env.action_spec), break_when_any_done=False)
 
 
+def total_loss(output):
+    """Sum of the ``loss_*`` entries (TorchRL's convention: ``loss_mc`` or ``loss_td`` here)."""
+    return sum(value for key, value in output.items() if key.startswith("loss_"))
+
+
 def sgd_step(loss, module, tensordict, lr):
     optimizer = torch.optim.SGD(module.parameters(), lr=lr)
     optimizer.zero_grad()
-    loss(tensordict)["loss"].backward()
+    total_loss(loss(tensordict)).backward()
     optimizer.step()
 
 
@@ -113,13 +118,13 @@ def test_td_loss_keys_shapes_and_value_target():
                                  ("next", "terminated")}
     td = random_walk(3, 12)
     out = loss(td)
-    assert out["loss"].shape == () and loss.out_keys == ["loss"]
+    assert out["loss_td"].shape == () and loss.out_keys == ["loss_td"]
     assert td["value_target"].shape == (3, 12, 1)
     # Renamed keys are read: rewards under ("next", "r").
     td2 = td.clone()
     td2.rename_key_(("next", "reward"), ("next", "r"))
     loss.set_keys(reward="r")
-    assert torch.equal(loss(td2)["loss"], out["loss"])
+    assert torch.equal(loss(td2)["loss_td"], out["loss_td"])
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss.set_keys(rewards="r")
     with pytest.raises(KeyError, match="reward"):
@@ -132,7 +137,7 @@ def test_mc_loss_keys_and_shape_errors():
     assert {"observation", ("next", "reward"), ("next", "terminated"), ("next", "truncated")} <= set(loss.in_keys)
     td = random_walk(2, 30)
     out = loss(td)
-    assert set(out.keys()) == {"loss", "num_returns"}
+    assert set(out.keys()) == {"loss_mc", "num_returns"}
     assert td["value_target"].shape == (2, 30, 1)
     bad = td.clone()
     bad.set(("next", "reward"), torch.zeros(2, 30, 2))
@@ -147,7 +152,7 @@ def test_mc_loss_keys_and_shape_errors():
 def test_gradients_reach_only_visited_rows_and_runs_are_independent(make_loss):
     td = random_walk(3, 40, seed=3)
     V = VTable(7, batch_shape=[3], init=torch.rand(3, 7, generator=torch.Generator().manual_seed(0)))
-    make_loss(V)(td)["loss"].backward()
+    total_loss(make_loss(V)(td)).backward()
     grad = V.table.grad
     for run in range(3):
         visited = torch.zeros(7, dtype=torch.bool)
@@ -156,7 +161,7 @@ def test_gradients_reach_only_visited_rows_and_runs_are_independent(make_loss):
     # Each run's gradient is the one it gets alone.
     for run in range(3):
         alone = VTable(7, batch_shape=[1], init=V.values[run:run + 1])
-        make_loss(alone)(td[run:run + 1].clone())["loss"].backward()
+        total_loss(make_loss(alone)(td[run:run + 1].clone())).backward()
         torch.testing.assert_close(alone.table.grad[0], grad[run])
 
 
@@ -164,7 +169,7 @@ def test_losses_accept_a_linear_head_and_a_state_value_without_trailing_dim():
     x = torch.randn(2, 5, 3, dtype=F64)
     td = trajectory(x, torch.randn(2, 5, 3, dtype=F64), torch.randn(2, 5), [[0, 0, 1, 0, 1]] * 2)
     head = LinearV(2, 3)
-    TDPredictionLoss(head, gamma=0.9, lmbda=0.5)(td)["loss"].backward()
+    TDPredictionLoss(head, gamma=0.9, lmbda=0.5)(td)["loss_td"].backward()
     assert head.weight.grad.abs().sum() > 0
 
     class Flat(LinearV):
@@ -174,20 +179,20 @@ def test_losses_accept_a_linear_head_and_a_state_value_without_trailing_dim():
             return td
 
     flat = Flat(2, 3)
-    TDPredictionLoss(flat, gamma=0.9, lmbda=0.5)(td.clone())["loss"].backward()
+    TDPredictionLoss(flat, gamma=0.9, lmbda=0.5)(td.clone())["loss_td"].backward()
     torch.testing.assert_close(flat.weight.grad, head.weight.grad)
 
 
 def test_validity_mask_leaves_positions_out():
     td = random_walk(2, 20)
     V = VTable(7, batch_shape=[2], init=0.5)
-    full = TDPredictionLoss(V)(td.clone())["loss"]
+    full = TDPredictionLoss(V)(td.clone())["loss_td"]
     td.set(("collector", "mask"), torch.zeros(2, 20, dtype=torch.bool))
-    assert TDPredictionLoss(V)(td.clone())["loss"] == 0
+    assert TDPredictionLoss(V)(td.clone())["loss_td"] == 0
     assert MCPredictionLoss(V)(td.clone())["num_returns"] == 0
     loss = TDPredictionLoss(V)
     loss.loss_mask_key = None  # TorchRL's switch: ignore masks
-    assert loss(td.clone())["loss"] == full
+    assert loss(td.clone())["loss_td"] == full
 
 
 def test_bad_arguments_are_named():

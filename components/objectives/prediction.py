@@ -217,7 +217,7 @@ class MCPredictionLoss(_PredictionLoss):
         value_target: NestedKey = "value_target"
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss", "num_returns"]
+    out_keys = ["loss_mc", "num_returns"]
 
     def __init__(
         self,
@@ -300,7 +300,7 @@ class MCPredictionLoss(_PredictionLoss):
         squared = 0.5 * weights * (returns - values) ** 2
         loss = torch.where(used, squared, torch.zeros((), dtype=squared.dtype, device=squared.device)).sum()
         tensordict.set(keys.value_target, torch.where(used, returns, float("nan")).unsqueeze(-1))
-        return TensorDict(loss=loss, num_returns=used.sum())
+        return TensorDict(loss_mc=loss, num_returns=used.sum())
 
     def _count_and_weigh(self, observation: torch.Tensor, used: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """Add the used visits to ``N`` and return ``1 / N_after(s_t)`` per step (0 where unused)."""
@@ -395,7 +395,7 @@ class TDPredictionLoss(_PredictionLoss):
         value_target: NestedKey = "value_target"
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss"]
+    out_keys = ["loss_td"]
 
     def __init__(
         self,
@@ -444,7 +444,7 @@ class TDPredictionLoss(_PredictionLoss):
         squared = 0.5 * self._step_weights(tensordict.batch_size) * (targets.to(values.dtype) - values) ** 2
         valid = self._valid(tensordict)
         loss = torch.where(valid, squared, torch.zeros((), dtype=squared.dtype, device=squared.device)).sum()
-        return TensorDict(loss=loss)
+        return TensorDict(loss_td=loss)
 
     def targets(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The detached targets ``[*B, T]`` (also written to ``value_target`` ``[*B, T, 1]``)."""

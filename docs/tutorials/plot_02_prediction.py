@@ -99,7 +99,7 @@ for k in range(20):                                            # 20 episodes per
     done = batch["next", "done"].squeeze(-1).long()
     batch.set(("collector", "mask"), done.cumsum(-1) - done == 0)
     optimizer.zero_grad()
-    mc(batch)["loss"].backward()                               # Σ (1/N) ½ (G − V(S_t))²
+    mc(batch)["loss_mc"].backward()                               # Σ (1/N) ½ (G − V(S_t))²
     optimizer.step()                                           # V(S_t) ← V(S_t) + (1/N) (G − V(S_t))
 
 print("visits counted, run 0:", mc.visit_counts[0, 1:6].tolist())
@@ -154,7 +154,7 @@ done = batch["next", "done"].squeeze(-1).long()
 batch.set(("collector", "mask"), done.cumsum(-1) - done == 0)
 for t in range(batch.shape[-1]):                               # online: one update per step
     optimizer.zero_grad()
-    td0(batch[:, t:t + 1])["loss"].backward()                  # ½ (R + γ V(S') − V(S))²
+    td0(batch[:, t:t + 1])["loss_td"].backward()                  # ½ (R + γ V(S') − V(S))²
     optimizer.step()                                           # V(S) ← V(S) + α (target − V(S))
 print("after one episode, run 0:", [round(v, 3) for v in V.values[0, 1:6].tolist()])
 
