@@ -200,7 +200,7 @@ class MCPredictionLoss(_PredictionLoss):
     the network), ``reward``, ``done``, ``terminated``, ``truncated`` (read under ``"next"``), ``value_target``
     (written: ``G`` ``[*B, T, 1]``, NaN where not used).
 
-    Returns (forward): ``TensorDict(loss=..., num_returns=...)``, ``num_returns`` the number of returns
+    Returns (forward): ``TensorDict(loss_mc=..., num_returns=...)``, ``num_returns`` the number of returns
     trained on.
     """
 
@@ -380,7 +380,7 @@ class TDPredictionLoss(_PredictionLoss):
     ``"next"``), ``steps_to_next_obs`` (optional, root), ``value_target`` (written, ``[*B, T, 1]``; read
     with ``precomputed_targets``).
 
-    Returns (forward): ``TensorDict(loss=...)``.
+    Returns (forward): ``TensorDict(loss_td=...)``.
     """
 
     @dataclass
