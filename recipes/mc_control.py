@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> dict:
                 return_sum.scatter_add_(1, bins, torch.where(counted, episode_return, 0.0))
                 return_count.scatter_add_(1, bins, counted.float())
                 finished += counted.sum(-1)
-                actor.schedule.episodes += counted.sum(-1)  # GLIE's k: the episodes this run has finished
+                actor.episode_done(counted.sum(-1))  # GLIE's k: the episodes this run has finished
                 for _ in range(len(points)):  # record the runs that reached their next point(s) of the curve
                     hit = (next_point < len(points)) & (finished >= points[next_point.clamp_max(len(points) - 1)])
                     if not hit.any():

@@ -452,3 +452,15 @@ def test_collector_with_tabular_policy_writes_the_behaviour_log_prob():
     assert batch.batch_size == (n_runs, 10)
     assert batch["action_log_prob"].shape == (n_runs, 10)
     assert torch.allclose(batch["action_log_prob"], torch.full((n_runs, 10), math.log(1 / env.n_actions)))
+
+
+def test_glie_counts_several_episodes_per_call():
+    from components.modules import GlieSchedule
+
+    schedule = GlieSchedule(batch_shape=[3])
+    schedule.episode_done(torch.tensor([0, 4, 9]))  # an agent playing several games at once
+    torch.testing.assert_close(schedule.value(), torch.tensor([1.0, 1 / 5, 1 / 10]))
+    with pytest.raises(ValueError, match="non-negative integer counts"):
+        schedule.episode_done(torch.tensor([-1, 0, 0]))
+    with pytest.raises(ValueError, match="non-negative integer counts"):
+        schedule.episode_done(torch.tensor([0.5, 0.0, 0.0]))

@@ -175,7 +175,7 @@ class EpsilonGreedyActor(TensorDictModuleBase):
         self.schedule.step(n)
 
     def episode_done(self, mask: torch.Tensor) -> None:
-        """Tell the schedule which runs finished an episode (bool ``[*batch_shape]`` or ``[*batch_shape, 1]``)."""
+        """Tell the schedule which runs finished an episode (bool ``[*batch_shape]`` or ``[*batch_shape, 1]``), or how many (integer counts)."""
         self.schedule.episode_done(mask)
 
     # -------------------------------------------------------------- acting

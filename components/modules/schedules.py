@@ -78,15 +78,16 @@ class EpsilonSchedule(nn.Module):
         self.env_steps += self._per_run_count(n, "n")
 
     def episode_done(self, mask: torch.Tensor | bool) -> None:
-        """Count one finished episode in every run where ``mask`` is True.
+        """Count finished episodes: one in every run where ``mask`` is True, or ``mask[run]`` of them
+        when ``mask`` is an integer tensor (an agent that plays several games at once).
 
         Args:
-            mask: bool, shape ``batch_shape``; TorchRL's ``("next", "done")`` of shape ``[*batch_shape, 1]``
-                is accepted as well.
+            mask: bool or non-negative integer counts, shape ``batch_shape``; TorchRL's
+                ``("next", "done")`` of shape ``[*batch_shape, 1]`` is accepted as well.
         """
         mask = torch.as_tensor(mask, device=self.episodes.device)
-        if mask.dtype != torch.bool:
-            raise ValueError(f"mask must be a bool tensor, got dtype {mask.dtype}")
+        if mask.dtype != torch.bool and (mask.is_floating_point() or mask.is_complex() or (mask < 0).any()):
+            raise ValueError(f"mask must be a bool tensor or non-negative integer counts, got {mask.dtype}")
         if mask.shape == (*self.batch_shape, 1):
             mask = mask.squeeze(-1)
         if mask.shape != self.batch_shape:
