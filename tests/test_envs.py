@@ -304,3 +304,13 @@ def test_model_keeps_float64_and_stack_checks_gamma():
     bad[1, 2, 0] = torch.tensor([1.5, -0.5, 0.0])
     with pytest.raises(ValueError, match=r"state 2 of batch element \(1,\)"):
         FiniteModel.from_tensors(bad, torch.zeros(2, 3, 2))
+
+
+def test_set_state_with_a_mask_moves_only_those_copies():
+    env = make_env("cliff-walking", 3, max_steps=5)
+    env.reset()
+    env.step(TensorDict({"action": torch.zeros(3, dtype=torch.long)}, batch_size=[3]))  # one step in
+    before = env.state
+    env.set_state(torch.tensor([5, 6, 7]), mask=torch.tensor([True, False, True]))
+    assert env.state.tolist() == [5, before[1].item(), 7]
+    assert env._steps.tolist() == [0, 1, 0]  # the unmoved copy keeps its time in the episode

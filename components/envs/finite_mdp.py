@@ -130,18 +130,23 @@ class FiniteMDP(EnvBase):
         """The current state of every copy (a copy of the internal tensor)."""
         return self._state.clone()
 
-    def set_state(self, state) -> None:
-        """Put every copy into the given state (e.g. exploring starts, or testing one transition).
+    def set_state(self, state, mask=None) -> None:
+        """Put copies of the env into the given state (exploring starts, or testing one transition).
 
         ``state`` is an integer or a tensor broadcastable to ``batch_size``; terminal states are refused.
+        With a bool ``mask`` of shape ``batch_size`` only those copies move (and restart their step
+        count); the others keep their state and their time in the episode.
         """
         state = torch.as_tensor(state, dtype=torch.long).expand(self.batch_size).clone()
-        if ((state < 0) | (state >= self.n_states)).any():
-            raise ValueError(f"state must lie in [0, {self.n_states - 1}], got {state.unique().tolist()}")
-        if self.terminal[state].any():
+        if mask is None:
+            mask = torch.ones(self.batch_size, dtype=torch.bool)
+        mask = torch.as_tensor(mask, dtype=torch.bool).reshape(self.batch_size)
+        if ((state < 0) | (state >= self.n_states))[mask].any():
+            raise ValueError(f"state must lie in [0, {self.n_states - 1}], got {state[mask].unique().tolist()}")
+        if self.terminal[state.clamp(0, self.n_states - 1)][mask].any():
             raise ValueError("state must not be terminal: an episode cannot continue from a terminal state")
-        self._state = state
-        self._steps = torch.zeros_like(self._steps)
+        self._state = torch.where(mask, state, self._state)
+        self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
 
     def render(self, values=None, policy=None, trajectory=None, ax=None, title=None):
         """Draw the task's values, greedy policy and a trajectory; returns a matplotlib Figure."""
