@@ -10,6 +10,7 @@ The result is a ratio measured in one process run, so machine load affects both 
     python benchmarks/tabular_q_learning.py --runs 1000 --episodes 500     # the issue's setting
     python benchmarks/tabular_q_learning.py --runs 200 --episodes 100      # quick
 
+A third column measures the ceiling: the same Q-learning step fused into ~15 bare tensor operations.
 Prints a Markdown table row; the docs quote it.
 """
 
@@ -25,6 +26,7 @@ from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
 from components.objectives import TDControlLoss
 from components.runtime.online import run_online_control
+from components.runtime.threads import single_thread
 
 
 def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
@@ -39,6 +41,42 @@ def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: f
     seconds = time.perf_counter() - start
     agent_steps = int(stats.lengths.sum())  # steps of the budgeted episodes, as the baseline counts them
     return agent_steps, seconds, stats.returns[:, -min(100, episodes):].mean().item()
+
+
+def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
+    """The ceiling for any batched implementation on this CPU: the whole Q-learning step as ~15 bare
+    tensor operations (no TensorDict, no modules, no bookkeeping beyond episode counts).
+
+    Not a component: it exists to measure how far a fused tabular path could go.
+    """
+    env = make_env(task)
+    cdf = env.P.cumsum(-1)
+    cdf[..., -1] = 1.0
+    R, terminal, start = env.R, env.terminal, int(env.initial.argmax())
+    n_actions = env.n_actions
+    g = torch.Generator().manual_seed(seed)
+    q = torch.zeros(runs, env.n_states, n_actions)
+    rows = torch.arange(runs)
+    state = torch.full((runs,), start)
+    finished = torch.zeros(runs, dtype=torch.long)
+    agent_steps = 0
+    begin = time.perf_counter()
+    with single_thread():
+        while bool((finished < episodes).any()):
+            values = q[rows, state]
+            greedy = values == values.amax(-1, keepdim=True)
+            greedy_action = torch.where(greedy, torch.rand(runs, n_actions, generator=g), -1.0).argmax(-1)
+            explore = torch.rand(runs, generator=g) < epsilon
+            action = torch.where(explore, torch.randint(n_actions, (runs,), generator=g), greedy_action)
+            next_state = torch.searchsorted(cdf[state, action], torch.rand(runs, 1, generator=g)).squeeze(-1)
+            done = terminal[next_state]
+            target = R[state, action, next_state] + torch.where(done, 0.0, env.gamma * q[rows, next_state].amax(-1))
+            learning = finished < episodes
+            q[rows, state, action] += torch.where(learning, alpha * (target - q[rows, state, action]), 0.0)
+            agent_steps += int(learning.sum())
+            finished += done.long()
+            state = torch.where(done, start, next_state)
+    return agent_steps, time.perf_counter() - begin
 
 
 def plain_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
@@ -94,12 +132,15 @@ def main() -> None:
                                                         args.epsilon, args.seed)
     plain_steps, plain_seconds, plain_return = plain_q_learning(args.task, args.runs, args.episodes, args.alpha,
                                                                 args.epsilon, args.seed)
+    fused_steps, fused_seconds = fused_tensor_q_learning(args.task, args.runs, args.episodes, args.alpha,
+                                                         args.epsilon, args.seed)
     kit_rate, plain_rate = kit_steps / kit_seconds, plain_steps / plain_seconds
-    print(f"| task | runs x episodes | kit agent-steps/s | plain-Python agent-steps/s | ratio | "
-          f"final return kit / plain |")
-    print("|---|---|---|---|---|---|")
+    fused_rate = fused_steps / fused_seconds
+    print("| task | runs x episodes | kit agent-steps/s | plain-Python agent-steps/s | kit / plain | "
+          "fused-tensor ceiling / plain | final return kit / plain |")
+    print("|---|---|---|---|---|---|---|")
     print(f"| {args.task} | {args.runs} x {args.episodes} | {kit_rate:,.0f} | {plain_rate:,.0f} | "
-          f"{kit_rate / plain_rate:.1f}x | {kit_return:.1f} / {plain_return:.1f} |")
+          f"{kit_rate / plain_rate:.1f}x | {fused_rate / plain_rate:.1f}x | {kit_return:.1f} / {plain_return:.1f} |")
 
 
 if __name__ == "__main__":
