@@ -464,3 +464,10 @@ def test_glie_counts_several_episodes_per_call():
         schedule.episode_done(torch.tensor([-1, 0, 0]))
     with pytest.raises(ValueError, match="non-negative integer counts"):
         schedule.episode_done(torch.tensor([0.5, 0.0, 0.0]))
+
+
+def test_number_init_is_exact_in_a_float64_table():
+    from components.modules import VTable
+
+    assert VTable(3, init=0.37, dtype=torch.float64).values[0].item() == 0.37
+    assert VTable(3, init=0.37).values.dtype == torch.get_default_dtype()

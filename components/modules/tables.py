@@ -61,9 +61,11 @@ class _LookupTable(TensorDictModuleBase):
         self._has_action_dim = bool(row_shape)
 
         shape = (*self.batch_shape, self.n_states, *row_shape)
-        init = torch.as_tensor(init)
+        # A Python number is kept in float64 until it meets the table's dtype (0.37 stays 0.37 in float64).
+        number_init = isinstance(init, (int, float)) and not isinstance(init, bool)
+        init = torch.as_tensor(init, dtype=torch.float64) if number_init else torch.as_tensor(init)
         if dtype is None:
-            dtype = init.dtype if init.is_floating_point() else torch.get_default_dtype()
+            dtype = init.dtype if init.is_floating_point() and not number_init else torch.get_default_dtype()
         if not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating dtype, got {dtype}")
         try:
