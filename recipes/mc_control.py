@@ -33,7 +33,15 @@ from components.envs import make_env
 from components.modules import ConstantSchedule, EpsilonGreedyActor, GlieSchedule, QTable
 from components.objectives.mc_control import MCControlLoss
 from components.planning import greedy_action_mask, policy_evaluation, value_iteration
-from components.runtime import FiniteTaskConfig, RunDir, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime import (
+    FiniteTaskConfig,
+    RunDir,
+    check_finite,
+    parse_config,
+    plot_curves,
+    seed_everything,
+    standard_error,
+)
 from components.runtime.reporting import report_solution
 
 # What the buffer keeps of every transition: what the loss reads, and the behaviour log-probability.
@@ -210,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
         for j, episode in enumerate(points.tolist()):
             run.log(episodes=episode, policy_agreement=curve_all[:, j].mean().item(),
                     policy_agreement_clear=curve_clear[:, j].mean().item(), mean_return=returns[:, j].mean().item(),
-                    mean_return_se=(returns[:, j].std() / n ** 0.5).item() if n > 1 else 0.0)
+                    mean_return_se=standard_error(returns[:, j]))
         fig = plot_curves(points, {"all decision states": curve_all,
                                    f"clear-cut states (Q* gap ≥ {config.near_tie:g})": curve_clear},
                           "episodes per run", "greedy action optimal (fraction of states)",
@@ -236,7 +244,7 @@ def main(argv: list[str] | None = None) -> dict:
         run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})
 
         def mean_se(x):
-            return x.mean().item(), (x.std() / n ** 0.5).item() if n > 1 else 0.0
+            return x.mean().item(), standard_error(x)
 
         (agree, agree_se), (agree_clear, agree_clear_se) = mean_se(final_all), mean_se(final_clear)
         value_mean, value_se = mean_se(greedy_value.float())

@@ -27,7 +27,7 @@ from components.envs import TASKS, make_env
 from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss
 from components.planning import policy_evaluation
-from components.runtime import FiniteTaskConfig, RunDir, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime import FiniteTaskConfig, RunDir, check_finite, parse_config, plot_curves, seed_everything, standard_error
 
 
 @dataclasses.dataclass
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
             check_finite(episode, loss=out["loss_mc"], values=V.table)
             env_steps += int(batch["collector", "mask"].sum())
             errors[:, episode - 1] = rms_error(V.values, true_values, live)
-            mean, se = errors[:, episode - 1].mean().item(), _stderr(errors[:, episode - 1])
+            mean, se = errors[:, episode - 1].mean().item(), standard_error(errors[:, episode - 1])
             run.log(episode=episode, rms_error=mean, rms_error_se=se, returns_used=int(out["num_returns"]))
             if episode in shown_after:
                 snapshots[episode] = V.values[0].clone()
@@ -151,15 +151,11 @@ def main(argv: list[str] | None = None) -> dict:
         run.save_json("values.json", {"state_names": model.state_names, "true_values": true_values,
                                       "estimates_mean_over_runs": V.values.mean(0), "estimates_run0": V.values[0]})
         print(f"{kind} on {config.task}: RMS error after {config.episodes} episodes "
-              f"{final.mean().item():.4f} ± {_stderr(final):.4f} (mean ± standard error over {config.runs} runs)")
+              f"{final.mean().item():.4f} ± {standard_error(final):.4f} (mean ± standard error over {config.runs} runs)")
         return run.write_summary(
             env_steps=env_steps, episodes=config.episodes * config.runs, runs=config.runs, gamma=gamma,
-            method=kind, final_rms_error=final.mean().item(), final_rms_error_se=_stderr(final),
+            method=kind, final_rms_error=final.mean().item(), final_rms_error_se=standard_error(final),
         )
-
-
-def _stderr(x: torch.Tensor) -> float:
-    return (x.std() / x.numel() ** 0.5).item() if x.numel() > 1 else 0.0
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from torchrl.envs.utils import RandomPolicy
 
 from components.envs import make_env
 from components.planning import ModelEstimate, greedy_action_mask, policy_evaluation, value_iteration
-from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.reporting import report_solution
 
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
             curve_steps.append(steps)
             curve_values.append(value)
             run.log(env_steps=steps, planned_policy_value=value.mean().item(),
-                    planned_policy_value_se=(value.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
+                    planned_policy_value_se=standard_error(value),
                     optimal_value=optimal_value, fraction_runs_optimal=fraction_optimal,
                     model_total_variation=model_error)
             bar.set_postfix(value=f"{value.mean().item():.3f}", optimal=f"{fraction_optimal:.2f}")
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
 
         final = values[:, -1]
         print(f"after {steps} steps per run: planned policy's true value {final.mean().item():.4f} "
-              f"± {(final.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0:.4f} "
+              f"± {standard_error(final):.4f} "
               f"(optimum {optimal_value:.4f}); {fraction_optimal:.0%} of {config.runs} runs plan an optimal policy\n")
         print("run 0's plan on its estimated model:")
         single = make_env(config.task, seed=config.seed)

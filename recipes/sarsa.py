@@ -21,7 +21,7 @@ import torch
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
-from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.online import run_online_control
 from components.runtime.reporting import report_solution
 
@@ -95,36 +95,44 @@ def run(config: Config, recipe: str) -> dict:
         bar = run_dir.progress(total=config.episodes, desc=f"{config.target} episodes", unit="ep")
         stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
                                    n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
-        returns, lengths = stats.completed_returns(), stats.lengths[:, : stats.completed_returns().shape[1]]
-        steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
-        for k in range(returns.shape[1]):
-            run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(),
-                        return_se=(returns[:, k].std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
-                        mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
-
         label = config.target if config.n_steps == 1 else f"{config.n_steps}-step {config.target}"
-        run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
-                                        f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
-        run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
-
-        greedy_values, greedy_policy = q_table.values[0].max(-1)
-        single = make_env(config.task, seed=config.seed)
-        print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
-        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
-
-        last = returns[:, -min(100, returns.shape[1]):].mean(1)  # per-run mean of the last (up to) 100 episodes
-        episodes_in_8000 = (steps_so_far <= 8000).sum(1).double()
-        summary = dict(
-            env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
-            target=config.target, n_steps=config.n_steps,
-            final_mean_return=last.mean().item(),
-            final_mean_return_se=(last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
-            episodes_in_first_8000_steps=episodes_in_8000.mean().item(),
-        )
-        print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f} "
-              f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
-              f"{summary['episodes_in_first_8000_steps']:.1f}")
+        summary = report_control(run_dir, config, stats, q_table, label)
+        summary.update(target=config.target, n_steps=config.n_steps)
         return run_dir.write_summary(**summary)
+
+
+def report_control(run_dir, config, stats, q_table, label: str) -> dict:
+    """What every tabular control recipe shows at the end: one metrics row per episode index, the
+    return curve and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers
+    (returned, not yet written)."""
+    returns = stats.completed_returns()
+    lengths = stats.lengths[:, : returns.shape[1]]
+    steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
+    return_se = standard_error(returns)
+    for k in range(returns.shape[1]):
+        run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(), return_se=float(return_se[k]),
+                    mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
+    run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
+                                    f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
+    run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
+
+    greedy_values, greedy_policy = q_table.values[0].max(-1)
+    single = make_env(config.task, seed=config.seed)
+    print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
+    report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
+
+    last = returns[:, -min(100, returns.shape[1]):].mean(1)  # per-run mean of the last (up to) 100 episodes
+    total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
+    summary = dict(
+        env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
+        final_mean_return=last.mean().item(), final_mean_return_se=standard_error(last),
+        time_steps_mean=total_steps.mean().item(), time_steps_se=standard_error(total_steps),
+        episodes_in_first_8000_steps=(steps_so_far <= 8000).sum(1).double().mean().item(),
+    )
+    print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f} "
+          f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
+          f"{summary['episodes_in_first_8000_steps']:.1f}")
+    return summary
 
 
 def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:
@@ -143,7 +151,7 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
             curves[target] = returns
             last = returns[:, -min(100, returns.shape[1]):].mean(1)
             results[f"{target}_final_mean_return"] = last.mean().item()
-            results[f"{target}_final_mean_return_se"] = (last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0
+            results[f"{target}_final_mean_return_se"] = standard_error(last)
             results[f"{target}_env_steps"] = stats.steps * config.runs
             single = make_env(config.task, seed=config.seed)
             greedy_values, greedy_policy = q_table.values[0].max(-1)

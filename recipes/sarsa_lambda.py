@@ -24,11 +24,10 @@ from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
 from components.objectives.td_control import TDControlLoss
 from components.objectives.traces import EligibilityTraceUpdater
-from components.runtime import RunDir, parse_config, plot_curves, seed_everything
+from components.runtime import RunDir, parse_config, seed_everything
 from components.runtime.online import run_online_control
-from components.runtime.reporting import report_solution
 from recipes.sarsa import Config as SarsaConfig
-from recipes.sarsa import episodes_vs_steps
+from recipes.sarsa import report_control
 
 
 @dataclasses.dataclass
@@ -88,30 +87,8 @@ def main(argv: list[str] | None = None) -> dict:
         bar = run_dir.progress(total=config.episodes, desc=f"{name} episodes", unit="ep")
         stats = run_online_control(env, q_table, actor, loss, None, episodes=config.episodes, progress=bar,
                                    max_steps=config.max_steps, after_update=apply_traces, choose_next_first=True)
-        returns = stats.completed_returns()
-        lengths = stats.lengths[:, : returns.shape[1]]
-        steps_so_far = lengths.cumsum(1).double()
-        for k in range(returns.shape[1]):
-            run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(),
-                        mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
-        label = f"{name}, λ={config.lmbda}, {config.trace}"
-        run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
-                                        f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
-        run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
-        single = make_env(config.task, seed=config.seed)
-        greedy_values, greedy_policy = q_table.values[0].max(-1)
-        print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
-        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
-        last = returns[:, -min(100, returns.shape[1]):].mean(1)
-        total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
-        summary = dict(env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
-                       time_steps_mean=total_steps.mean().item(),
-                       time_steps_se=(total_steps.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
-                       target=config.target, lmbda=config.lmbda, trace=config.trace,
-                       final_mean_return=last.mean().item(),
-                       final_mean_return_se=(last.std() / config.runs ** 0.5).item() if config.runs > 1 else 0.0,
-                       episodes_in_first_8000_steps=(steps_so_far <= 8000).sum(1).double().mean().item())
-        print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f}")
+        summary = report_control(run_dir, config, stats, q_table, f"{name}, λ={config.lmbda}, {config.trace}")
+        summary.update(target=config.target, lmbda=config.lmbda, trace=config.trace)
         return run_dir.write_summary(**summary)
 
 

@@ -40,7 +40,7 @@ from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss, n_step_transitions
 from components.objectives.traces import TrueOnlineTDLambda
 from components.planning import policy_evaluation
-from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything
+from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.threads import single_thread
 from recipes.mc_prediction import collect_episodes, rms_error
 
@@ -158,7 +158,7 @@ def td_vs_mc(config, run, env, policy, gamma, S, errors_of) -> dict:
     per_run = {m: {f"{a:g}": e[:, -1] for a, e in zip(al, err)} for m, (al, err) in methods.items()}
     run.save_json("final_errors.json", per_run)  # each run's error after the last episode, for paired comparisons
     final = {m: {a: e.mean().item() for a, e in finals.items()} for m, finals in per_run.items()}
-    final_se = {m: {a: _stderr(e) for a, e in finals.items()} for m, finals in per_run.items()}
+    final_se = {m: {a: standard_error(e) for a, e in finals.items()} for m, finals in per_run.items()}
     for m in final:
         print(f"{m.upper()} after {config.episodes} episodes: "
               + ", ".join(f"α={a}: {final[m][a]:.4f} ± {final_se[m][a]:.4f}" for a in final[m]))
@@ -277,7 +277,7 @@ def report_sweep(run, config, errors: dict, name: str, values: list, episode, pi
         for value, curve in zip(values, per_run):
             finite = torch.isfinite(curve).all(-1)
             mean = curve.mean(-1)
-            se = torch.tensor([_stderr(c) if f else float("inf") for c, f in zip(curve, finite)])
+            se = torch.tensor([standard_error(c) if f else float("inf") for c, f in zip(curve, finite)])
             ax.plot(config.alphas, mean.clamp_max(1e6), marker=".", label=f"{name}={value:g}")
             ax.fill_between(config.alphas, (mean - se).clamp_max(1e6), (mean + se).clamp_max(1e6), alpha=0.2)
             for alpha, m, s in zip(config.alphas, mean.tolist(), se.tolist()):
@@ -299,10 +299,6 @@ def report_sweep(run, config, errors: dict, name: str, values: list, episode, pi
     counted = episode < config.episodes
     return {"env_steps": int(counted.sum()), "episodes": config.episodes * config.runs,
             "alphas": list(config.alphas), "rms_error": summary, "best": best}
-
-
-def _stderr(x: torch.Tensor) -> float:
-    return (x.std() / x.numel() ** 0.5).item() if x.numel() > 1 else 0.0
 
 
 if __name__ == "__main__":

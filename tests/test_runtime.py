@@ -404,3 +404,13 @@ def test_episode_stats_records_each_runs_episodes_in_order():
     assert stats.finished.tolist() == [2, 3]
     assert stats.all_finished and stats.steps == 5
     assert stats.completed_returns().shape == (2, 2)
+
+
+def test_standard_error_matches_the_plot_band_definition():
+    from components.runtime import standard_error
+
+    x = torch.tensor([1.0, 2.0, 3.0, 5.0])
+    assert standard_error(x) == pytest.approx(float(np.std(x.numpy(), ddof=1) / 2))
+    assert standard_error(torch.tensor([4.0])) == 0.0
+    per_column = standard_error(torch.tensor([[1.0, 0.0], [3.0, 0.0]]))
+    assert per_column.tolist() == pytest.approx([1.0, 0.0])

@@ -28,7 +28,7 @@ Modules:
 
 from .checks import NonFiniteError, check_finite
 from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, parse_config
-from .plots import plot_curves, use_agg_backend
+from .plots import plot_curves, standard_error, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, Timer, to_jsonable
 from .seeding import seed_everything
 from .tables import format_table
@@ -46,6 +46,7 @@ __all__ = [
     "parse_config",
     "plot_curves",
     "seed_everything",
+    "standard_error",
     "to_jsonable",
     "use_agg_backend",
 ]
