@@ -76,6 +76,18 @@ def collect_episodes(env, policy, max_steps: int):
     return batch
 
 
+def random_policy_task(config):
+    """The batched env, its discount, a uniformly random behaviour policy and that policy's exact values
+    (from :func:`~components.planning.policy_evaluation` on the task's model): what every prediction
+    experiment needs. Returns ``(env, gamma, policy, true_values)``."""
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    model, S, A = env.model, env.n_states, env.n_actions
+    gamma = model.gamma if config.gamma is None else config.gamma
+    policy = RandomPolicy(env.action_spec)  # uniform over the actions (the only one on the random walks)
+    true_values = policy_evaluation(model, torch.full((S, A), 1.0 / A, dtype=torch.float64), gamma=gamma).values
+    return env, gamma, policy, true_values
+
+
 def rms_error(values: torch.Tensor, true_values: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
     """Root mean squared error over the non-terminal states, one number per run: ``[..., S] -> [...]``."""
     return (values - true_values).pow(2)[..., live].mean(-1).sqrt()
@@ -105,11 +117,8 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
-    model, S, A = env.model, env.n_states, env.n_actions
-    gamma = model.gamma if config.gamma is None else config.gamma
-    policy = RandomPolicy(env.action_spec)  # uniform over the actions (the only one on the random walks)
-    true_values = policy_evaluation(model, torch.full((S, A), 1.0 / A, dtype=torch.float64), gamma=gamma).values
+    env, gamma, policy, true_values = random_policy_task(config)
+    model, S = env.model, env.n_states
     live = ~model.terminal
 
     # The agents: one table per run, the MC loss, and plain SGD (lr 1 with the 1/N weights, else α).

@@ -32,17 +32,15 @@ from typing import Literal
 
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs.utils import RandomPolicy
 
-from components.envs import TASKS, make_env
+from components.envs import TASKS
 from components.functional import td_errors
 from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss, n_step_transitions
 from components.objectives.traces import TrueOnlineTDLambda
-from components.planning import policy_evaluation
 from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.threads import single_thread
-from recipes.mc_prediction import collect_episodes, rms_error
+from recipes.mc_prediction import collect_episodes, random_policy_task, rms_error
 
 DEFAULTS = {"td-vs-mc": ("random-walk-5", 100, 100, 0.5), "nstep": ("random-walk-19", 10, 100, 0.0),
             "lambda": ("random-walk-19", 10, 50, 0.0)}  # task, episodes, runs, initial value
@@ -107,11 +105,8 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
-    model, S, A = env.model, env.n_states, env.n_actions
-    gamma = model.gamma if config.gamma is None else config.gamma
-    policy = RandomPolicy(env.action_spec)
-    true_values = policy_evaluation(model, torch.full((S, A), 1.0 / A, dtype=torch.float64), gamma=gamma).values.float()
+    env, gamma, policy, true_values = random_policy_task(config)
+    model, S, true_values = env.model, env.n_states, true_values.float()
     errors_of = lambda table: rms_error(table.detach(), true_values, ~model.terminal)  # noqa: E731  RMS per run
     with single_thread(), RunDir.create("td_prediction", config) as run:  # small tensors: one thread is faster
         experiment = {"td-vs-mc": td_vs_mc, "nstep": nstep, "lambda": lambdas}[config.experiment]
