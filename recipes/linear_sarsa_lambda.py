@@ -30,7 +30,7 @@ from tensordict.nn import TensorDictSequential
 
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor
-from components.objectives import EligibilityTraceUpdater, TDControlLoss, control_trace_step
+from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
 from components.runtime import BaseConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import FEATURE_KINDS, linear_q_network, with_discrete_actions
 from components.runtime.online import run_online_control
@@ -81,6 +81,10 @@ class Config(BaseConfig):
     action_bins: int = 3
     """Bins per action dimension for continuous actions (the bounds are two of them)."""
 
+    trace_storage: str = "sparse"
+    """sparse: keep traces only where they are non-zero (tile coding; much faster with many features);
+    dense: one trace per weight (EligibilityTraceUpdater; RBF features always use it). Same numbers."""
+
     max_steps: int | None = 5000
     """Time limit per episode (truncation); None: the task's own (mountain car has none)."""
 
@@ -101,6 +105,8 @@ class Config(BaseConfig):
         if self.features == "rbf" and self.trace == "replacing":
             raise ValueError("--trace replacing needs binary features (tile coding); with --features rbf use "
                              "--trace accumulating")
+        if self.trace_storage not in ("sparse", "dense"):
+            raise ValueError(f"--trace-storage must be sparse or dense, got {self.trace_storage!r}")
         if self.alpha <= 0:
             raise ValueError(f"--alpha must be > 0, got {self.alpha}")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -122,7 +128,11 @@ def train(config: Config, lmbda: float, progress=None):
                                generator=torch.Generator().manual_seed(config.seed))
     loss = TDControlLoss(network, target=config.target, gamma=config.gamma)
     step_size = config.alpha / (config.tilings if config.features == "tiles" else 1)
-    traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size)
+    if config.features == "tiles" and config.trace_storage == "sparse":
+        traces = SparseTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size,
+                                    rows_key=head.feature_key)
+    else:
+        traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size)
     stats = run_online_control(
         env, network, actor, loss, None, episodes=config.episodes, progress=progress, choose_next_first=True,
         after_update=lambda batch, output: control_trace_step(traces, network, batch, output,

@@ -11,6 +11,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
 * :mod:`~components.objectives.td_control` -- SARSA, Expected SARSA and Q-learning, one-step or n-step.
 * :mod:`~components.objectives.traces` -- backward-view traces (accumulating, replacing, dutch) and
   true online TD(λ), for TD(λ), SARSA(λ) and Watkins's Q(λ).
+* :mod:`~components.objectives.sparse_traces` -- the same accumulating and replacing traces kept only
+  where they are non-zero, for linear heads over tile coding (and large Q-tables).
 * :mod:`~components.objectives.off_policy_mc` -- off-policy Monte-Carlo prediction and control by ordinary
   or weighted importance sampling, in the book's incremental form (cumulative weights).
 * :mod:`~components.objectives.off_policy_td` -- off-policy TD(λ) for action values with the correction
@@ -23,6 +25,7 @@ from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.objectives.off_policy_td import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
 from components.objectives.traces import EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
+from components.objectives.sparse_traces import SparseTraceUpdater
 
 __all__ = [
     "MCPredictionLoss",
@@ -36,6 +39,7 @@ __all__ = [
     "EligibilityTraceUpdater",
     "TrueOnlineTDLambda",
     "control_trace_step",
+    "SparseTraceUpdater",
     "OffPolicyMCLoss",
     "IS_WEIGHTINGS",
     "OffPolicyTDLoss",

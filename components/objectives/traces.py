@@ -184,6 +184,9 @@ class EligibilityTraceUpdater:
         if self.kind == "accumulating":
             self.traces = {n: accumulating_trace(decayed[n], features[n], gamma, lmbda) for n in decayed}
         elif self.kind == "replacing":
+            # A row read twice in one estimate (two tilings hashed onto one feature) has gradient 2 but is
+            # just active: its trace is replaced by 1 as well.
+            features = {n: torch.where(x > 1, torch.ones((), dtype=x.dtype), x) for n, x in features.items()}
             self.traces = {n: replacing_trace(decayed[n], features[n], gamma, lmbda,
                                               clear_other_actions=self.clear_other_actions) for n in decayed}
         else:
@@ -410,7 +413,9 @@ def control_trace_step(traces: EligibilityTraceUpdater, value_network, batch, lo
         Watkins's Q(λ): e ← 0 where A' (chosen before the update) is not greedy in Q(S', ·)
 
     ``value_network`` is whatever the loss trains (a Q-table, a feature module followed by a linear head,
-    a network): the trace is kept per parameter, so the same step serves all of them.
+    a network): the trace is kept per parameter, so the same step serves all of them. A
+    :class:`~components.objectives.SparseTraceUpdater` gets the rows the network read (its ``rows_key``)
+    instead of a gradient, and touches only the entries with a trace.
 
     Args:
         traces: the runs' :class:`EligibilityTraceUpdater` over ``value_network``'s parameters.
@@ -421,10 +426,16 @@ def control_trace_step(traces: EligibilityTraceUpdater, value_network, batch, lo
         watkins: cut the traces after an exploratory action A' (ties count as greedy).
     """
     step = batch[:, -1]
-    q_values = value_network(step.select("observation").clone())["action_value"]
-    q_taken = q_values.gather(-1, step["action"].unsqueeze(-1)).squeeze(-1)
     learning = step["update_mask"]
-    traces.step(q_taken * learning, loss_output["td_error"][:, -1])
+    delta = loss_output["td_error"][:, -1]
+    if hasattr(traces, "step_rows"):  # a SparseTraceUpdater: it needs the rows read, not a gradient
+        with torch.no_grad():
+            rows = value_network(step.select("observation").clone()).get(traces.rows_key)
+        traces.step_rows(rows.reshape(rows.shape[0], -1), step["action"], delta, learning)
+    else:
+        q_values = value_network(step.select("observation").clone())["action_value"]
+        q_taken = q_values.gather(-1, step["action"].unsqueeze(-1)).squeeze(-1)
+        traces.step(q_taken * learning, delta)
     traces.reset(step["next", "done"].reshape(-1) | ~learning)
     if watkins:
         next_q = step["next", "action_value"]
