@@ -24,6 +24,7 @@ the other; the plot shows steps per episode (log scale) against episodes, mean �
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -32,7 +33,7 @@ from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor
 from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
 from components.runtime import BaseConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.approximation import FEATURE_KINDS, linear_q_network, with_discrete_actions
+from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
 from components.runtime.online import run_online_control
 from components.runtime.tables import format_table
 from components.runtime.video import record_episode
@@ -69,6 +70,10 @@ class Config(BaseConfig):
     gamma: float = 1.0
     """Discount."""
 
+    init: float = 0.0
+    """Initial Q(s, a) of every state and action. Optimism drives exploration: with rewards of −1 (mountain
+    car) 0 is optimistic; with rewards in [0, 1] (dm-control) 1 / (1 − γ) is."""
+
     features: str = "tiles"
     """Features: tiles (tile coding) or rbf (Gaussian radial basis functions)."""
 
@@ -77,6 +82,17 @@ class Config(BaseConfig):
 
     tiles: int = 8
     """Tile coding: tiles per observation dimension."""
+
+    tile_groups: str = "full"
+    """Tile coding over which subsets of the dimensions: full (one tiling of all), singles (also each
+    dimension alone, 2·tiles tiles), pairs (also every pair). α is divided by all active tiles."""
+
+    observation_low: tuple[float, ...] | None = None
+    """Lower ends of the feature ranges, one per observation dimension (default: the spec's bounds, else
+    measured on random rollouts). Values outside are clipped into the edge tiles."""
+
+    observation_high: tuple[float, ...] | None = None
+    """Upper ends of the feature ranges (given together with --observation-low)."""
 
     action_bins: int = 3
     """Bins per action dimension for continuous actions (the bounds are two of them)."""
@@ -87,6 +103,9 @@ class Config(BaseConfig):
 
     max_steps: int | None = 5000
     """Time limit per episode (truncation); None: the task's own (mountain car has none)."""
+
+    action_repeat: int = 1
+    """dm-control tasks: control steps per agent step (the action is repeated, rewards summed)."""
 
     video: bool = False
     """dm-control tasks: after training, film one episode of run 0's greedy policy (last λ) as greedy_policy.gif."""
@@ -100,6 +119,15 @@ class Config(BaseConfig):
             raise ValueError(f"--target must be sarsa or q_learning, got {self.target!r}")
         if self.trace not in ("replacing", "accumulating"):
             raise ValueError(f"--trace must be replacing or accumulating, got {self.trace!r}")
+        if self.tile_groups not in TILE_GROUPS:
+            raise ValueError(f"--tile-groups must be one of {', '.join(TILE_GROUPS)}, got {self.tile_groups!r}")
+        if (self.observation_low is None) != (self.observation_high is None):
+            raise ValueError("--observation-low and --observation-high go together: give both or neither")
+        if self.observation_low is not None and (
+                len(self.observation_low) != len(self.observation_high)
+                or any(not lo < hi for lo, hi in zip(self.observation_low, self.observation_high))):
+            raise ValueError(f"--observation-low must be below --observation-high in every dimension, got "
+                             f"{list(self.observation_low)} and {list(self.observation_high)}")
         if self.features not in FEATURE_KINDS:
             raise ValueError(f"--features must be one of {', '.join(FEATURE_KINDS)}, got {self.features!r}")
         if self.features == "rbf" and self.trace == "replacing":
@@ -107,6 +135,8 @@ class Config(BaseConfig):
                              "--trace accumulating")
         if self.trace_storage not in ("sparse", "dense"):
             raise ValueError(f"--trace-storage must be sparse or dense, got {self.trace_storage!r}")
+        if not math.isfinite(self.init):
+            raise ValueError(f"--init must be a finite number, got {self.init}")
         if self.alpha <= 0:
             raise ValueError(f"--alpha must be > 0, got {self.alpha}")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -114,20 +144,32 @@ class Config(BaseConfig):
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"--gamma must lie in [0, 1], got {self.gamma}")
         task_kind(self.task)  # an unknown task fails here, naming the known ones
+        check_counts(("--action-repeat", self.action_repeat))
+        if self.action_repeat != 1 and task_kind(self.task) != "dm_control":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
         if self.video and task_kind(self.task) != "dm_control":
             raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
 
 
 def train(config: Config, lmbda: float, progress=None):
     """One batch of ``config.runs`` agents with trace decay ``lmbda``; returns ``(stats, head, env, policy)``."""
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed, max_steps=config.max_steps)
+    repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed, max_steps=config.max_steps, **repeat)
     env, n_actions = with_discrete_actions(env, config.action_bins)
-    network, head = linear_q_network(env, n_actions, config.runs, features=config.features,
-                                     tilings=config.tilings, tiles=config.tiles)
+    ranges = {}
+    if config.observation_low is not None:
+        dims = env.observation_spec["observation"].shape[-1]
+        if len(config.observation_low) != dims:
+            raise ValueError(f"--observation-low/--observation-high need {dims} values for {config.task}'s "
+                             f"observation, got {len(config.observation_low)}")
+        ranges = dict(low=torch.tensor(config.observation_low, dtype=torch.float64),
+                      high=torch.tensor(config.observation_high, dtype=torch.float64))
+    network, head = linear_q_network(env, n_actions, config.runs, features=config.features, tilings=config.tilings,
+                                     tiles=config.tiles, groups=config.tile_groups, init=config.init, **ranges)
     actor = EpsilonGreedyActor(n_actions, config.epsilon, [config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
     loss = TDControlLoss(network, target=config.target, gamma=config.gamma)
-    step_size = config.alpha / (config.tilings if config.features == "tiles" else 1)
+    step_size = config.alpha / (network[0].num_tilings if config.features == "tiles" else 1)  # α / active tiles
     if config.features == "tiles" and config.trace_storage == "sparse":
         traces = SparseTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size,
                                     rows_key=head.feature_key)

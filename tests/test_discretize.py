@@ -554,3 +554,40 @@ def test_mountain_car_seeding_starts_and_partial_resets():
     assert env.state[[1, 3]].tolist() == [[0.2, 0.01], [0.4, 0.01]]
     assert (env.state[[0, 2], 0] < -0.4).all() and (env.state[[0, 2], 1] == 0).all()
     assert torch.allclose(out["observation"].double(), env.state, atol=1e-7)
+
+
+# --------------------------------------------------------------------------- tilings over subsets of dims
+def test_tile_coder_groups_concatenate_the_groups_tiles_with_offsets():
+    from components.envs import TileCoderGroups
+
+    low, high = torch.tensor([-1.0, 0.0, -2.0]), torch.tensor([1.0, 1.0, 2.0])
+    # Same-shape groups are coded together (the two singles); the output keeps the groups' order.
+    groups = [((0, 1, 2), 4, 5, 64), ((1,), 8, 10), ((0, 2), 4, 6), ((2,), 8, 10)]
+    coder = TileCoderGroups(low, high, groups)
+    x = torch.rand(7, 3) * (high - low) + low
+    expected, offset = [], 0
+    for dims, tilings, tiles, *size in groups:
+        single = TileCoder(low[list(dims)], high[list(dims)], tilings, tiles, size=size[0] if size else None,
+                           output="indices")
+        expected.append(single.indices(x[:, list(dims)]) + offset)
+        offset += single.n_features
+    assert torch.equal(coder.indices(x), torch.cat(expected, -1))
+    assert coder.n_features == offset and coder.num_tilings == 4 + 8 + 4 + 8
+    out = coder(TensorDict(observation=x, batch_size=[7]))["tile_indices"]
+    assert out.shape == (7, 24) and out.min() >= 0 and out.max() < coder.n_features
+    # A one-dimensional group generalises along every other dimension: only dim 1 matters to it.
+    y = x.clone()
+    y[:, [0, 2]] = -y[:, [0, 2]]
+    assert torch.equal(coder.indices(y)[:, 4:12], coder.indices(x)[:, 4:12])
+
+
+def test_tile_coder_groups_errors_name_the_group():
+    from components.envs import TileCoderGroups
+
+    low, high = torch.zeros(2), torch.ones(2)
+    with pytest.raises(ValueError, match="at least one"):
+        TileCoderGroups(low, high, [])
+    with pytest.raises(ValueError, match=r"groups\[1\] dims"):
+        TileCoderGroups(low, high, [((0,), 4, 4), ((2,), 4, 4)])
+    with pytest.raises(ValueError, match=r"groups\[0\] must be"):
+        TileCoderGroups(low, high, [((0,), 4)])

@@ -350,3 +350,42 @@ def test_every_suite_task_builds_and_passes_check_env_specs():  # ~5 s for the 5
         env = make_env(name, max_steps=3)
         check_env_specs(env)
         assert env.rollout(3).shape == (3,)
+
+
+# --------------------------------------------------------------------------- action repeat
+def test_action_repeat_sums_the_rewards_of_repeated_control_steps():
+    from dm_control import suite
+
+    env = DMControl("cartpole-swingup", seed=3, action_repeat=3)
+    raw = suite.load("cartpole", "swingup", task_kwargs={"random": 0})
+    raw.task._random = np.random.RandomState(int(np.random.SeedSequence(3).generate_state(1)[0]))
+    raw.reset()
+    td = env.reset()
+    for action in (0.7, -0.2):
+        rewards = [raw.step([action]).reward for _ in range(3)]
+        timestep_obs = raw.physics  # after three control steps
+        td = env.step(td.set("action", torch.tensor([action])))
+        out = td["next"]
+        assert out["reward"].item() == pytest.approx(sum(rewards), abs=1e-5)
+        expected = np.concatenate([np.asarray(v).ravel() for v in raw.task.get_observation(timestep_obs).values()])
+        assert np.allclose(out["observation"].numpy(), expected, atol=1e-6)
+        td = td["next"].clone().set("action", td["action"])
+    assert out["step_count"].item() == 2  # agent steps
+
+
+@pytest.mark.parametrize("repeat, agent_steps", [(4, 250), (3, 334)])
+def test_action_repeat_episode_length_and_truncation(repeat, agent_steps):
+    env = DMControl("cartpole-balance", [2], action_repeat=repeat)
+    assert env.episode_steps == agent_steps
+    rollout = env.rollout(2000)  # stops at the first done
+    assert rollout.shape == (2, agent_steps)
+    assert rollout["next", "truncated"][:, -1].all() and not rollout["next", "truncated"][:, :-1].any()
+    # The last agent step of 3-repeats holds the one control step left (1000 = 333·3 + 1).
+    check_env_specs(env)
+
+
+def test_action_repeat_errors_name_the_parameter():
+    with pytest.raises(ValueError, match="action_repeat"):
+        DMControl("cartpole-balance", action_repeat=0)
+    with pytest.raises(ValueError, match="action_repeat"):
+        DMControl("cartpole-balance", action_repeat=2.5)

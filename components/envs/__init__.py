@@ -20,6 +20,7 @@ from components.envs.discretize import (
     RBFFeatures,
     StateDiscretizer,
     TileCoder,
+    TileCoderGroups,
     estimate_ranges,
     tile_indices,
 )
@@ -54,6 +55,7 @@ __all__ = [
     "StateDiscretizer",
     "estimate_ranges",
     "TileCoder",
+    "TileCoderGroups",
     "tile_indices",
     "RBFFeatures",
     "OneHotFeatures",

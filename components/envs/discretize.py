@@ -106,6 +106,7 @@ __all__ = [
     "StateDiscretizer",
     # modules
     "TileCoder",
+    "TileCoderGroups",
     "RBFFeatures",
     "OneHotFeatures",
 ]
@@ -439,11 +440,15 @@ def tile_indices(
     if x.is_floating_point() and torch.isnan(x).any():
         raise ValueError("observation holds NaN; a NaN has no tile")
     coords = _tile_coordinates(x, low, high, num_tilings, sizes)  # [..., n, d]
-    tiling = torch.arange(num_tilings, device=x.device)
+    return _coordinates_to_indices(coords, num_tilings, sizes, None if size is None else _positive_int(size, "size"))
+
+
+def _coordinates_to_indices(coords, num_tilings: int, sizes: tuple[int, ...], size: int | None) -> torch.Tensor:
+    """Tile coordinates ``[..., n, d]`` -> the index of each tiling's tile ``[..., n]`` (exact or hashed)."""
+    tiling = torch.arange(num_tilings, device=coords.device)
     if size is None:
         per_tiling = [n + 1 for n in sizes]
         return tiling * math.prod(per_tiling) + ravel_index(coords, per_tiling)
-    size = _positive_int(size, "size")
     h = tiling.expand(coords.shape[:-1])
     for i in range(len(sizes)):
         h = (h * _HASH_MULTIPLIER + coords[..., i]) % _HASH_PRIME
@@ -960,6 +965,98 @@ class TileCoder(TensorDictModuleBase):
     def __repr__(self) -> str:
         return (f"TileCoder(num_tilings={self.num_tilings}, tiles_per_dim={self.tiles_per_dim}, size={self.size}, "
                 f"n_features={self.n_features}, in_keys={self.in_keys}, out_keys={self.out_keys})")
+
+
+class TileCoderGroups(TensorDictModuleBase):
+    """Tile codings over several subsets of the observation's dimensions, as one set of active tiles.
+
+    Sutton & Barto (2nd ed., §9.5.4) note that tilings need not cover all dimensions: tilings over one
+    dimension ("stripes") generalise along all the others, and combining tilings over single dimensions,
+    pairs and the full space lets a linear value learn coarse trends fast and details later. (Sutton's
+    1996 acrobot agent used tilings over all four variables, over every three, two and one of them.)
+    On cartpole this matters: the advantage of pushing left or right is close to linear in the state,
+    which sums of one-dimensional tilings represent exactly, while a tiling of all five dimensions needs
+    far more visits per tile.
+
+    Each group is one :class:`TileCoder` over ``observation[..., dims]``; the module writes the
+    concatenation of the groups' active tiles, each group's indices offset past the previous groups'
+    features, so ``tile_indices`` ``[..., num_tilings]`` indexes one weight table of ``n_features``
+    rows (for ``LinearQ(..., sparse=True)``).
+
+    Args:
+        low, high: ranges ``[d]`` of the full observation (each group takes its dims' ranges).
+        groups: a sequence of ``(dims, num_tilings, tiles_per_dim)`` or ``(dims, num_tilings,
+            tiles_per_dim, size)``; ``dims`` a sequence of observation indices, ``size`` an optional hash
+            size for that group (as :class:`TileCoder`).
+        in_key, indices_key: keys read and written.
+
+    Attributes:
+        coders: the groups' :class:`TileCoder` modules. n_features: total features. num_tilings: active
+            tiles per observation (the sum of the groups' tilings; the step size is ``α / num_tilings``).
+    """
+
+    def __init__(self, low, high, groups, *, in_key: NestedKey = "observation",
+                 indices_key: NestedKey = "tile_indices"):
+        super().__init__()
+        low, high = _bounds(low, high, "tile-coding ranges")
+        d = low.numel()
+        groups = list(groups)
+        if not groups:
+            raise ValueError("groups must list at least one (dims, num_tilings, tiles_per_dim) group")
+        coders, dims_list = [], []
+        for k, group in enumerate(groups):
+            if not isinstance(group, Sequence) or len(group) not in (3, 4):
+                raise ValueError(f"groups[{k}] must be (dims, num_tilings, tiles_per_dim[, size]), got {group!r}")
+            dims, tilings, tiles = group[0], group[1], group[2]
+            size = group[3] if len(group) == 4 else None
+            dims = [int(i) for i in dims] if isinstance(dims, Sequence) else None
+            if not dims or any(not 0 <= i < d for i in dims) or len(set(dims)) != len(dims):
+                raise ValueError(f"groups[{k}] dims must be distinct observation indices in [0, {d - 1}], got {group[0]!r}")
+            coders.append(TileCoder(low[dims], high[dims], tilings, tiles, size=size, output="indices"))
+            dims_list.append(torch.tensor(dims))
+        self.coders = torch.nn.ModuleList(coders)
+        self._d = d
+        self.groups = [(tuple(x.tolist()), c.num_tilings, c.tiles_per_dim, c.size) for x, c in zip(dims_list, coders)]
+        offsets = torch.tensor([0] + [c.n_features for c in coders]).cumsum(0)[:-1]
+        self.n_features = sum(c.n_features for c in coders)
+        self.num_tilings = sum(c.num_tilings for c in coders)
+        # Groups of the same shape (e.g. all the single dimensions) are coded in one batched call:
+        # bucket -> (group positions, dims [G, k], low [G, k], high [G, k], offsets [G]).
+        buckets: dict[tuple, list[int]] = {}
+        for g, c in enumerate(coders):
+            buckets.setdefault((len(dims_list[g]), c.num_tilings, c.tiles_per_dim, c.size), []).append(g)
+        self._buckets = [(key, members, torch.stack([dims_list[g] for g in members]),
+                          torch.stack([coders[g].low for g in members]), torch.stack([coders[g].high for g in members]),
+                          offsets[members]) for key, members in buckets.items()]
+        order = [g for _, members, *_ in self._buckets for g in members]
+        # position of group g's tilings in the bucketed concatenation, to restore the groups' order
+        starts = torch.tensor([0] + [coders[g].num_tilings for g in order]).cumsum(0)
+        where = {g: range(int(starts[i]), int(starts[i + 1])) for i, g in enumerate(order)}
+        self._restore = None if order == sorted(order) else torch.tensor([j for g in range(len(coders)) for j in where[g]])
+        self.in_key, self.indices_key = in_key, indices_key
+        self.in_keys, self.out_keys = [in_key], [indices_key]
+
+    def indices(self, observation: torch.Tensor) -> torch.Tensor:
+        """The active tiles of every group, offset into one table, ``[..., num_tilings]``."""
+        _check_last_dim(observation, self._d, "observation")
+        if observation.is_floating_point() and torch.isnan(observation).any():
+            raise ValueError("observation holds NaN; a NaN has no tile")
+        parts = []
+        for (k, tilings, tiles, size), members, dims, low, high, offsets in self._buckets:
+            x = observation[..., dims]  # [..., G, k]
+            coords = _tile_coordinates(x, low, high, tilings, tiles)  # [..., G, n, k]
+            index = _coordinates_to_indices(coords, tilings, tiles, size) + offsets[:, None]  # [..., G, n]
+            parts.append(index.flatten(-2))
+        out = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+        return out if self._restore is None else out[..., self._restore]
+
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.indices_key, self.indices(tensordict.get(self.in_key)))
+        return tensordict
+
+    def __repr__(self) -> str:
+        return f"TileCoderGroups(groups={self.groups}, n_features={self.n_features}, num_tilings={self.num_tilings})"
 
 
 class RBFFeatures(TensorDictModuleBase):

@@ -504,6 +504,13 @@ class DMControl(LoopedEnv):
         task_kwargs: extra keyword arguments of the suite task (e.g. ``{"time_limit": 5}``).
         environment_kwargs: extra keyword arguments of ``dm_control.rl.control.Environment``
             (e.g. ``{"n_sub_steps": 2}``).
+        action_repeat: control steps of the task per agent step (dm-control's usual "action repeat",
+            TorchRL's ``FrameSkipTransform``): the action is applied ``action_repeat`` times and the
+            rewards are summed; a repeat stops early where the episode ends. ``step_count`` and
+            ``max_steps`` count agent steps, so a 1000-step task with ``action_repeat=4`` has 250 agent
+            steps per episode and the same return scale. TorchRL's transform keeps stepping after the
+            episode's last step and builds a TensorDict per repeat; here the repeat is a loop over the
+            simulator inside one agent step.
         device: where the tensors live (the physics runs on the CPU).
     """
 
@@ -511,10 +518,12 @@ class DMControl(LoopedEnv):
 
     def __init__(self, task: str, batch_size: Sequence[int] | int = (), *, seed: int | None = 0,
                  max_steps: int | None = None, task_kwargs: dict | None = None,
-                 environment_kwargs: dict | None = None, device=None):
+                 environment_kwargs: dict | None = None, action_repeat: int = 1, device=None):
         domain, task_name = parse_dm_control_name(task)
         if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
             raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}")
+        if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+            raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
         super().__init__(device=device, batch_size=torch.Size(batch_size))
@@ -524,6 +533,7 @@ class DMControl(LoopedEnv):
         self.name = task
         self.domain, self.task_name = domain, task_name
         self.max_steps = max_steps
+        self.action_repeat = action_repeat
         kwargs = dict(task_kwargs or {})
         if max_steps is not None:
             kwargs["time_limit"] = float("inf")  # this class counts the steps
@@ -547,7 +557,7 @@ class DMControl(LoopedEnv):
         self._limit = max_steps
         own_limit = env._step_limit  # what dm_control computes from the time limit (float, may be inf)
         self._episode_steps = max_steps if max_steps is not None else (
-            None if own_limit == float("inf") else int(math.ceil(own_limit)))
+            None if own_limit == float("inf") else int(math.ceil(math.ceil(own_limit) / action_repeat)))
         self._finish_init(seed)
 
     # ------------------------------------------------------------------ information
@@ -592,10 +602,19 @@ class DMControl(LoopedEnv):
         self._write_obs(self._envs[i].reset().observation, row)
 
     def _copy_step(self, i, action, row):
-        ts = self._envs[i].step(action)
+        env = self._envs[i]
+        ts = env.step(action)
         if ts.reward is None:
             raise RuntimeError(f"{self.name}: copy {i} was stepped before a reset or after its episode ended; "
                                "reset it first (env.reset(), or a '_reset' mask for some copies)")
+        if self.action_repeat > 1:
+            reward = ts.reward
+            for _ in range(self.action_repeat - 1):
+                if ts.step_type is self._LAST:
+                    break
+                ts = env.step(action)
+                reward = reward + ts.reward
+            ts = ts._replace(reward=reward)
         observation = ts.observation
         for key, sl, _, flatten in self._layout:
             value = observation[key]
@@ -610,6 +629,7 @@ class DMControl(LoopedEnv):
         self._envs[i].task._random = np.random.RandomState(seed)
 
     def __repr__(self) -> str:
+        repeat = f", action_repeat={self.action_repeat}" if self.action_repeat > 1 else ""
         return (f"DMControl(task={self.name!r}, batch_size={tuple(self.batch_size)}, "
                 f"observation={self._obs_dim}, action={tuple(self._action_spec_1.shape)}, "
-                f"episode_steps={self._episode_steps})")
+                f"episode_steps={self._episode_steps}{repeat})")

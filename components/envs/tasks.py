@@ -222,8 +222,8 @@ def make_env(task: str, batch_size: Sequence[int] | int = (), *, seed: int | Non
         max_steps: time limit per episode (truncation); default: the task's own (among the finite
             MDPs only ``double-bandit`` has one, 100 steps; gymnasium's ``max_episode_steps``;
             dm-control's time limit, 1000 steps for most tasks).
-        **kwargs: passed on to :class:`~components.envs.dm_control.DMControl` (``task_kwargs``,
-            ``environment_kwargs``, ``device``) or :class:`~components.envs.gym_classic.GymClassic`
+        **kwargs: passed on to :class:`~components.envs.dm_control.DMControl` (``action_repeat``,
+            ``task_kwargs``, ``environment_kwargs``, ``device``) or :class:`~components.envs.gym_classic.GymClassic`
             (``make_kwargs``, ``device``); finite MDPs take none.
 
     Raises:

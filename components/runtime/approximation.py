@@ -21,11 +21,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.data import Categorical
 from torchrl.envs import TransformedEnv
 
-from components.envs import JointActionDiscretizer, RBFFeatures, StateDiscretizer, TileCoder, estimate_ranges, make_env, task_kind
+from components.envs import (JointActionDiscretizer, RBFFeatures, StateDiscretizer, TileCoderGroups, estimate_ranges,
+                             make_env, task_kind)
 from components.envs.discretize import observation_bounds
 from components.modules import LinearQ
 
-__all__ = ["FEATURE_KINDS", "with_discrete_actions", "observation_ranges", "linear_q_network", "n_actions_of",
+__all__ = ["FEATURE_KINDS", "TILE_GROUPS", "tile_groups", "with_discrete_actions", "observation_ranges", "linear_q_network", "n_actions_of",
            "make_tabular_env", "CONTINUOUS_GAMMA"]
 
 CONTINUOUS_GAMMA = 0.99
@@ -33,6 +34,32 @@ CONTINUOUS_GAMMA = 0.99
 1000 steps) or take hundreds of steps: with γ = 1 a truncated episode's values would grow with its length."""
 
 FEATURE_KINDS = ("tiles", "rbf")
+
+TILE_GROUPS = ("full", "singles", "pairs")
+"""Which subsets of the observation's dimensions get tilings (:func:`tile_groups`)."""
+
+
+def tile_groups(n_dims: int, kind: str, tilings: int, tiles: int, max_features: int):
+    """The ``(dims, num_tilings, tiles_per_dim[, size])`` groups of a
+    :class:`~components.envs.TileCoderGroups` (Sutton & Barto, 2nd ed., §9.5.4):
+
+    * ``"full"``: one group, ``tilings`` tilings of ``tiles`` tiles over all ``n_dims`` dimensions;
+    * ``"singles"``: also ``tilings`` tilings over each dimension alone, with ``2 · tiles`` tiles (a 1-D
+      tiling is cheap, so it can be finer);
+    * ``"pairs"``: also ``tilings`` tilings of ``tiles`` x ``tiles`` over every pair of dimensions.
+
+    The full group is hashed into ``max_features`` features when it has more tiles than that.
+    """
+    if kind not in TILE_GROUPS:
+        raise ValueError(f"tile groups must be one of {', '.join(TILE_GROUPS)}, got {kind!r}")
+    exact = tilings * (tiles + 1) ** n_dims  # tiles_per_dim + 1 per dim: the offset tilings overhang
+    full = (tuple(range(n_dims)), tilings, tiles) + ((max_features,) if exact > max_features else ())
+    groups = [full]
+    if kind in ("singles", "pairs") and n_dims > 1:
+        groups += [((i,), tilings, 2 * tiles) for i in range(n_dims)]
+    if kind == "pairs" and n_dims > 2:
+        groups += [((i, j), tilings, tiles) for i in range(n_dims) for j in range(i + 1, n_dims)]
+    return groups
 
 
 def n_actions_of(env) -> int | None:
@@ -67,8 +94,8 @@ def observation_ranges(env, *, steps: int = 2000, quantiles=(0.01, 0.99), margin
 
 
 def linear_q_network(env, n_actions: int, runs: int, *, features: str = "tiles", low=None, high=None,
-                     tilings: int = 8, tiles: int = 8, rbf_centres: int = 5, init: float = 0.0,
-                     max_features: int = 65_536):
+                     tilings: int = 8, tiles: int = 8, groups: str = "full", rbf_centres: int = 5,
+                     init: float = 0.0, max_features: int = 65_536):
     """The value network ``observation → features → Q(s, ·)`` of a linear agent, one weight set per run.
 
     Args:
@@ -80,9 +107,11 @@ def linear_q_network(env, n_actions: int, runs: int, *, features: str = "tiles",
         low, high: observation ranges; default :func:`observation_ranges`.
         tilings, tiles: tile coding's number of tilings and tiles per dimension (the book's mountain car:
             8 tilings of 8 x 8).
+        groups: tile coding: which subsets of the dimensions get tilings, ``"full"``, ``"singles"`` or
+            ``"pairs"`` (:func:`tile_groups`).
         rbf_centres: RBF centres per dimension.
-        init: initial value of ``Q`` (for tile coding spread over the ``tilings`` active features; for RBF
-            the initial weight).
+        init: initial value of ``Q`` (for tile coding spread over the active features; for RBF the
+            initial weight).
         max_features: tile coding: where the tilings have more tiles than this (8 tilings of 9^5 tiles on
             cartpole's 5 dimensions: 472 392), the tiles are hashed into this many features, as Sutton's
             tiles3 does with its index hash table; mountain car's 648 are used as they are.
@@ -99,11 +128,9 @@ def linear_q_network(env, n_actions: int, runs: int, *, features: str = "tiles",
         # invert them), and the observation is the same.
         low, high = observation_ranges(env.base_env if isinstance(env, TransformedEnv) else env)
     if features == "tiles":
-        exact = tilings * (tiles + 1) ** len(low)  # tiles_per_dim + 1 per dim: the offset tilings overhang
-        coder = TileCoder(low, high, num_tilings=tilings, tiles_per_dim=tiles, output="indices",
-                          size=max_features if exact > max_features else None)
-        head = LinearQ(coder.n_features, n_actions, batch_shape=[runs], init=init / tilings, sparse=True,
-                       feature_key=coder.out_keys[0])
+        coder = TileCoderGroups(low, high, tile_groups(len(low), groups, tilings, tiles, max_features))
+        head = LinearQ(coder.n_features, n_actions, batch_shape=[runs], init=init / coder.num_tilings,
+                       sparse=True, feature_key=coder.out_keys[0])
     else:
         coder = RBFFeatures(low, high, num_centres=rbf_centres)
         head = LinearQ(coder.n_features, n_actions, batch_shape=[runs], init=init, feature_key=coder.out_keys[0])
