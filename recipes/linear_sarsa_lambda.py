@@ -34,6 +34,7 @@ from components.modules import EpsilonGreedyActor
 from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
 from components.runtime import BaseConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
+from components.runtime.evaluation import evaluate_policy
 from components.runtime.online import run_online_control
 from components.runtime.tables import format_table
 from components.runtime.video import record_episode
@@ -107,11 +108,15 @@ class Config(BaseConfig):
     action_repeat: int = 1
     """dm-control tasks: control steps per agent step (the action is repeated, rewards summed)."""
 
+    eval_episodes: int = 1
+    """After training, greedy episodes per run (no exploration) whose mean return the summary reports."""
+
     video: bool = False
     """dm-control tasks: after training, film one episode of run 0's greedy policy (last λ) as greedy_policy.gif."""
 
     def __post_init__(self):
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--tilings", self.tilings),
+                     ("--eval-episodes", self.eval_episodes),
                      ("--tiles", self.tiles), ("--max-steps", self.max_steps))
         if not self.lmbdas or any(not 0.0 <= x <= 1.0 for x in self.lmbdas):
             raise ValueError(f"--lmbdas must be values in [0, 1], got {list(self.lmbdas)}")
@@ -188,7 +193,7 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
     config = parse_config(config_class or Config, argv)
     seed_everything(config.seed)
     with RunDir.create(recipe, config) as run:
-        lengths, returns, results, weights, env_steps = {}, {}, {}, {}, 0
+        lengths, returns, results, weights, greedy, env_steps = {}, {}, {}, {}, {}, 0
         for lmbda in config.lmbdas:
             bar = run.progress(total=config.episodes, desc=f"λ = {lmbda:g} episodes", unit="ep")
             stats, head, env, policy = train(config, lmbda, bar)
@@ -203,6 +208,10 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
             results[f"mean_steps_per_episode_lambda_{lmbda:g}_se"] = standard_error(per_run_mean)
             last = returns[label][:, -min(10, returns[label].shape[1]):].mean(1)
             results[f"final_mean_return_lambda_{lmbda:g}"] = last.mean().item()
+            greedy[label] = evaluate_policy(env, policy, episodes=config.eval_episodes,
+                                            max_steps=config.max_steps or 100_000).mean(1)
+            results[f"greedy_return_lambda_{lmbda:g}"] = greedy[label].mean().item()
+            results[f"greedy_return_lambda_{lmbda:g}_se"] = standard_error(greedy[label])
 
         for k in range(config.episodes):
             run.log(episode=k + 1, **{f"steps_{label}": v[:, k].mean().item() for label, v in lengths.items()},
@@ -217,10 +226,11 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
         if config.video:
             print(f"video: {record_episode(env, policy, run.path / 'greedy_policy.gif', max_steps=config.max_steps or 1000)}")
 
-        rows = [[label, f"{v.mean(1).mean():.1f} ± {standard_error(v.mean(1)):.1f}", f"{v[:, -1].mean():.1f}"]
-                for label, v in lengths.items()]
-        print(f"\nsteps per episode, mean ± s.e. over {config.runs} runs ({config.task})")
-        print(format_table(rows, ["λ", f"averaged over {config.episodes} episodes", "last episode"]))
+        rows = [[label, f"{v.mean(1).mean():.1f} ± {standard_error(v.mean(1)):.1f}", f"{v[:, -1].mean():.1f}",
+                 f"{greedy[label].mean():.1f} ± {standard_error(greedy[label]):.1f}"] for label, v in lengths.items()]
+        print(f"\nsteps per episode and greedy return, mean ± s.e. over {config.runs} runs ({config.task})")
+        print(format_table(rows, ["λ", f"steps, averaged over {config.episodes} episodes", "steps, last episode",
+                                  f"greedy return ({config.eval_episodes} episode(s) per run)"]))
         print(f"(outputs in {run.path})")
         return run.write_summary(env_steps=env_steps, episodes=config.episodes * config.runs * len(config.lmbdas),
                                  runs=config.runs, lmbdas=list(config.lmbdas), alpha=config.alpha, **results)

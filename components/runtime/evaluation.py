@@ -1,0 +1,57 @@
+"""Greedy evaluation: the return of a trained policy's episodes without exploration.
+
+Training returns of an ε-greedy agent include its exploratory actions; what a policy *is worth* is the
+return of its greedy episodes. DQN-style benchmarks report this "evaluation return" (greedy or nearly so)
+at fixed numbers of env steps, and so do the kit's learning benchmarks. :func:`evaluate_policy` plays
+``episodes`` episodes in every copy of a batched env under ``ExplorationType.DETERMINISTIC`` (so the kit's
+:class:`~components.modules.EpsilonGreedyActor` acts greedily) and returns each copy's returns.
+"""
+
+from __future__ import annotations
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from components.runtime.threads import single_thread
+
+__all__ = ["evaluate_policy"]
+
+
+def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000) -> torch.Tensor:
+    """Returns ``[n_copies, episodes]`` of ``policy`` acting deterministically in the batched ``env``.
+
+    Every copy plays ``episodes`` complete episodes (copies that finish early are reset on their own
+    and wait once they have played their share). ``max_steps`` is a time limit on each round of
+    episodes, for a policy that never ends one (a greedy mountain-car policy that is stuck): an episode
+    still running then is cut there and its return so far counts.
+
+    Raises:
+        ValueError: ``episodes`` or ``max_steps`` below 1, or an env that is not batched (``batch_size=[n]``).
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+    if len(env.batch_size) != 1:
+        raise ValueError(f"env must be batched with batch_size=[n_copies], got {list(env.batch_size)}")
+    n = env.batch_size[0]
+    returns = torch.zeros(n, episodes, dtype=torch.float64)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), single_thread():
+        for k in range(episodes):
+            td = env.reset()
+            running = torch.ones(n, dtype=torch.bool)
+            for _ in range(max_steps):
+                td = env.step(policy(td))
+                reward = td.get(("next", "reward")).reshape(n).double()
+                returns[:, k] += torch.where(running, reward, torch.zeros_like(reward))
+                running &= ~td.get(("next", "done")).reshape(n)
+                if not running.any():
+                    break
+                root = td.get("next").exclude("reward")
+                done = td.get(("next", "done")).reshape(n)
+                if done.any():  # a finished copy restarts (its steps no longer count) so the batch can go on
+                    # The root goes along: a stateless env (the finite MDPs) keeps the other copies' states from it.
+                    reset = env.reset(root.clone(False).set("_reset", done.unsqueeze(-1)))
+                    root = root.update(reset.select(*[key for key in reset.keys() if key in root.keys()]))
+                td = root
+    return returns
