@@ -10,9 +10,9 @@ representations")::
 with the features f of tile coding (default) or radial basis functions over the observation. It is
 linear_sarsa_lambda with the Q-learning target and λ = 0: the same loss, head and loop::
 
-    python -m recipes approx_q_learning                                      # mountain car
-    python -m recipes approx_q_learning --features rbf --alpha 0.2
-    python -m recipes approx_q_learning --task cartpole-balance --episodes 5 --epsilon 0.05
+    python -m recipes approx_q_learning                                      # cartpole-balance (its preset)
+    python -m recipes approx_q_learning --task mountain-car
+    python -m recipes approx_q_learning --task mountain-car --features rbf --alpha 0.2
 """
 
 from __future__ import annotations

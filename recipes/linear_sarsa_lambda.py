@@ -4,21 +4,27 @@ The lectures' approximate Q-learning writes Q as a weighted sum of features and 
 them (note 001 "Approximate Q-learning", note 004 "Function approximation"); with traces every recently
 active feature shares the TD error (S&B §12.7, the book's Figure 12.10 on mountain car)::
 
-    Q(s, a) = w_aᵀ φ(s)                            φ: 8 tilings of 8 x 8 tiles over the observation
+    Q(s, a) = w_aᵀ φ(s)                            φ: the active tiles of several tilings of the observation
     δ ← R + γ Q(S', A') − Q(S, A)                  (--target q_learning: R + γ max_a Q(S', a) − Q(S, A))
     e ← γλ e + ∇_w Q(S, A)                         (--trace replacing: the active features' traces = 1)
     w ← w + α δ e
 
-The same TDControlLoss, ε-greedy actor and EligibilityTraceUpdater as the tabular SARSA(λ), over a
-LinearQ head instead of a table (with one-hot features the two give identical numbers). Actions of
+The same TDControlLoss, ε-greedy actor and trace updater as the tabular SARSA(λ), over a LinearQ head
+instead of a table (with one-hot features the two give identical numbers); the traces are kept only
+where they are non-zero (SparseTraceUpdater, the same numbers as the dense updater). Actions of
 continuous-action tasks are discretized, bounds included (--action-bins 3: {−1, 0, +1} per dimension).
-α is given per tiling, as the book does: the step size is α / tilings. Several λ values run one after
-the other; the plot shows steps per episode (log scale) against episodes, mean ± s.e. over runs::
+α is given per active tile, as the book does: the step size is α / (active tiles). Several λ values run
+one after the other; the plots show the return and the steps per episode against episodes, mean ± s.e.
+over runs, and the summary gives the greedy policy's return after training.
 
-    python -m recipes linear_sarsa_lambda                                   # mountain car, λ = 0 and 0.9
-    python -m recipes linear_sarsa_lambda --episodes 50 --lmbdas 0 0.68 0.84 0.92 0.96   # Figure 12.10, one α
-    python -m recipes linear_sarsa_lambda --lmbdas 0 --alpha 0.5 --episodes 500 --runs 100   # Figure 10.2
-    python -m recipes linear_sarsa_lambda --task cartpole-balance --episodes 5 --epsilon 0.05 --video
+Fields left unset take the task's preset (PRESETS below): the book's settings on mountain car; on
+dm-control action repeat 4, optimistic Q and tilings over single dimensions and pairs as well::
+
+    python -m recipes linear_sarsa_lambda                                   # cartpole-balance, λ = 0.9
+    python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
+    python -m recipes linear_sarsa_lambda --task mountain-car               # the book's Example 10.1, λ = 0 and 0.9
+    python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50 --lmbdas 0 0.68 0.84 0.92 0.96  # Fig. 12.10
+    python -m recipes linear_sarsa_lambda --task mountain-car --lmbdas 0 --episodes 500 --runs 100          # Fig. 10.2
 """
 
 from __future__ import annotations
@@ -40,15 +46,43 @@ from components.runtime.tables import format_table
 from components.runtime.video import record_episode
 
 
+#: The settings a field takes when the command line leaves it unset, per task (as RL Zoo keeps tuned
+#: hyperparameters per environment). Mountain car gets the book's (§10.1, §12.7); dm-control tasks get
+#: action repeat, optimism and tilings over pairs of dimensions; cartpole-balance also narrows the tile
+#: ranges to where balancing happens (cart within ±1.5, pole within ±0.4 of upright by its sine,
+#: velocities ±2 and ±3): outside them the edge tiles stand for "fallen", and the tiles inside are fine
+#: enough to tell pushing left from right. These settings are measured in benchmarks/dm_control_learning.py.
+PRESETS = {
+    "mountain-car": dict(lmbdas=(0.0, 0.9), epsilon=0.0, episodes=30, runs=10, gamma=1.0, tile_groups="full",
+                         max_steps=5000, action_repeat=1),
+    "dm_control": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs",
+                       action_repeat=4),
+    "gym": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs", action_repeat=1),
+    "cartpole-balance": dict(episodes=150, observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0),
+                             observation_high=(1.5, 1.0, 0.4, 2.0, 3.0)),
+}
+
+
+def preset(task: str) -> dict:
+    """The preset settings of ``task``: those of its kind (mountain car, gymnasium, dm-control), updated
+    with the task's own entry of :data:`PRESETS`."""
+    kind = task_kind(task)
+    settings = dict(PRESETS["mountain-car" if kind == "mountain_car" else kind]) if kind != "finite" else {}
+    settings.update(PRESETS.get(task, {}))
+    return settings
+
+
 @dataclasses.dataclass
 class Config(BaseConfig):
     """Linear SARSA(λ) (or Watkins's Q(λ)) on tile-coded features, for one or several λ."""
 
-    task: str = "mountain-car"
-    """Task: mountain-car (the book's, Example 10.1), a gymnasium classic-control id, or a dm-control task."""
+    task: str = "cartpole-balance"
+    """Task: a dm-control task (cartpole-balance, cartpole-swingup, ...), mountain-car (the book's,
+    Example 10.1) or a gymnasium classic-control id. Fields left unset take the task's preset (PRESETS)."""
 
-    lmbdas: tuple[float, ...] = (0.0, 0.9)
-    """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2)."""
+    lmbdas: tuple[float, ...] | None = None
+    """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2). Preset: 0 and
+    0.9 on mountain car, 0.9 elsewhere."""
 
     target: str = "sarsa"
     """sarsa (SARSA(λ)) or q_learning (Watkins's Q(λ): traces cut after exploratory actions)."""
@@ -57,23 +91,26 @@ class Config(BaseConfig):
     """Eligibility trace: replacing (the book's choice for Figure 12.10) or accumulating."""
 
     alpha: float = 0.5
-    """Step size times the number of tilings (the book's α·8 axis): the step size is alpha / tilings."""
+    """Step size times the number of active tiles (the book's α·8 axis): the step size is alpha / tiles."""
 
-    epsilon: float = 0.0
-    """ε of the ε-greedy behaviour; 0 with Q initialised to 0 explores by optimism when rewards are −1."""
+    epsilon: float | None = None
+    """ε of the ε-greedy behaviour. Preset: 0 on mountain car (Q = 0 is optimistic when rewards are −1),
+    0.05 elsewhere."""
 
-    episodes: int = 30
-    """Budget: episodes per run (the book's Figure 12.10 averages the first 50)."""
+    episodes: int | None = None
+    """Budget: episodes per run. Preset: 30 on mountain car (the book's Figure 12.10 averages the first
+    50), 150 on cartpole-balance, 100 elsewhere."""
 
-    runs: int = 10
-    """Independent runs, stepped as one batch."""
+    runs: int | None = None
+    """Independent runs, stepped as one batch. Preset: 10 on mountain car, 4 elsewhere."""
 
-    gamma: float = 1.0
-    """Discount."""
+    gamma: float | None = None
+    """Discount. Preset: 1 on mountain car (episodic, −1 per step), 0.99 elsewhere."""
 
-    init: float = 0.0
-    """Initial Q(s, a) of every state and action. Optimism drives exploration: with rewards of −1 (mountain
-    car) 0 is optimistic; with rewards in [0, 1] (dm-control) 1 / (1 − γ) is."""
+    init: float | None = None
+    """Initial Q(s, a) of every state and action. Optimism drives exploration. Preset: 0 on mountain car
+    (optimistic when rewards are −1); on dm-control action_repeat / (1 − γ), the largest possible return
+    (rewards lie in [0, 1] per control step); 0 on gymnasium tasks."""
 
     features: str = "tiles"
     """Features: tiles (tile coding) or rbf (Gaussian radial basis functions)."""
@@ -84,13 +121,14 @@ class Config(BaseConfig):
     tiles: int = 8
     """Tile coding: tiles per observation dimension."""
 
-    tile_groups: str = "full"
+    tile_groups: str | None = None
     """Tile coding over which subsets of the dimensions: full (one tiling of all), singles (also each
-    dimension alone, 2·tiles tiles), pairs (also every pair). α is divided by all active tiles."""
+    dimension alone, 2·tiles tiles), pairs (also every pair). α is divided by all active tiles. Preset:
+    full on mountain car (the book's 8 tilings of 8 x 8), pairs elsewhere."""
 
     observation_low: tuple[float, ...] | None = None
-    """Lower ends of the feature ranges, one per observation dimension (default: the spec's bounds, else
-    measured on random rollouts). Values outside are clipped into the edge tiles."""
+    """Lower ends of the feature ranges, one per observation dimension (default: the task's preset, else
+    the spec's bounds, else measured on random rollouts). Values outside are clipped into the edge tiles."""
 
     observation_high: tuple[float, ...] | None = None
     """Upper ends of the feature ranges (given together with --observation-low)."""
@@ -102,11 +140,13 @@ class Config(BaseConfig):
     """sparse: keep traces only where they are non-zero (tile coding; much faster with many features);
     dense: one trace per weight (EligibilityTraceUpdater; RBF features always use it). Same numbers."""
 
-    max_steps: int | None = 5000
-    """Time limit per episode (truncation); None: the task's own (mountain car has none)."""
+    max_steps: int | None = None
+    """Time limit per episode in agent steps (truncation). Preset: 5000 on mountain car (which has none);
+    elsewhere the task's own (dm-control: 1000 control steps)."""
 
-    action_repeat: int = 1
-    """dm-control tasks: control steps per agent step (the action is repeated, rewards summed)."""
+    action_repeat: int | None = None
+    """dm-control tasks: control steps per agent step (the action is repeated, rewards summed). Preset: 4
+    (at 100 Hz the effect of one action is too small for Q to tell actions apart); 1 elsewhere."""
 
     eval_episodes: int = 1
     """After training, greedy episodes per run (no exploration) whose mean return the summary reports."""
@@ -115,9 +155,18 @@ class Config(BaseConfig):
     """dm-control tasks: after training, film one episode of run 0's greedy policy (last λ) as greedy_policy.gif."""
 
     def __post_init__(self):
+        if task_kind(self.task) == "finite":  # (an unknown task fails in task_kind, naming the known ones)
+            raise ValueError(f"--task {self.task!r} is a finite MDP; the linear recipes tile continuous "
+                             "observations (mountain-car, gymnasium or dm-control tasks). On finite MDPs use "
+                             "sarsa_lambda or q_learning (a table is LinearQ over one-hot features)")
+        for name, value in preset(self.task).items():  # what the command line left unset
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        if self.init is None:
+            self.init = self.action_repeat / (1.0 - self.gamma) if self.gamma < 1.0 and task_kind(self.task) == "dm_control" else 0.0
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--tilings", self.tilings),
                      ("--eval-episodes", self.eval_episodes),
-                     ("--tiles", self.tiles), ("--max-steps", self.max_steps))
+                     ("--tiles", self.tiles), ("--max-steps", self.max_steps), ("--action-repeat", self.action_repeat))
         if not self.lmbdas or any(not 0.0 <= x <= 1.0 for x in self.lmbdas):
             raise ValueError(f"--lmbdas must be values in [0, 1], got {list(self.lmbdas)}")
         if self.target not in ("sarsa", "q_learning"):
@@ -149,7 +198,6 @@ class Config(BaseConfig):
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"--gamma must lie in [0, 1], got {self.gamma}")
         task_kind(self.task)  # an unknown task fails here, naming the known ones
-        check_counts(("--action-repeat", self.action_repeat))
         if self.action_repeat != 1 and task_kind(self.task) != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
         if self.video and task_kind(self.task) != "dm_control":
@@ -232,7 +280,10 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
         print(format_table(rows, ["λ", f"steps, averaged over {config.episodes} episodes", "steps, last episode",
                                   f"greedy return ({config.eval_episodes} episode(s) per run)"]))
         print(f"(outputs in {run.path})")
-        return run.write_summary(env_steps=env_steps, episodes=config.episodes * config.runs * len(config.lmbdas),
+        # env steps count the simulator's control steps (dm-control's convention: an action repeated 4
+        # times is 4 env steps); agent steps count decisions.
+        return run.write_summary(env_steps=env_steps * config.action_repeat, agent_steps=env_steps,
+                                 action_repeat=config.action_repeat, episodes=config.episodes * config.runs * len(config.lmbdas),
                                  runs=config.runs, lmbdas=list(config.lmbdas), alpha=config.alpha, **results)
 
 

@@ -24,6 +24,7 @@ from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probab
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
 from components.runtime import RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import make_tabular_env
+from components.runtime.evaluation import evaluate_policy
 from components.runtime.online import run_online_control
 from components.runtime.video import record_episode
 from components.runtime.reporting import report_solution
@@ -79,7 +80,7 @@ def train(config: Config):
     Returns ``(env, q_table, stats)``.
     """
     env = make_tabular_env(config.task, [config.runs], seed=config.seed, state_bins=config.state_bins,
-                           action_bins=config.action_bins)
+                           action_bins=config.action_bins, action_repeat=config.action_repeat)
     gamma = env.gamma if config.gamma is None else config.gamma
     q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init)
     actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
@@ -99,17 +100,18 @@ def run(config: Config, recipe: str) -> dict:
         stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
                                    n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
         label = config.target if config.n_steps == 1 else f"{config.n_steps}-step {config.target}"
-        summary = report_control(run_dir, config, stats, q_table, label)
+        summary = report_control(run_dir, config, stats, q_table, label, env=env, actor=actor)
         if config.video:
             print(f"video: {record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / 'greedy_policy.gif')}")
         summary.update(target=config.target, n_steps=config.n_steps)
         return run_dir.write_summary(**summary)
 
 
-def report_control(run_dir, config, stats, q_table, label: str) -> dict:
+def report_control(run_dir, config, stats, q_table, label: str, *, env=None, actor=None) -> dict:
     """What every tabular control recipe shows at the end: one metrics row per episode index, the
     return curve and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers
-    (returned, not yet written)."""
+    (returned, not yet written). On a continuous task (which has a time limit) with ``env`` and
+    ``actor`` given, also the greedy policy's return, one episode per run."""
     returns = stats.completed_returns()
     lengths = stats.lengths[:, : returns.shape[1]]
     steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
@@ -130,11 +132,18 @@ def report_control(run_dir, config, stats, q_table, label: str) -> dict:
     last = returns[:, -min(100, returns.shape[1]):].mean(1)  # per-run mean of the last (up to) 100 episodes
     total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
     summary = dict(
-        env_steps=stats.steps * config.runs, episodes=stats.total_episodes, runs=config.runs,
+        # env steps: the simulator's control steps (with --action-repeat k, k per agent step)
+        env_steps=stats.steps * config.runs * config.action_repeat, agent_steps=stats.steps * config.runs,
+        episodes=stats.total_episodes, runs=config.runs,
         final_mean_return=last.mean().item(), final_mean_return_se=standard_error(last),
         time_steps_mean=total_steps.mean().item(), time_steps_se=standard_error(total_steps),
         episodes_in_first_8000_steps=(steps_so_far <= 8000).sum(1).double().mean().item(),
     )
+    if env is not None and task_kind(config.task) != "finite":
+        greedy = evaluate_policy(env, TensorDictSequential(q_table, actor), max_steps=100_000).mean(1)
+        summary.update(greedy_return=greedy.mean().item(), greedy_return_se=standard_error(greedy))
+        print(f"greedy policy's return (one episode per run): {summary['greedy_return']:.1f} "
+              f"± {summary['greedy_return_se']:.1f}")
     print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f} "
           f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
           f"{summary['episodes_in_first_8000_steps']:.1f}")

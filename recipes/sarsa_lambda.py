@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> dict:
         bar = run_dir.progress(total=config.episodes, desc=f"{name} episodes", unit="ep")
         stats = run_online_control(env, q_table, actor, loss, None, episodes=config.episodes, progress=bar,
                                    max_steps=config.max_steps, after_update=apply_traces, choose_next_first=True)
-        summary = report_control(run_dir, config, stats, q_table, f"{name}, λ={config.lmbda}, {config.trace}")
+        summary = report_control(run_dir, config, stats, q_table, f"{name}, λ={config.lmbda}, {config.trace}",
+                                 env=env, actor=actor)
         if config.video:
             print(f"video: {record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / 'greedy_policy.gif')}")
         summary.update(target=config.target, lmbda=config.lmbda, trace=config.trace)

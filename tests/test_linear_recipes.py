@@ -15,7 +15,8 @@ TINY = ["--episodes", "2", "--runs", "2", "--max-steps", "200", "--no-progress"]
 
 
 def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path):
-    summary = run_recipe("linear_sarsa_lambda", TINY + ["--lmbdas", "0", "0.9", "--out", str(tmp_path)])
+    summary = run_recipe("linear_sarsa_lambda", TINY + ["--task", "mountain-car", "--lmbdas", "0", "0.9",
+                                                        "--out", str(tmp_path)])
     assert json.loads((tmp_path / "summary.json").read_text()) == summary and summary["status"] == "finished"
     assert summary["task"] == "mountain-car" and summary["episodes"] == 2 * 2 * 2
     for lmbda in ("0", "0.9"):
@@ -27,7 +28,8 @@ def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path):
 
 
 def test_approx_q_learning_is_the_q_learning_target_with_rbf_features(tmp_path):
-    summary = run_recipe("approx_q_learning", TINY + ["--features", "rbf", "--alpha", "0.1", "--out", str(tmp_path)])
+    summary = run_recipe("approx_q_learning", TINY + ["--task", "mountain-car", "--features", "rbf", "--alpha", "0.1",
+                                                      "--out", str(tmp_path)])
     config = json.loads((tmp_path / "config.json").read_text())
     assert summary["recipe"] == "approx_q_learning" and config["target"] == "q_learning"
     assert summary["lmbdas"] == [0.0]
@@ -80,7 +82,8 @@ def test_tile_coded_sarsa_lambda_on_mountain_car_reproduces_the_books_ordering(t
     # λ = 0: 284.2 ± 1.2 (seed 0), 283.1 ± 1.3 (seed 1); λ = 0.9: 211.2 ± 2.6, 214.6 ± 3.5. The book's
     # Figure 12.10 (first 50 episodes, 100 runs) has the same ordering at this α: λ near 0.9 needs far fewer
     # steps than λ = 0. Tolerances: ~4 standard errors of the 10-run means around the measured values.
-    summary = run_recipe("linear_sarsa_lambda", ["--episodes", "50", "--out", str(tmp_path), "--no-progress"])
+    summary = run_recipe("linear_sarsa_lambda", ["--task", "mountain-car", "--episodes", "50", "--out", str(tmp_path),
+                                                 "--no-progress"])
     one_step, traces = summary["mean_steps_per_episode_lambda_0"], summary["mean_steps_per_episode_lambda_0.9"]
     assert one_step == pytest.approx(283.6, abs=6), one_step
     assert traces == pytest.approx(213.0, abs=13), traces
@@ -127,7 +130,8 @@ def test_video_of_the_greedy_policy_on_a_dm_control_task(tmp_path, capsys):
     assert 15 <= video.n_frames <= 20 and video.size == (320, 240)  # every 2nd of 40 steps (identical ones fold)
     assert not list(tmp_path.glob("*.partial"))
     with pytest.raises(SystemExit) as exit_info:
-        run_recipe("linear_sarsa_lambda", ["--video", "--out", str(tmp_path / "x"), "--no-progress"])
+        run_recipe("linear_sarsa_lambda", ["--task", "mountain-car", "--video", "--out", str(tmp_path / "x"),
+                                           "--no-progress"])
     assert exit_info.value.code == 2 and "--video needs a dm-control task" in capsys.readouterr().err
 
 
@@ -141,3 +145,27 @@ def test_tabular_recipes_film_the_greedy_policy_on_dm_control(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         run_recipe("sarsa", ["--task", "cliff-walking", "--video", "--out", str(tmp_path / "x"), "--no-progress"])
     assert exit_info.value.code == 2 and "--video needs a dm-control task" in capsys.readouterr().err
+
+
+def test_presets_fill_what_the_command_line_leaves_unset():
+    from recipes.linear_sarsa_lambda import Config
+
+    balance = Config(task="cartpole-balance")
+    assert (balance.gamma, balance.epsilon, balance.action_repeat, balance.tile_groups) == (0.99, 0.05, 4, "pairs")
+    assert balance.init == pytest.approx(4 / (1 - 0.99))  # the largest return: optimism
+    assert balance.observation_low == (-1.5, -1.0, -0.4, -2.0, -3.0) and balance.max_steps is None
+    swingup = Config(task="cartpole-swingup")
+    assert swingup.observation_low is None and swingup.episodes == 100  # ranges measured, the generic budget
+    car = Config(task="mountain-car")
+    assert (car.gamma, car.epsilon, car.init, car.max_steps, car.tile_groups, car.lmbdas) == (
+        1.0, 0.0, 0.0, 5000, "full", (0.0, 0.9))
+    mine = Config(task="cartpole-balance", gamma=0.9, action_repeat=2, init=1.0, tile_groups="full")
+    assert (mine.gamma, mine.action_repeat, mine.init, mine.tile_groups) == (0.9, 2, 1.0, "full")
+    assert Config(task="cartpole-balance", gamma=0.9, action_repeat=2).init == pytest.approx(20.0)
+    with pytest.raises(ValueError, match="--action-repeat"):
+        Config(task="mountain-car", action_repeat=4)
+    with pytest.raises(ValueError, match="finite MDP"):
+        Config(task="gridworld-4x3")
+    with pytest.raises(ValueError, match="5 values"):
+        from recipes.linear_sarsa_lambda import train
+        train(Config(task="cartpole-balance", observation_low=(0.0,), observation_high=(1.0,), episodes=1, runs=1), 0.9)

@@ -138,7 +138,7 @@ def linear_q_network(env, n_actions: int, runs: int, *, features: str = "tiles",
 
 
 def make_tabular_env(task: str, batch_size, *, seed: int = 0, state_bins: int = 6, action_bins: int = 3,
-                     max_steps: int | None = None):
+                     max_steps: int | None = None, action_repeat: int = 1):
     """A task as a tabular agent sees it: integer states and actions, and ``n_states``, ``n_actions``, ``gamma``.
 
     A finite-MDP task is returned as :func:`~components.envs.make_env` builds it. Any other task (mountain
@@ -146,10 +146,12 @@ def make_tabular_env(task: str, batch_size, *, seed: int = 0, state_bins: int = 
     (``action_bins`` per dimension, the bounds included), and the observation by a
     :class:`~components.envs.StateDiscretizer` with ``state_bins`` uniform cells per dimension over
     :func:`observation_ranges` (values outside are clipped into the edge cells). So a Q-table of
-    ``state_bins^d`` states learns on cartpole; the attributes ``n_states``, ``n_actions`` and ``gamma``
+    ``state_bins^d`` states learns on cartpole (``action_repeat``: dm-control's, see
+    :class:`~components.envs.DMControl`); the attributes ``n_states``, ``n_actions`` and ``gamma``
     (:data:`CONTINUOUS_GAMMA`) are set on the returned env as the finite MDPs have them.
     """
-    env = make_env(task, batch_size=batch_size, seed=seed, max_steps=max_steps)
+    env = make_env(task, batch_size=batch_size, seed=seed, max_steps=max_steps,
+                   **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
     if task_kind(task) == "finite":
         return env
     if isinstance(state_bins, bool) or not isinstance(state_bins, int) or state_bins < 1:

@@ -77,6 +77,9 @@ class TabularTaskConfig(FiniteTaskConfig):
     action_bins: int = 3
     """Continuous actions only: values per action dimension, the bounds included (3: {low, middle, high})."""
 
+    action_repeat: int = 1
+    """dm-control tasks only: control steps per agent step (the action is repeated, the rewards summed)."""
+
     video: bool = False
     """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
 
@@ -95,6 +98,10 @@ class TabularTaskConfig(FiniteTaskConfig):
             raise ValueError(f"--state-bins must be at least 1, got {self.state_bins}")
         if self.action_bins < 2:
             raise ValueError(f"--action-bins must be at least 2 (the two bounds), got {self.action_bins}")
+        if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) or self.action_repeat < 1:
+            raise ValueError(f"--action-repeat must be a positive integer, got {self.action_repeat!r}")
+        if self.action_repeat != 1 and kind != "dm_control":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
 
 
 @dataclasses.dataclass
