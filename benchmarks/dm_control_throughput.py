@@ -15,6 +15,8 @@ environment (``batch_size=()``) unless said otherwise:
 * ``kit step loop``: ``env.fast_rand_action(td); td, td_ = env.step_and_maybe_reset(td)`` per step -- the
   per-step API that TorchRL's generic rollout (with a policy) and collectors use; ``batch of 8``: the
   same with ``batch_size=[8]`` (one call steps 8 copies; steps/s counts env steps);
+* ``kit step loop, action repeat 4``: the same with ``DMControl(task, action_repeat=4)``, the setting of
+  the linear agents' preset: one call runs 4 control steps with one action (4 env steps);
 * ``kit Collector``: ``torchrl.collectors.Collector(env, None, frames_per_batch=steps)`` one batch
   (its ``RandomPolicy`` and per-step bookkeeping included);
 * ``TorchRL DMControlEnv rollout``: ``torchrl.envs.DMControlEnv(domain, task).rollout(steps, break_when_any_done=False)``;
@@ -81,8 +83,9 @@ def kit_rollout(env, steps: int):
 
 
 def kit_step_loop(env, steps: int):
-    """``steps`` env steps of the per-step API (``steps / n`` calls for a batch of ``n`` copies)."""
-    calls = steps // max(env.batch_size.numel(), 1)
+    """``steps`` env steps of the per-step API (``steps / n`` calls for a batch of ``n`` copies, ``steps / k``
+    with ``action_repeat=k``: each call then runs k control steps, which count as k env steps)."""
+    calls = steps // (max(env.batch_size.numel(), 1) * getattr(env, "action_repeat", 1))
 
     def run():
         td = env.reset()
@@ -146,6 +149,7 @@ def main(argv=None) -> None:
             "kit rollout": kit_rollout(DMControl(task), steps),
             "kit step loop": kit_step_loop(DMControl(task), steps),
             "kit step loop, batch of 8": kit_step_loop(DMControl(task, [8]), steps),
+            "kit step loop, action repeat 4": kit_step_loop(DMControl(task, action_repeat=4), steps),
         }
         if not args.no_collector:
             methods["kit Collector"] = collector(DMControl(task), steps)

@@ -12,14 +12,19 @@ from components.planning import value_iteration
 from components.runtime.evaluation import evaluate_policy
 
 
+def optimal_policy(env, runs: int, epsilon: float):
+    """An ε-greedy actor over Q* (from value iteration) for each of ``runs`` copies; also returns V*."""
+    result = value_iteration(env.model, tol=1e-10)
+    table = QTable(env.n_states, env.n_actions, batch_shape=[runs])
+    with torch.no_grad():
+        table.table.copy_(result.q_values.float().expand(runs, *result.q_values.shape))
+    return TensorDictSequential(table, EpsilonGreedyActor(env.n_actions, epsilon, [runs])), result.values
+
+
 def test_greedy_policy_of_the_optimal_q_earns_the_optimal_value_on_a_deterministic_grid():
     env = make_env("cliff-walking", batch_size=[3], seed=0)
-    q_star = value_iteration(env.model, tol=1e-10).q_values.float()
-    table = QTable(env.n_states, env.n_actions, batch_shape=[3])
-    with torch.no_grad():
-        table.table.copy_(q_star.expand(3, *q_star.shape))
-    actor = EpsilonGreedyActor(env.n_actions, 1.0, [3])  # ε = 1 in training; evaluation is greedy anyway
-    returns = evaluate_policy(env, TensorDictSequential(table, actor), episodes=2)
+    policy, _ = optimal_policy(env, 3, epsilon=1.0)  # ε = 1 in training; evaluation is greedy anyway
+    returns = evaluate_policy(env, policy, episodes=2)
     assert returns.shape == (3, 2)
     assert torch.allclose(returns, torch.full((3, 2), -13.0, dtype=torch.float64))  # the cliff's optimal path
 
@@ -28,12 +33,7 @@ def test_copies_that_finish_early_wait_for_the_others():
     # The 4x3 grid is stochastic: copies reach a terminal after different numbers of steps. Each return
     # must be one whole episode: a terminal reward (+1 or -1) plus -0.04 per earlier step, nothing more.
     env = make_env("gridworld-4x3", batch_size=[16], seed=1)
-    q_star = value_iteration(env.model, tol=1e-10).q_values.float()
-    table = QTable(env.n_states, env.n_actions, batch_shape=[16])
-    with torch.no_grad():
-        table.table.copy_(q_star.expand(16, *q_star.shape))
-    returns = evaluate_policy(env, TensorDictSequential(table, EpsilonGreedyActor(env.n_actions, 0.5, [16])),
-                              episodes=2)
+    returns = evaluate_policy(env, optimal_policy(env, 16, epsilon=0.5)[0], episodes=2)
     living_steps = torch.minimum((1 - returns) / 0.04, (-1 - returns).abs() / 0.04)
     assert torch.allclose(living_steps, living_steps.round(), atol=1e-3)
     assert len(set(living_steps.round().flatten().tolist())) > 1  # the copies did finish at different times
@@ -43,15 +43,11 @@ def test_mean_greedy_return_is_the_optimal_value_of_the_start_state():
     """Rewards after a copy's episode ended, or a lost episode, would bias the mean away from V*(start)."""
     runs, episodes = 200, 5
     env = make_env("gridworld-4x3", batch_size=[runs], seed=2)
-    result = value_iteration(env.model, tol=1e-10)
-    table = QTable(env.n_states, env.n_actions, batch_shape=[runs])
-    with torch.no_grad():
-        table.table.copy_(result.q_values.float().expand(runs, *result.q_values.shape))
-    returns = evaluate_policy(env, TensorDictSequential(table, EpsilonGreedyActor(env.n_actions, 0.0, [runs])),
-                              episodes=episodes)
+    policy, values = optimal_policy(env, runs, epsilon=0.0)
+    returns = evaluate_policy(env, policy, episodes=episodes)
     start = int(env.model.initial.argmax())
     standard_error = returns.std() / (runs * episodes) ** 0.5
-    assert abs(returns.mean() - result.values[start]) < 4 * standard_error
+    assert abs(returns.mean() - values[start]) < 4 * standard_error
 
 
 def test_a_policy_that_never_finishes_is_cut_at_max_steps():

@@ -40,7 +40,9 @@ def test_linear_recipes_run_on_dm_control_and_gymnasium_tasks(tmp_path, task):
     summary = run_recipe("linear_sarsa_lambda", ["--task", task, "--episodes", "1", "--runs", "2", "--max-steps", "30",
                                                  "--lmbdas", "0.5", "--epsilon", "0.1", "--no-progress",
                                                  "--out", str(tmp_path)])
-    assert summary["task"] == task and summary["env_steps"] >= 2 * 30 - 2
+    assert summary["task"] == task and summary["agent_steps"] >= 2 * 30 - 2
+    repeat = 4 if task == "cartpole-balance" else 1  # the dm-control preset repeats each action 4 times
+    assert summary["action_repeat"] == repeat and summary["env_steps"] == repeat * summary["agent_steps"]
     weights = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["weights"]["λ = 0.5"]
     n_actions = 3  # cartpole: one action dimension in 3 bins {−1, 0, +1}; MountainCar-v0: 3 actions
     assert weights.shape[0] == 2 and weights.shape[-1] == n_actions
@@ -169,3 +171,16 @@ def test_presets_fill_what_the_command_line_leaves_unset():
     with pytest.raises(ValueError, match="5 values"):
         from recipes.linear_sarsa_lambda import train
         train(Config(task="cartpole-balance", observation_low=(0.0,), observation_high=(1.0,), episodes=1, runs=1), 0.9)
+
+
+@pytest.mark.slow
+def test_linear_sarsa_lambda_balances_the_cartpole_with_its_preset(tmp_path):
+    # The target: >= 900 on cartpole-balance for the linear agent. `python -m recipes
+    # linear_sarsa_lambda --runs 2` (the preset: 300 episodes of 1000 env steps, action repeat 4,
+    # Q0 = 400, tilings over all dimensions, each one and each pair, α = 0.5 / 128, λ = 0.9, ε = 0.05)
+    # measured a greedy return of 935 ± 4 (seed 0, 2 runs); benchmarks/dm_control_learning.py gives the
+    # 4-run numbers. A random policy earns 223 with the same action repeat.
+    summary = run_recipe("linear_sarsa_lambda", ["--runs", "2", "--out", str(tmp_path), "--no-progress"])
+    assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 300 * 1000 * 2
+    assert summary["greedy_return_lambda_0.9"] >= 900, summary["greedy_return_lambda_0.9"]
+    assert summary["final_mean_return_lambda_0.9"] > 700  # ε-greedy training returns, far above random

@@ -98,7 +98,7 @@ for other in [(-0.5, 0.0), (-0.48, 0.001), (-0.4, 0.005), (0.2, 0.05)]:
 
 from recipes import linear_sarsa_lambda
 
-config = linear_sarsa_lambda.Config(episodes=20, runs=5, progress=False)
+config = linear_sarsa_lambda.Config(task="mountain-car", episodes=20, runs=5, progress=False)
 curves, networks = {}, {}
 for lmbda in (0.0, 0.9):
     stats, car_head, _, policy = linear_sarsa_lambda.train(config, lmbda)
@@ -116,7 +116,7 @@ fig.axes[0].set_yscale("log")
 # %%
 # The first episode is long -- the car has to discover that rocking back and forth is the way out --
 # and traces shorten the learning: the −1s of a long episode reach every recently active tile at once.
-# (``python -m recipes linear_sarsa_lambda --episodes 50`` measures 284 steps per episode over the first
+# (``python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50`` measures 284 steps per episode over the first
 # 50 episodes for λ = 0 and 211 for λ = 0.9, 10 runs; the book's Figure 12.10 shows the same ordering.)
 #
 # What has been learned is best seen as the book draws it (Figure 10.1): the cost-to-go
@@ -171,13 +171,45 @@ ax.set_title("cartpole-balance, rendered headless (EGL)")
 fig.tight_layout()
 
 # %%
-# Learning to balance takes many more episodes than a docs page can afford. The recipes run it:
+# Learning to balance takes many more episodes than a docs page can afford, and a straight copy of the
+# mountain-car agent barely beats a random policy on it (about 280 against 265 after 30 episodes). Four
+# things make the difference, each a lecture idea:
+#
+# 1. **Make one decision matter.** At 100 decisions per second one push barely changes the future, so
+#    :math:`Q(s, \text{left})` and :math:`Q(s, \text{right})` differ by far less than the error of their
+#    estimates (the gap shrinks with the time step; Baird's advantage updating and Tallec et al. 2019
+#    make the same point). Repeating each action for 4 control steps (``action_repeat=4``, dm-control's
+#    usual practice) makes the gaps four times larger and the episodes 250 decisions long.
+# 2. **Explore by optimism.** With rewards in [0, 1] an initial :math:`Q = 0` is *pessimistic*: the first
+#    action tried in a region looks best forever after. Starting at the largest possible return,
+#    :math:`4 / (1 - γ) = 400`, makes every untried action look better than a tried one -- the mountain
+#    car's trick (its −1 rewards make 0 optimistic) carried over.
+# 3. **Generalise along the right directions.** Which way to push is close to a *linear* function of the
+#    state (a balancing controller pushes by the sign of :math:`k_1 x + k_2 θ + k_3 \dot x + k_4 \dot θ`).
+#    A sum of tilings over *single* dimensions represents exactly such additive functions, and tilings
+#    over pairs add the interactions, each learning from every visit along the other dimensions
+#    (:class:`~components.envs.TileCoderGroups`, S&B §9.5.4). One tiling of all five dimensions splits
+#    the experience over 472 392 tiles instead.
+# 4. **Put the resolution where the task is.** Balancing keeps the pole within a few degrees of upright;
+#    ranges measured on random episodes (where the pole falls and swings) spend most tiles on states a
+#    balancing policy never visits. The cart-pole preset tiles the pole's sine over ±0.4 and clips the
+#    rest into the edge tiles, which then stand for "fallen".
+#
+# The recipe's preset for dm-control tasks does 1-3, and for ``cartpole-balance`` also 4; the traces are
+# kept only where they are non-zero (:class:`~components.objectives.SparseTraceUpdater`), because with
+# 128 active tiles per step the dense trace tensor would be most of the cost:
+
+balance = linear_sarsa_lambda.Config(task="cartpole-balance", progress=False)
+print({field: getattr(balance, field) for field in ("action_repeat", "init", "gamma", "epsilon", "tile_groups",
+                                                   "observation_low", "observation_high", "episodes")})
+
+# %%
+# The recipes run it (the results, with the commands, are on the :doc:`../continuous` page):
 #
 # ::
 #
-#     python -m recipes q_learning --task cartpole-balance --no-compare --episodes 50 --state-bins 6
-#     python -m recipes linear_sarsa_lambda --task cartpole-balance --lmbdas 0.9 --epsilon 0.05 --gamma 0.99 --video
+#     python -m recipes linear_sarsa_lambda                   # cartpole-balance with its preset
+#     python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
+#     python -m recipes q_learning --task cartpole-balance --no-compare --episodes 150 --action-repeat 4 --init 400 --gamma 0.99
 #
-# On the 5-dimensional cart-pole observation, 8 tilings of 9^5 tiles would be 472 392 features, so the
-# tile coder hashes them into 65 536 (as Sutton's tiles3 does), and ``--video`` writes a GIF of the
-# greedy policy.
+# ``--video`` writes a GIF of the greedy policy.
