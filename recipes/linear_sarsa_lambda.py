@@ -163,7 +163,8 @@ class Config(BaseConfig):
             if getattr(self, name) is None:
                 setattr(self, name, value)
         if self.init is None:
-            self.init = self.action_repeat / (1.0 - self.gamma) if self.gamma < 1.0 and task_kind(self.task) == "dm_control" else 0.0
+            dm_control = task_kind(self.task) == "dm_control" and self.gamma < 1.0
+            self.init = round(self.action_repeat / (1.0 - self.gamma), 9) if dm_control else 0.0
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--tilings", self.tilings),
                      ("--eval-episodes", self.eval_episodes),
                      ("--tiles", self.tiles), ("--max-steps", self.max_steps), ("--action-repeat", self.action_repeat))

@@ -63,9 +63,9 @@ TensorDict built with ``from_dict``), spec ``encode`` of every numpy output (12%
 
 Measured (``benchmarks/dm_control_throughput.py``, same process, best of interleaved repeats):
 the fast rollout reaches 0.93-0.97x the raw loop on cartpole-swingup, cheetah-run and walker-walk;
-the per-step API (``fast_rand_action`` + ``step_and_maybe_reset``) 0.26-0.56x (0.59-0.82x with
-``batch_size=[8]``); TorchRL's ``Collector`` on this env 0.13-0.37x (its own per-step work
-dominates); TorchRL's ``DMControlEnv`` 0.12-0.34x.
+the per-step API (``fast_rand_action`` + ``step_and_maybe_reset``) 0.26-0.56x (0.57-0.82x with
+``batch_size=[8]``, 0.45-0.77x with ``action_repeat=4``); TorchRL's ``Collector`` on this env
+0.13-0.37x (its own per-step work dominates); TorchRL's ``DMControlEnv`` 0.11-0.34x.
 Per step, the TensorDict work left costs 20-40 µs, and the interleaving itself slows the dm_control
 step down (cheetah: 28 µs in a tight loop, 40-50 µs between TensorDict operations -- caches), so a
 per-step API cannot reach the raw loop on the cheap tasks; batch collection should use ``rollout``
