@@ -159,7 +159,10 @@ class Config(BaseConfig):
             raise ValueError(f"--task {self.task!r} is a finite MDP; the linear recipes tile continuous "
                              "observations (mountain-car, gymnasium or dm-control tasks). On finite MDPs use "
                              "sarsa_lambda or q_learning (a table is LinearQ over one-hot features)")
+        user_ranges = self.observation_low is not None or self.observation_high is not None
         for name, value in preset(self.task).items():  # what the command line left unset
+            if name.startswith("observation_") and user_ranges:
+                continue  # the ranges come as a pair: one given on the command line keeps the preset's out
             if getattr(self, name) is None:
                 setattr(self, name, value)
         if self.init is None:

@@ -168,6 +168,8 @@ def test_presets_fill_what_the_command_line_leaves_unset():
         Config(task="mountain-car", action_repeat=4)
     with pytest.raises(ValueError, match="finite MDP"):
         Config(task="gridworld-4x3")
+    with pytest.raises(ValueError, match="go together"):  # half a pair does not take the other half from the preset
+        Config(task="cartpole-balance", observation_low=(0.0,) * 5)
     with pytest.raises(ValueError, match="5 values"):
         from recipes.linear_sarsa_lambda import train
         train(Config(task="cartpole-balance", observation_low=(0.0,), observation_high=(1.0,), episodes=1, runs=1), 0.9)
