@@ -98,8 +98,7 @@ class TabularTaskConfig(FiniteTaskConfig):
             raise ValueError(f"--state-bins must be at least 1, got {self.state_bins}")
         if self.action_bins < 2:
             raise ValueError(f"--action-bins must be at least 2 (the two bounds), got {self.action_bins}")
-        if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) or self.action_repeat < 1:
-            raise ValueError(f"--action-repeat must be a positive integer, got {self.action_repeat!r}")
+        check_counts(("--action-repeat", self.action_repeat))
         if self.action_repeat != 1 and kind != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from components.runtime.online import reset_finished
 from components.runtime.threads import single_thread
 
 __all__ = ["evaluate_policy"]
@@ -50,8 +51,6 @@ def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000)
                 root = td.get("next").exclude("reward")
                 done = td.get(("next", "done")).reshape(n)
                 if done.any():  # a finished copy restarts (its steps no longer count) so the batch can go on
-                    # The root goes along: a stateless env (the finite MDPs) keeps the other copies' states from it.
-                    reset = env.reset(root.clone(False).set("_reset", done.unsqueeze(-1)))
-                    root = root.update(reset.select(*[key for key in reset.keys() if key in root.keys()]))
+                    reset_finished(env, root, done)
                 td = root
     return returns

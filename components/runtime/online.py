@@ -29,7 +29,22 @@ from components.runtime.checks import check_finite
 from components.runtime.episodes import EpisodeStats
 from components.runtime.threads import single_thread
 
-__all__ = ["run_online_control"]
+__all__ = ["run_online_control", "reset_finished"]
+
+
+def reset_finished(env, root, done: torch.Tensor):
+    """Reset the copies of a batched ``env`` whose episode is ``done`` (bool ``[n]``), in place in ``root``.
+
+    ``root`` is the next step's root tensordict; its ``observation`` and done flags are replaced by the
+    reset's for those copies. The observation goes along with the ``_reset`` mask because a stateless env
+    (the finite MDPs) reads the other copies' states from it. Returns ``root``.
+    """
+    reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
+                                 batch_size=[done.shape[0]]))
+    root.set("observation", reset.get("observation"))
+    for key in ("done", "terminated", "truncated"):
+        root.set(key, reset.get(key))
+    return root
 
 
 def run_online_control(env, value_network, actor, loss_module, optimizer, *, episodes: int, n_steps: int = 1,
@@ -110,11 +125,7 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
         # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
         root = next_td.exclude("reward").clone()
         if done.any():
-            reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
-                                         batch_size=[n_runs]))
-            root.set("observation", reset.get("observation"))
-            for key in ("done", "terminated", "truncated"):
-                root.set(key, reset.get(key))
+            reset_finished(env, root, done)
         if choose_first:  # A' was chosen before the update; only runs that restarted need a new action
             if done.any():
                 with torch.no_grad():
