@@ -10,6 +10,8 @@
   all subclasses of :class:`EpsilonSchedule`.
 * :class:`LinearQ` / :class:`LinearV` -- linear heads over dense features or active-feature indices (tile
   coding), batched over runs; with one-hot features they are the tables.
+* :class:`MLPQ` / :class:`DecoupledQ` -- Q-networks for deep Q-learning: an MLP over a discrete action set
+  and DecQN's per-dimension head (``Q(s, a) = mean_d Q_d(s, a_d)``), both optionally dueling.
 * :class:`TargetPolicy` -- a target policy as data: ``π(·|s)`` (greedy, ε-greedy, softmax or a given table) and
   ``log π(a|s)`` of stored actions, for off-policy corrections.
 """
@@ -24,6 +26,7 @@ from components.modules.schedules import (
     StateVisitSchedule,
 )
 from components.modules.linear import LinearQ, LinearV
+from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.tables import QTable, VTable
 from components.modules.target_policy import TARGET_POLICY_KINDS, TargetPolicy
 
@@ -32,6 +35,9 @@ __all__ = [
     "VTable",
     "LinearQ",
     "LinearV",
+    "MLPQ",
+    "DecoupledQ",
+    "joint_action_value",
     "EpsilonGreedyActor",
     "epsilon_greedy_probabilities",
     "EpsilonSchedule",

@@ -17,6 +17,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   or weighted importance sampling, in the book's incremental form (cumulative weights).
 * :mod:`~components.objectives.off_policy_td` -- off-policy TD(λ) for action values with the correction
   chosen among importance sampling, tree backup, Retrace and Watkins's Q(λ).
+* :mod:`~components.objectives.deep_q` -- deep Q-learning with a target network: (double) DQN, n-step,
+  Q(λ) and Retrace targets over replayed slices, for joint and decoupled (DecQN) heads.
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
@@ -24,6 +26,7 @@ from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss,
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.objectives.off_policy_td import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
+from components.objectives.deep_q import DeepQLoss
 from components.objectives.traces import EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
 from components.objectives.sparse_traces import SparseTraceUpdater
 
@@ -44,4 +47,5 @@ __all__ = [
     "IS_WEIGHTINGS",
     "OffPolicyTDLoss",
     "OFF_POLICY_CORRECTIONS",
+    "DeepQLoss",
 ]

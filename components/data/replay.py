@@ -1,0 +1,159 @@
+"""Experience replay on ``torchrl.data``: uniform or prioritized, in memory or memory-mapped, transitions or slices.
+
+Lecture notes 001 and 004 ("Deep Q-learning"): store every transition ``(s, a, r, s')`` in a replay memory
+and learn from mini-batches sampled from it, which breaks the correlation of consecutive steps and reuses
+each experience many times (Lin 1992; Mnih et al. 2015). :func:`make_replay_buffer` assembles TorchRL's
+parts for the three uses of the kit's deep agents:
+
+* **transitions** (``slice_len=None``): a batch ``[batch_size]`` of single steps, for one-step targets;
+* **slices** (``slice_len=L``): ``[batch_size // L, L]`` runs of ``L`` consecutive steps of one episode
+  (time last, as a rollout), for n-step, Q(λ) and Retrace targets computed at update time with the
+  *current* target network (:class:`~components.objectives.DeepQLoss`). Slices never cross an episode
+  boundary (TorchRL's :class:`~torchrl.data.SliceSampler` with ``strict_length=True``: episodes are told
+  apart by the collector's ``("collector", "traj_ids")``). n-step *transitions* therefore need no
+  precomputed reward sums: a slice of ``L ≥ n`` steps holds them, and :func:`complete_returns_mask`
+  says which steps of it have their whole n-step return inside the slice;
+* **prioritized** (``prioritized=True``): proportional prioritized replay (Schaul et al. 2016): step ``i``
+  is drawn with probability ``p_i^α / Σ_j p_j^α``, ``p_i = |δ_i| + ε``, and the sample carries the
+  importance weights ``w_i = (N P(i))^{−β} / max_j w_j`` under ``priority_weight``. After a loss wrote
+  ``td_error`` into the sample, ``buffer.update_tensordict_priority(sample)`` stores the new
+  priorities. (TorchRL's sum trees are a compiled extension; with the pinned torch they load, and
+  ``tests/test_replay.py`` checks that priorities change what is drawn.)
+
+Storage is :class:`~torchrl.data.LazyTensorStorage` (RAM) or :class:`~torchrl.data.LazyMemmapStorage`
+(``storage="memmap"``: tensors in memory-mapped files under ``scratch_dir``, for buffers larger than
+RAM is comfortable with: a million dm-control transitions of walker are about 200 MB). Buffers are saved
+and restored with TorchRL's ``buffer.dumps(path)`` / ``buffer.loads(path)`` (contents, write cursor,
+sampler state and priorities), which a resumed run needs.
+
+What this module adds to TorchRL is the choice of parts and the checks: TorchRL's
+``PrioritizedSliceSampler`` has no ``output_layout`` option, so :func:`sample_slices` reshapes its
+flat output to ``[slices, L]`` itself.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    PrioritizedSliceSampler,
+    RandomSampler,
+    SliceSampler,
+    TensorDictPrioritizedReplayBuffer,
+    TensorDictReplayBuffer,
+)
+
+__all__ = ["make_replay_buffer", "sample_slices", "complete_returns_mask", "STORAGES", "TRAJECTORY_KEY"]
+
+STORAGES = ("memory", "memmap")
+TRAJECTORY_KEY: NestedKey = ("collector", "traj_ids")
+
+
+def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None = None, prioritized: bool = False,
+                       alpha: float = 0.6, beta: float = 0.4, storage: str = "memory",
+                       scratch_dir: str | pathlib.Path | None = None, trajectory_key: NestedKey = TRAJECTORY_KEY,
+                       generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
+    """A TorchRL replay buffer of ``capacity`` transitions that samples ``batch_size`` of them at a time.
+
+    Args:
+        capacity: transitions kept (the oldest are overwritten first).
+        batch_size: transitions per sample; with ``slice_len`` a multiple of it (``batch_size // slice_len``
+            slices).
+        slice_len: ``None`` for single transitions, else the length ``L`` of the sampled slices.
+        prioritized: proportional prioritized replay with exponents ``alpha`` (how much priorities count,
+            0 = uniform) and ``beta`` (importance-weight correction, 1 = full).
+        storage: ``"memory"`` or ``"memmap"`` (files under ``scratch_dir``, a temporary folder if ``None``).
+        trajectory_key: the key that tells episodes apart, for slices (the collector's trajectory ids).
+        generator: a ``torch.Generator`` for sampling (the same seed gives the same batches).
+
+    Returns:
+        a ``TensorDictReplayBuffer`` (``TensorDictPrioritizedReplayBuffer`` for prioritized transitions).
+        ``extend`` it with collector batches; ``sample()`` returns ``[batch_size]`` transitions, and
+        :func:`sample_slices` returns ``[slices, L]`` slices.
+
+    Raises:
+        ValueError: a count that is not a positive integer, ``batch_size`` above ``capacity`` or not a
+            multiple of ``slice_len``, ``alpha`` or ``beta`` outside [0, 1], an unknown ``storage``.
+    """
+    for name, value in (("capacity", capacity), ("batch_size", batch_size)):
+        _check_positive_int(value, name)
+    if batch_size > capacity:
+        raise ValueError(f"batch_size ({batch_size}) must not exceed capacity ({capacity})")
+    if slice_len is not None:
+        _check_positive_int(slice_len, "slice_len")
+        if batch_size % slice_len:
+            raise ValueError(f"batch_size ({batch_size}) must be a multiple of slice_len ({slice_len}): a sample "
+                             f"holds batch_size // slice_len whole slices")
+    for name, value in (("alpha", alpha), ("beta", beta)):
+        if not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
+    if storage not in STORAGES:
+        raise ValueError(f"storage must be one of {', '.join(map(repr, STORAGES))}, got {storage!r}")
+    if storage == "memory":
+        store = LazyTensorStorage(capacity)
+    else:
+        store = LazyMemmapStorage(capacity, scratch_dir=None if scratch_dir is None else str(scratch_dir))
+
+    if slice_len is None:
+        if prioritized:
+            return TensorDictPrioritizedReplayBuffer(alpha=alpha, beta=beta, storage=store, batch_size=batch_size,
+                                                     generator=generator)
+        return TensorDictReplayBuffer(storage=store, sampler=RandomSampler(), batch_size=batch_size,
+                                      generator=generator)
+    # truncated_key=None: TorchRL would otherwise mark the last step of every slice as truncated and done,
+    # which hides where episodes really end (the loss bootstraps at a slice end anyway).
+    slices = dict(slice_len=slice_len, traj_key=trajectory_key, strict_length=True, truncated_key=None)
+    if prioritized:
+        sampler = PrioritizedSliceSampler(max_capacity=capacity, alpha=alpha, beta=beta, **slices)
+    else:
+        sampler = SliceSampler(**slices)
+    buffer = TensorDictReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size, generator=generator)
+    buffer.slice_len = slice_len  # read by sample_slices
+    return buffer
+
+
+def sample_slices(buffer: TensorDictReplayBuffer) -> TensorDictBase:
+    """One sample of a slice buffer as ``[batch_size // L, L]`` (time last), whatever the sampler's layout.
+
+    Raises:
+        ValueError: ``buffer`` was not made with ``slice_len`` by :func:`make_replay_buffer`.
+    """
+    slice_len = getattr(buffer, "slice_len", None)
+    if slice_len is None:
+        raise ValueError("sample_slices needs a buffer made by make_replay_buffer(..., slice_len=L); "
+                         "use buffer.sample() for transitions")
+    sample = buffer.sample()
+    return sample.reshape(-1, slice_len)
+
+
+def complete_returns_mask(done: torch.Tensor, n: int) -> torch.Tensor:
+    """Which steps of slices ``[*B, L]`` have their whole n-step return inside the slice.
+
+    Step ``t`` is complete when ``t + n ≤ L`` (all n rewards and the bootstrap state are in the slice) or
+    when the episode ends within the slice at or after ``t`` (the return stops there anyway; slices from
+    :func:`make_replay_buffer` end where an episode ends). Updating only these steps makes every target
+    a true n-step return rather than a shorter one cut by the slice's end.
+
+    Args:
+        done: ``("next", "done")`` of the slices, ``[*B, L]`` or ``[*B, L, 1]``.
+        n: the n of the n-step return, a positive integer.
+    """
+    _check_positive_int(n, "n")
+    if done.ndim > 2 and done.shape[-1] == 1:  # [*B, L, 1], TorchRL's layout of flags
+        done = done.squeeze(-1)
+    done = done.bool()
+    length = done.shape[-1]
+    index = torch.arange(length, device=done.device)
+    # ends_later[..., t]: an episode end at some step >= t of the slice
+    ends_later = done.flip(-1).cummax(-1).values.flip(-1)
+    return (index + n <= length) | ends_later
+
+
+def _check_positive_int(value, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")

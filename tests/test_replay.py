@@ -1,0 +1,124 @@
+"""Replay buffers (components/data/replay.py): sampling shapes, priorities that change what is drawn,
+slices inside one episode, memory-mapped storage, save and restore, the n-step completeness mask, errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from components.data import complete_returns_mask, make_replay_buffer, sample_slices
+
+
+def _episodes(lengths, obs_dim=3):
+    """Transitions of consecutive episodes with the collector's trajectory ids and step counts."""
+    traj, step, done = [], [], []
+    for i, length in enumerate(lengths):
+        traj += [i] * length
+        step += list(range(length))
+        done += [False] * (length - 1) + [True]
+    n = len(traj)
+    return TensorDict(
+        observation=torch.randn(n, obs_dim), action=torch.randint(3, (n,)),
+        step_count=torch.tensor(step).unsqueeze(-1),
+        collector=TensorDict(traj_ids=torch.tensor(traj), batch_size=[n]),
+        next=TensorDict(reward=torch.randn(n, 1), done=torch.tensor(done).unsqueeze(-1),
+                        terminated=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+        batch_size=[n])
+
+
+def test_uniform_transitions_are_reproducible_with_a_generator():
+    data = _episodes([50, 50])
+    samples = []
+    for _ in range(2):
+        buffer = make_replay_buffer(1000, 16, generator=torch.Generator().manual_seed(3))
+        buffer.extend(data)
+        samples.append(buffer.sample()["index"])
+    assert samples[0].shape == (16,)
+    torch.testing.assert_close(samples[0], samples[1])
+
+
+@pytest.mark.parametrize("slice_len", [None, 4])
+def test_priorities_change_what_is_sampled(slice_len):
+    """Give a few entries a priority 1000 times the others': they must come up far more often than uniformly."""
+    torch.manual_seed(0)
+    data = _episodes([100] * 4)
+    buffer = make_replay_buffer(1000, 32, slice_len=slice_len, prioritized=True, alpha=1.0, beta=1.0)
+    buffer.extend(data)
+    favoured = torch.arange(0, 400, 40)  # 10 of 400 entries
+    priority = torch.full((400,), 1e-3)
+    priority[favoured] = 1.0
+    buffer.update_priority(torch.arange(400), priority)
+    hits = total = 0
+    weights_seen = []
+    for _ in range(50):
+        sample = buffer.sample() if slice_len is None else sample_slices(buffer)
+        index = sample["index"].reshape(-1) if slice_len is None else sample["index"][:, 0]
+        hits += torch.isin(index, favoured).sum().item()
+        total += index.numel()
+        weights_seen.append(sample["priority_weight"].reshape(-1))
+    # uniform sampling would give 10/400 = 2.5% (slices: starts near the favoured entries, ~10%)
+    assert hits / total > 0.5, hits / total
+    weights = torch.cat(weights_seen)
+    assert weights.max() <= 1.0 + 1e-6 and weights.min() < 0.1  # rare (low-priority) draws are down-weighted
+
+
+def test_slices_are_consecutive_steps_of_one_episode():
+    torch.manual_seed(1)
+    buffer = make_replay_buffer(1000, 40, slice_len=5)
+    buffer.extend(_episodes([7, 30, 12, 9]))
+    for _ in range(20):
+        sample = sample_slices(buffer)
+        assert sample.batch_size == (8, 5)
+        traj = sample["collector", "traj_ids"]
+        assert (traj == traj[:, :1]).all()                                   # one episode per slice
+        steps = sample["step_count"].squeeze(-1)
+        assert (steps[:, 1:] - steps[:, :-1] == 1).all()                      # consecutive steps
+        done = sample["next", "done"].squeeze(-1)
+        assert not done[:, :-1].any()                                         # an episode end only at a slice's end
+        # the sampler must not invent ends: a slice ends in done only where its episode really ends
+        lengths = torch.tensor([7, 30, 12, 9])[traj[:, -1]]
+        torch.testing.assert_close(done[:, -1], steps[:, -1] == lengths - 1)
+
+
+def test_memmap_storage_writes_files_and_a_saved_buffer_samples_the_same(tmp_path):
+    data = _episodes([60, 40])
+    buffer = make_replay_buffer(500, 16, storage="memmap", scratch_dir=tmp_path / "scratch",
+                                generator=torch.Generator().manual_seed(0))
+    buffer.extend(data)
+    assert any((tmp_path / "scratch").rglob("*.memmap"))
+    buffer.dumps(tmp_path / "saved")
+    restored = make_replay_buffer(500, 16, storage="memmap", scratch_dir=tmp_path / "scratch2",
+                                  generator=torch.Generator().manual_seed(0))
+    restored.loads(tmp_path / "saved")
+    assert len(restored) == 100
+    torch.testing.assert_close(restored[:100]["observation"], data["observation"])
+    first, again = buffer.sample(), restored.sample()
+    torch.testing.assert_close(first["observation"], again["observation"])
+
+
+def test_complete_returns_mask():
+    done = torch.tensor([[False, False, False, False, False],
+                         [False, False, False, False, True]])
+    expected = torch.tensor([[True, True, True, False, False],   # t + 3 <= 5
+                             [True, True, True, True, True]])    # the episode ends inside: all complete
+    torch.testing.assert_close(complete_returns_mask(done, 3), expected)
+    torch.testing.assert_close(complete_returns_mask(done.unsqueeze(-1), 3), expected)
+    assert complete_returns_mask(done, 1)[0].all()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(capacity=0, batch_size=1), "capacity"),
+    (dict(capacity=10, batch_size=20), "exceed"),
+    (dict(capacity=100, batch_size=10, slice_len=3), "multiple of slice_len"),
+    (dict(capacity=100, batch_size=10, alpha=1.5), "alpha"),
+    (dict(capacity=100, batch_size=10, storage="disk"), "storage"),
+])
+def test_bad_arguments(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_replay_buffer(**kwargs)
+
+
+def test_sample_slices_needs_a_slice_buffer():
+    with pytest.raises(ValueError, match="slice_len"):
+        sample_slices(make_replay_buffer(10, 2))
