@@ -9,7 +9,7 @@
 
 from components.data.episodes import EPISODE_KEYS, EpisodeBuffer, collect_episodes
 from components.data.window import NStepWindow
-from components.data.replay import STORAGES, complete_returns_mask, make_replay_buffer, sample_slices
+from components.data.replay import STORAGES, complete_returns_mask, make_replay_buffer, sample_slices, save_replay
 
 __all__ = ["NStepWindow", "EpisodeBuffer", "EPISODE_KEYS", "collect_episodes", "make_replay_buffer", "sample_slices",
-           "complete_returns_mask", "STORAGES"]
+           "complete_returns_mask", "save_replay", "STORAGES"]

@@ -48,7 +48,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-__all__ = ["make_replay_buffer", "sample_slices", "complete_returns_mask", "STORAGES", "TRAJECTORY_KEY"]
+__all__ = ["make_replay_buffer", "sample_slices", "complete_returns_mask", "save_replay", "STORAGES", "TRAJECTORY_KEY"]
 
 STORAGES = ("memory", "memmap")
 TRAJECTORY_KEY: NestedKey = ("collector", "traj_ids")
@@ -152,6 +152,26 @@ def complete_returns_mask(done: torch.Tensor, n: int) -> torch.Tensor:
     # ends_later[..., t]: an episode end at some step >= t of the slice
     ends_later = done.flip(-1).cummax(-1).values.flip(-1)
     return (index + n <= length) | ends_later
+
+
+def save_replay(buffer: TensorDictReplayBuffer, folder: str | pathlib.Path) -> pathlib.Path:
+    """``buffer.dumps`` into ``folder`` so that a crash while saving keeps the previous copy.
+
+    TorchRL writes many files; they go to ``<folder>.tmp`` first, which then replaces ``folder``
+    (the old copy is removed only once the new one is complete). Restore with ``buffer.loads(folder)``.
+    """
+    import shutil
+
+    folder = pathlib.Path(folder)
+    tmp, old = folder.with_name(folder.name + ".tmp"), folder.with_name(folder.name + ".old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    buffer.dumps(tmp)
+    if folder.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        folder.rename(old)
+    tmp.rename(folder)
+    shutil.rmtree(old, ignore_errors=True)
+    return folder
 
 
 def _check_positive_int(value, name: str) -> None:

@@ -558,6 +558,7 @@ class DMControl(LoopedEnv):
         own_limit = env._step_limit  # what dm_control computes from the time limit (float, may be inf)
         self._episode_steps = max_steps if max_steps is not None else (
             None if own_limit == float("inf") else int(math.ceil(math.ceil(own_limit) / action_repeat)))
+        self._reset_random_states: list = [None] * math.prod(self.batch_size)
         self._finish_init(seed)
 
     # ------------------------------------------------------------------ information
@@ -599,7 +600,24 @@ class DMControl(LoopedEnv):
             row[sl] = value.ravel() if flatten else value
 
     def _copy_reset(self, i, row):
+        self._reset_random_states[i] = self._envs[i].task._random.get_state()
         self._write_obs(self._envs[i].reset().observation, row)
+
+    def reset_random_states(self) -> list:
+        """Each copy's reset generator (``task.random``) as it was just before that copy's last reset.
+
+        A resumed run restores them with :meth:`set_reset_random_states` and resets: the copies then
+        start the very episodes they started after the checkpoint (a checkpoint taken at episode ends
+        needs nothing else of the env to continue exactly)."""
+        return list(self._reset_random_states)
+
+    def set_reset_random_states(self, states: Sequence) -> None:
+        """Restore states from :meth:`reset_random_states`; takes effect at each copy's next reset."""
+        if len(states) != self._n or any(state is None for state in states):
+            raise ValueError(f"states must hold one reset generator state per copy ({self._n}), as "
+                             f"reset_random_states() returns after a reset")
+        for env, state in zip(self._envs, states):
+            env.task._random.set_state(state)
 
     def _copy_step(self, i, action, row):
         env = self._envs[i]

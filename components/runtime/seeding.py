@@ -7,7 +7,7 @@ import random
 import numpy as np
 import torch
 
-__all__ = ["seed_everything"]
+__all__ = ["seed_everything", "global_random_states", "restore_global_random_states"]
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -30,3 +30,15 @@ def seed_everything(seed: int) -> torch.Generator:
     generator = torch.Generator()
     generator.manual_seed(seed)
     return generator
+
+
+def global_random_states() -> dict:
+    """The states of Python's ``random``, NumPy's global and torch's global generator, for a checkpoint."""
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def restore_global_random_states(states: dict) -> None:
+    """Restore what :func:`global_random_states` returned, so a resumed run draws the numbers it would have."""
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])

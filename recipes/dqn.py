@@ -1,0 +1,374 @@
+"""Deep Q-learning (DQN, double DQN, n-step, Retrace; joint or DecQN-decoupled heads) with replay on dm-control.
+
+Lecture notes 001 and 004 ("Deep Q-learning"), with the refinements that make it work on continuous
+control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off-bang bins, double Q,
+3-step returns)::
+
+    initialise replay memory D, network Q(·; w), target weights w⁻ ← w
+    for each step:
+        a ← ε-greedy(Q(s, ·; w))                          EpsilonGreedyActor (per action dimension if decoupled)
+        store (s, a, r, s') in D                          make_replay_buffer(...).extend(batch)
+        sample slices of D                                sample_slices / buffer.sample
+        y ← r + … + γ^n Q(s_{t+n}, argmax_a Q(s_{t+n}, a; w); w⁻)     DeepQLoss (double DQN, n-step or Retrace)
+        w ← w − η ∇_w ℓ(y − Q(s, a; w))                   Adam on the Huber loss
+        w⁻ ← (1 − τ) w⁻ + τ w                             torchrl.objectives.SoftUpdate
+
+Steps are collected by TorchRL's ``Collector`` in batches of ``--frames-per-batch`` agent steps; every
+``--eval-every`` env steps the greedy policy plays ``--eval-episodes`` episodes. A checkpoint (networks,
+optimizer, ε schedule, replay buffer, random generators) is written at the first episode end after
+every ``--checkpoint-every`` env steps, at the end, and on Ctrl-C; ``--resume <folder>`` continues a
+run from its checkpoint, and when that checkpoint was written at an episode end the continued run is
+the same as an uninterrupted one. A NaN or infinity in the loss or the TD errors stops the run with the
+step and the key (the last good checkpoint stays). Env steps are simulator control steps (an action
+repeated k times counts k)::
+
+    python -m recipes dqn                                           # cartpole-balance, a short run
+    python -m recipes dqn --task cartpole-swingup --frames 500000
+    python -m recipes dqn --head joint --n-steps 1 --no-double      # the lecture's DQN
+    python -m recipes dqn --correction retrace --slice-len 8 --prioritized
+    python -m recipes dqn --resume runs/dqn/cartpole-balance-seed0 --frames 100000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from torchrl.objectives import SoftUpdate
+
+from components.data import complete_returns_mask, make_replay_buffer, sample_slices, save_replay
+from components.envs import make_env, task_kind
+from components.envs.discretize import FactorizedActionDiscretizer
+from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
+from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
+from components.runtime import BaseConfig, RunDir, check_counts, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime.approximation import with_discrete_actions
+from components.runtime.evaluation import evaluate_policy
+from components.runtime.seeding import global_random_states, restore_global_random_states
+from components.runtime.video import record_episode
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Deep Q-learning with experience replay and a target network, on a dm-control or gymnasium task."""
+
+    task: str = "cartpole-balance"
+    """dm-control task (domain-task) or gymnasium classic-control id."""
+
+    frames: int = 20_000
+    """Budget in env steps (control steps: with --action-repeat k one agent step is k env steps)."""
+
+    head: str = "decoupled"
+    """decoupled (one head per action dimension, Q = mean of the heads: DecQN) or joint (one output per
+    combination of bins)."""
+
+    action_bins: int = 3
+    """Bins per action dimension, the bounds included (3: bang-off-bang {−1, 0, +1})."""
+
+    action_repeat: int = 2
+    """dm-control: control steps per agent step (DecQN uses 2 from states)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Widths of the MLP's hidden layers."""
+
+    dueling: bool = False
+    """Dueling streams Q = V + A − mean A (Wang et al. 2016)."""
+
+    double: bool = True
+    """Double DQN: the online network picks the bootstrap action, the target network evaluates it."""
+
+    n_steps: int = 3
+    """n of the n-step return (1: one-step DQN). Ignored with --correction."""
+
+    correction: str | None = None
+    """Off-policy λ-return instead of n-step: retrace, q_lambda, tree_backup or is (over --slice-len steps)."""
+
+    lmbda: float = 0.95
+    """λ of --correction."""
+
+    slice_len: int | None = None
+    """Length of the sampled slices. Default: 2n − 1 for n-step (n steps get a complete n-step return),
+    8 with --correction, none (single transitions) for n = 1."""
+
+    gamma: float = 0.99
+    """Discount per agent step."""
+
+    buffer_size: int = 1_000_000
+    """Replay capacity in agent steps."""
+
+    storage: str = "memory"
+    """Replay storage: memory or memmap (files in the run folder)."""
+
+    prioritized: bool = False
+    """Proportional prioritized replay (Schaul et al. 2016)."""
+
+    priority_alpha: float = 0.6
+    """Prioritized replay: how much priorities count (0 = uniform)."""
+
+    priority_beta: float = 0.4
+    """Prioritized replay: importance-weight correction (1 = full)."""
+
+    batch_size: int = 256
+    """Agent steps per gradient step (slices × slice length)."""
+
+    lr: float = 3e-4
+    """Adam step size."""
+
+    tau: float = 0.005
+    """Target network: w⁻ ← (1 − τ) w⁻ + τ w after every gradient step."""
+
+    loss_function: str = "smooth_l1"
+    """smooth_l1 (Huber: DQN's error clipping) or l2."""
+
+    max_grad_norm: float = 10.0
+    """Clip the gradient norm to this (inf: no clipping)."""
+
+    epsilon_start: float = 1.0
+    """ε at the start (linear decay to --epsilon-end)."""
+
+    epsilon_end: float = 0.05
+    """ε after --epsilon-decay-steps."""
+
+    epsilon_decay_steps: int = 10_000
+    """Env steps over which ε decays linearly (a number of steps, not a fraction of --frames, so that a
+    run resumed with a larger budget keeps its schedule)."""
+
+    learning_starts: int = 1000
+    """Agent steps collected before the first gradient step."""
+
+    updates_per_step: float = 1.0
+    """Gradient steps per agent step (replay ratio)."""
+
+    frames_per_batch: int = 50
+    """Agent steps per collector batch."""
+
+    eval_every: int = 10_000
+    """Env steps between greedy evaluations."""
+
+    eval_episodes: int = 2
+    """Greedy episodes per evaluation (played side by side)."""
+
+    checkpoint_every: int = 50_000
+    """Env steps between checkpoints (each at the next episode end)."""
+
+    resume: pathlib.Path | None = None
+    """Continue the run in this folder from its checkpoint.pt (the budget is --frames in total)."""
+
+    video: bool = False
+    """dm-control: film one greedy episode at the end (greedy_policy.gif)."""
+
+    def __post_init__(self):
+        kind = task_kind(self.task)
+        if kind not in ("dm_control", "gym"):
+            raise ValueError(f"--task {self.task!r}: dqn runs on dm-control and gymnasium tasks; on finite MDPs "
+                             f"use q_learning (a table is the network's tabular special case)")
+        check_counts(("--frames", self.frames), ("--action-bins", self.action_bins), ("--action-repeat", self.action_repeat),
+                     ("--n-steps", self.n_steps), ("--buffer-size", self.buffer_size), ("--batch-size", self.batch_size),
+                     ("--frames-per-batch", self.frames_per_batch), ("--eval-every", self.eval_every),
+                     ("--eval-episodes", self.eval_episodes), ("--checkpoint-every", self.checkpoint_every),
+                     ("--epsilon-decay-steps", self.epsilon_decay_steps),
+                     ("--slice-len", self.slice_len))
+        check_counts(("--learning-starts", self.learning_starts), minimum=0)
+        if self.head not in ("decoupled", "joint"):
+            raise ValueError(f"--head must be decoupled or joint, got {self.head!r}")
+        if self.correction is not None and self.correction not in OFF_POLICY_CORRECTIONS:
+            raise ValueError(f"--correction must be one of {', '.join(OFF_POLICY_CORRECTIONS)} (or unset for n-step "
+                             f"returns), got {self.correction!r}")
+        if self.loss_function not in ("smooth_l1", "l2"):
+            raise ValueError(f"--loss-function must be smooth_l1 or l2, got {self.loss_function!r}")
+        if self.storage not in ("memory", "memmap"):
+            raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
+        if self.action_repeat != 1 and kind != "dm_control":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
+        for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(self, name)}")
+        if not (self.lr > 0 and self.updates_per_step > 0 and self.max_grad_norm > 0):
+            raise ValueError("--lr, --updates-per-step and --max-grad-norm must be > 0")
+        if self.slice_len is None:
+            self.slice_len = 8 if self.correction else (2 * self.n_steps - 1 if self.n_steps > 1 else None)
+        if self.slice_len is not None and self.batch_size % self.slice_len:
+            self.batch_size -= self.batch_size % self.slice_len  # whole slices
+        if self.video and kind != "dm_control":
+            raise ValueError(f"--video needs a dm-control task; {self.task!r} does not render")
+
+
+def build(config: Config, seed: int):
+    """The env, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble)."""
+    repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
+    env = make_env(config.task, seed=seed, **repeat)
+    if config.head == "decoupled" and env.action_spec.dtype.is_floating_point:
+        env = TransformedEnv(env, FactorizedActionDiscretizer(config.action_bins))
+        n_actions = config.action_bins
+        network = DecoupledQ(env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1], n_actions,
+                             config.hidden, dueling=config.dueling)
+    else:  # joint: one output per combination of bins (discrete tasks keep their own actions)
+        env, n_actions = with_discrete_actions(env, config.action_bins)
+        network = MLPQ(env.observation_spec["observation"].shape[-1], n_actions, config.hidden, dueling=config.dueling)
+    decay = max(1, config.epsilon_decay_steps // config.action_repeat)  # the schedule counts agent steps
+    actor = EpsilonGreedyActor(n_actions, LinearSchedule(config.epsilon_start, config.epsilon_end, decay),
+                               generator=torch.Generator().manual_seed(seed))
+    loss = DeepQLoss(network, gamma=config.gamma, n_steps=1 if config.correction else config.n_steps,
+                     correction=config.correction, lmbda=config.lmbda, double_dqn=config.double,
+                     loss_function=config.loss_function)
+    return env, network, TensorDictSequential(network, actor), loss
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    with RunDir.create("dqn", config) as run:
+        env, network, policy, loss = build(config, config.seed)
+        eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
+                            **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
+        eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
+        actor = policy[1]
+        optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+        target_updater = SoftUpdate(loss, tau=config.tau)
+        buffer = make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
+                                    prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
+                                    storage=config.storage, scratch_dir=run.path / "replay_storage",
+                                    generator=torch.Generator().manual_seed(config.seed))
+        collector = Collector(env, policy, frames_per_batch=config.frames_per_batch, total_frames=-1)
+        state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
+                     history=[], evals=[])
+        if config.resume is not None:
+            state = resume(config.resume, loss, actor, optimizer, buffer, collector, env, run)
+
+        def save(reason: str):
+            save_replay(buffer, run.path / "replay")
+            run.save_checkpoint({"state": state, "loss": loss.state_dict(), "actor": actor.state_dict(),
+                                 "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
+                                 "env_reset_states": reset_states(env), "random": global_random_states(),
+                                 "reason": reason})
+
+        def evaluate():
+            env_steps = state["agent_steps"] * config.action_repeat
+            eval_env.set_seed(config.seed + 1 + len(state["evals"]))  # the same episodes after a resume
+            greedy = evaluate_policy(eval_env, policy, max_steps=100_000).mean().item()
+            state["evals"].append((env_steps, greedy))
+            run.log(env_steps=env_steps, eval_return=greedy)
+            state["next_eval"] = env_steps + config.eval_every
+
+        bar = run.progress(total=config.frames, desc="env steps", unit="step")
+        bar.update(state["agent_steps"] * config.action_repeat)
+        losses = []
+        try:
+            if not state["evals"]:
+                evaluate()  # the untrained policy
+            for batch in collector:
+                buffer.extend(batch)
+                state["agent_steps"] += batch.numel()
+                env_steps = state["agent_steps"] * config.action_repeat
+                actor.step(batch.numel())
+                done = batch["next", "done"].reshape(-1)
+                for ret in batch["next", "episode_reward"].reshape(-1)[done].tolist():
+                    state["episodes"] += 1
+                    state["history"].append((env_steps, ret))
+                    run.log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
+                            epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
+                    losses.clear()
+                if state["agent_steps"] >= config.learning_starts:
+                    due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
+                    for _ in range(due):
+                        losses.append(update(config, loss, optimizer, target_updater, buffer, state["updates"]))
+                        state["updates"] += 1
+                bar.update(batch.numel() * config.action_repeat)
+                finished = env_steps >= config.frames
+                if env_steps >= state["next_eval"] or finished:
+                    evaluate()
+                if finished:
+                    break  # (before the collector steps on: a resumed run continues from exactly here)
+                if env_steps >= state["next_checkpoint"] and done[-1]:
+                    save("periodic")
+                    state["next_checkpoint"] += config.checkpoint_every
+            save("finished")
+        except KeyboardInterrupt:
+            save("interrupted")
+            print(f"\ninterrupted: checkpoint saved in {run.path}; continue with --resume {run.path}")
+            raise
+        finally:
+            collector.shutdown()
+        bar.close()
+        if state["evals"]:
+            x = torch.tensor([e[0] for e in state["evals"]])
+            fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
+                              "return", f"{config.head} DQN: {config.task}")
+            if state["history"]:
+                steps, returns = torch.tensor(state["history"]).T
+                fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
+                fig.axes[0].legend()
+            run.save_figure(fig, "returns.png")
+        if config.video:
+            print(f"video: {record_episode(eval_env, policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
+        final = state["evals"][-1][1] if state["evals"] else float("nan")
+        print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
+              f"({state['updates']} updates; outputs in {run.path})")
+        return run.write_summary(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
+                                 episodes=state["episodes"], updates=state["updates"], greedy_return=final,
+                                 evaluations=[list(e) for e in state["evals"]],
+                                 final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
+
+
+def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
+    """One gradient step on a sampled mini-batch; returns the loss."""
+    if config.slice_len is None:
+        sample = buffer.sample().unsqueeze(-1)  # [B, 1]: transitions as one-step trajectories
+    else:
+        sample = sample_slices(buffer)          # [B / L, L]
+        if config.correction is None and config.n_steps > 1:
+            sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
+    out = loss(sample)
+    check_finite(step, loss=out["loss"], td_error=out["td_error"])
+    optimizer.zero_grad()
+    out["loss"].backward()
+    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+    optimizer.step()
+    target_updater.step()
+    if config.prioritized:
+        buffer.update_tensordict_priority(sample.reshape(-1))
+    return out["loss"].item()
+
+
+def _base(env):
+    return env.base_env if isinstance(env, TransformedEnv) else env
+
+
+def reset_states(env):
+    """What reproduces the env's last reset (dm-control tasks), or ``None`` (a resumed run then starts a fresh episode)."""
+    base = _base(env)
+    return base.reset_random_states() if hasattr(base, "reset_random_states") else None
+
+
+def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, env, run) -> dict:
+    """Load the checkpoint of ``folder`` into the run's parts; returns the loop's state."""
+    path = pathlib.Path(folder) / "checkpoint.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"--resume {folder}: no checkpoint.pt there (a dqn run writes one at its "
+                                f"checkpoints, at its end and on Ctrl-C)")
+    checkpoint = torch.load(path, weights_only=False)
+    loss.load_state_dict(checkpoint["loss"])
+    actor.load_state_dict(checkpoint["actor"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    buffer.loads(pathlib.Path(folder) / "replay")
+    collector.load_state_dict(checkpoint["collector"])
+    if checkpoint["env_reset_states"] is not None:  # dm-control: the next episode starts as it did after the checkpoint
+        _base(env).set_reset_random_states(checkpoint["env_reset_states"])
+    collector.reset()
+    restore_global_random_states(checkpoint["random"])
+    state = checkpoint["state"]
+    for env_steps, ret in state["history"]:  # the new folder holds the whole run
+        run.log(env_steps=env_steps, train_return=ret)
+    for env_steps, ret in state["evals"]:
+        run.log(env_steps=env_steps, eval_return=ret)
+    return state
+
+
+if __name__ == "__main__":
+    main()

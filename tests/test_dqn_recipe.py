@@ -1,0 +1,115 @@
+"""The dqn recipe: smoke runs of its variants, checkpoint and resume equal to an uninterrupted run,
+Ctrl-C saves, NaN stops with the step and the key, bad flags."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from components.runtime import NonFiniteError
+from recipes import dqn
+
+# cartpole-balance with action repeat 4: one episode is 250 agent steps = 1000 env steps
+TINY = ["--task", "cartpole-balance", "--action-repeat", "4", "--hidden", "16", "--batch-size", "32",
+        "--buffer-size", "5000", "--learning-starts", "100", "--updates-per-step", "0.25", "--eval-every", "1000",
+        "--eval-episodes", "1", "--no-progress"]
+
+
+def _run(tmp_path, name, *flags):
+    return dqn.main([*TINY, "--out", str(tmp_path / name), *flags])
+
+
+@pytest.mark.parametrize("flags", [
+    [],                                                                       # decoupled, double, 3-step
+    ["--head", "joint", "--n-steps", "1", "--no-double"],                     # the lecture's DQN
+    ["--correction", "retrace", "--slice-len", "4", "--prioritized", "--dueling"],
+    ["--storage", "memmap", "--n-steps", "2"],
+])
+def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
+    summary = _run(tmp_path, "run", "--frames", "1000", *flags)
+    assert summary["status"] == "finished" and summary["env_steps"] == 1000 and summary["agent_steps"] == 250
+    assert summary["episodes"] == 1 and summary["updates"] == int(250 * 0.25)
+    assert [e[0] for e in summary["evaluations"]] == [0, 1000]
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "returns.png"):
+        assert (tmp_path / "run" / name).exists(), name
+    assert (tmp_path / "run" / "replay").is_dir()
+
+
+@pytest.mark.parametrize("flags", [[], ["--prioritized"]])
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, flags):
+    """Stopped after two episodes and resumed for a third, the run ends with the very weights of one run
+    of three episodes (the env's reset generators, the actor's and the buffer's generators, the global
+    ones, the optimizer and the schedule all continue where they were)."""
+    whole = _run(tmp_path, "whole", "--frames", "3000", *flags)
+    _run(tmp_path, "first", "--frames", "2000", *flags)
+    resumed = _run(tmp_path, "second", "--frames", "3000", "--resume", str(tmp_path / "first"), *flags)
+    for key in ("env_steps", "updates", "episodes", "greedy_return", "final_train_return", "evaluations"):
+        assert resumed[key] == whole[key], key
+    a = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
+    for name, value in a["loss"].items():
+        torch.testing.assert_close(b["loss"][name], value, rtol=0, atol=0, msg=name)
+    # the resumed folder holds the whole run's episodes
+    with open(tmp_path / "second" / "metrics.csv") as file:
+        rows = [r for r in csv.DictReader(file) if r["train_return"]]
+    assert [float(r["train_return"]) for r in rows] == pytest.approx([h[1] for h in a["state"]["history"]])
+
+
+def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real_update = dqn.update
+
+    def interrupted_update(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(dqn, "update", interrupted_update)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, "run", "--frames", "2000")
+    checkpoint = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert checkpoint["reason"] == "interrupted" and checkpoint["state"]["updates"] == 9
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "interrupted"
+    monkeypatch.setattr(dqn, "update", real_update)
+    resumed = _run(tmp_path, "again", "--frames", "1000", "--resume", str(tmp_path / "run"))
+    assert resumed["status"] == "finished" and resumed["updates"] >= 9
+
+
+def test_a_nan_stops_the_run_with_the_step_and_the_key(tmp_path, monkeypatch):
+    real_forward = dqn.DeepQLoss.forward
+
+    def poisoned(self, tensordict):
+        out = real_forward(self, tensordict)
+        if getattr(self, "_calls", 0) == 4:
+            out["loss"] = out["loss"] * float("nan")
+        self._calls = getattr(self, "_calls", 0) + 1
+        return out
+
+    monkeypatch.setattr(dqn.DeepQLoss, "forward", poisoned)
+    with pytest.raises(NonFiniteError, match="'loss' at step 4") as error:
+        _run(tmp_path, "run", "--frames", "1000")
+    assert error.value.step == 4 and error.value.key == "loss"
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--task", "cliff-walking"], "finite MDP"),
+    (["--head", "wide"], "--head"),
+    (["--gamma", "1.5"], "--gamma"),
+    (["--frames", "0"], "--frames"),
+    (["--correction", "vtrace"], "correction"),
+])
+def test_bad_flags_are_named(tmp_path, capsys, flags, message):
+    with pytest.raises(SystemExit) as exit_info:
+        dqn.main([*TINY, "--out", str(tmp_path / "x"), *flags])
+    assert exit_info.value.code == 2
+    assert message in " ".join(capsys.readouterr().err.replace("│", " ").split())
+
+
+def test_resume_from_a_folder_without_a_checkpoint_says_so(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint.pt"):
+        _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path))
