@@ -32,7 +32,7 @@ repeated k times counts k)::
 from __future__ import annotations
 
 import dataclasses
-import math
+import functools
 import pathlib
 
 import torch
@@ -47,7 +47,8 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
 from components.runtime import BaseConfig, RunDir, check_counts, check_finite, parse_config, plot_curves, seed_everything
-from components.runtime.approximation import with_discrete_actions
+from components.runtime.approximation import n_actions_of, with_discrete_actions
+from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
 from components.runtime.seeding import global_random_states, restore_global_random_states
 from components.runtime.video import record_episode
@@ -156,6 +157,16 @@ class Config(BaseConfig):
     checkpoint_every: int = 50_000
     """Env steps between checkpoints (each at the next episode end)."""
 
+    collector: str = "single"
+    """single (steps in this process: exactly reproducible and resumable), multi (--workers processes on
+    this machine) or ray (--workers Ray actors, local or on the cluster at --ray-address)."""
+
+    workers: int = 2
+    """Worker processes or Ray actors of --collector multi / ray (worker i's env has seed + i)."""
+
+    ray_address: str | None = None
+    """--collector ray: address of a running Ray cluster (default: start a local Ray instance)."""
+
     resume: pathlib.Path | None = None
     """Continue the run in this folder from its checkpoint.pt (the budget is --frames in total)."""
 
@@ -181,6 +192,9 @@ class Config(BaseConfig):
                              f"returns), got {self.correction!r}")
         if self.loss_function not in ("smooth_l1", "l2"):
             raise ValueError(f"--loss-function must be smooth_l1 or l2, got {self.loss_function!r}")
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"--collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}")
+        check_counts(("--workers", self.workers))
         if self.storage not in ("memory", "memmap"):
             raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
         if self.action_repeat != 1 and kind != "dm_control":
@@ -198,25 +212,39 @@ class Config(BaseConfig):
             raise ValueError(f"--video needs a dm-control task; {self.task!r} does not render")
 
 
+def make_training_env(task: str, action_repeat: int, head: str, action_bins: int, seed: int):
+    """The env the agent acts in: the task with its action repeat, behind the action discretizer of ``head``
+    (per dimension for decoupled, all combinations for joint; discrete tasks keep their own actions).
+    A module-level function, so that worker processes can build it (``--collector multi`` / ``ray``)."""
+    env = make_env(task, seed=seed, **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
+    if head == "decoupled" and env.action_spec.dtype.is_floating_point:
+        return TransformedEnv(env, FactorizedActionDiscretizer(action_bins))
+    return with_discrete_actions(env, action_bins)[0]
+
+
 def build(config: Config, seed: int):
-    """The env, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble)."""
-    repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
-    env = make_env(config.task, seed=seed, **repeat)
-    if config.head == "decoupled" and env.action_spec.dtype.is_floating_point:
-        env = TransformedEnv(env, FactorizedActionDiscretizer(config.action_bins))
+    """The env factory, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble)."""
+    make_agent_env = functools.partial(make_training_env, config.task, config.action_repeat, config.head,
+                                       config.action_bins)
+    env = make_agent_env(seed)  # for the specs
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    if isinstance(env, TransformedEnv) and isinstance(env.transform, FactorizedActionDiscretizer):
         n_actions = config.action_bins
-        network = DecoupledQ(env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1], n_actions,
-                             config.hidden, dueling=config.dueling)
-    else:  # joint: one output per combination of bins (discrete tasks keep their own actions)
-        env, n_actions = with_discrete_actions(env, config.action_bins)
-        network = MLPQ(env.observation_spec["observation"].shape[-1], n_actions, config.hidden, dueling=config.dueling)
+        network = DecoupledQ(observation_dim, env.action_spec.shape[-1], n_actions, config.hidden,
+                             dueling=config.dueling)
+    else:
+        n_actions = n_actions_of(env)
+        network = MLPQ(observation_dim, n_actions, config.hidden, dueling=config.dueling)
     decay = max(1, config.epsilon_decay_steps // config.action_repeat)  # the schedule counts agent steps
+    # One process: a seeded generator of the actor's own (saved in checkpoints). Workers hold copies of
+    # the actor; they draw from their own torch generators, which the collector seeds apart.
+    generator = torch.Generator().manual_seed(seed) if config.collector == "single" else None
     actor = EpsilonGreedyActor(n_actions, LinearSchedule(config.epsilon_start, config.epsilon_end, decay),
-                               generator=torch.Generator().manual_seed(seed))
+                               generator=generator)
     loss = DeepQLoss(network, gamma=config.gamma, n_steps=1 if config.correction else config.n_steps,
                      correction=config.correction, lmbda=config.lmbda, double_dqn=config.double,
                      loss_function=config.loss_function)
-    return env, network, TensorDictSequential(network, actor), loss
+    return make_agent_env, env, network, TensorDictSequential(network, actor), loss
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -224,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_config(Config, argv)
     seed_everything(config.seed)
     with RunDir.create("dqn", config) as run:
-        env, network, policy, loss = build(config, config.seed)
+        make_agent_env, env, network, policy, loss = build(config, config.seed)
         eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
                             **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
         eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
@@ -235,17 +263,18 @@ def main(argv: list[str] | None = None) -> dict:
                                     prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
                                     storage=config.storage, scratch_dir=run.path / "replay_storage",
                                     generator=torch.Generator().manual_seed(config.seed))
-        collector = Collector(env, policy, frames_per_batch=config.frames_per_batch, total_frames=-1)
+        collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
+                                   seed=config.seed, workers=config.workers, ray_address=config.ray_address)
         state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
                      history=[], evals=[])
         if config.resume is not None:
-            state = resume(config.resume, loss, actor, optimizer, buffer, collector, env, run)
+            state = resume(config.resume, loss, actor, optimizer, buffer, collector, run)
 
         def save(reason: str):
             save_replay(buffer, run.path / "replay")
             run.save_checkpoint({"state": state, "loss": loss.state_dict(), "actor": actor.state_dict(),
                                  "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
-                                 "env_reset_states": reset_states(env), "random": global_random_states(),
+                                 "env_reset_states": reset_states(collector), "random": global_random_states(),
                                  "reason": reason})
 
         def evaluate():
@@ -263,6 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
             if not state["evals"]:
                 evaluate()  # the untrained policy
             for batch in collector:
+                batch = flat_batch(batch)  # [workers, T] -> [workers·T], each worker's steps consecutive
                 buffer.extend(batch)
                 state["agent_steps"] += batch.numel()
                 env_steps = state["agent_steps"] * config.action_repeat
@@ -279,6 +309,8 @@ def main(argv: list[str] | None = None) -> dict:
                     for _ in range(due):
                         losses.append(update(config, loss, optimizer, target_updater, buffer, state["updates"]))
                         state["updates"] += 1
+                    if due > 0:
+                        sync_weights(collector)  # workers act with the new weights
                 bar.update(batch.numel() * config.action_repeat)
                 finished = env_steps >= config.frames
                 if env_steps >= state["next_eval"] or finished:
@@ -340,13 +372,14 @@ def _base(env):
     return env.base_env if isinstance(env, TransformedEnv) else env
 
 
-def reset_states(env):
-    """What reproduces the env's last reset (dm-control tasks), or ``None`` (a resumed run then starts a fresh episode)."""
-    base = _base(env)
+def reset_states(collector):
+    """What reproduces the last reset of a single collector's dm-control env, or ``None`` (workers' envs,
+    other tasks): a run resumed from ``None`` starts a fresh episode."""
+    base = _base(collector.env) if isinstance(collector, Collector) else None
     return base.reset_random_states() if hasattr(base, "reset_random_states") else None
 
 
-def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, env, run) -> dict:
+def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, run) -> dict:
     """Load the checkpoint of ``folder`` into the run's parts; returns the loop's state."""
     path = pathlib.Path(folder) / "checkpoint.pt"
     if not path.exists():
@@ -359,8 +392,9 @@ def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, env,
     buffer.loads(pathlib.Path(folder) / "replay")
     collector.load_state_dict(checkpoint["collector"])
     if checkpoint["env_reset_states"] is not None:  # dm-control: the next episode starts as it did after the checkpoint
-        _base(env).set_reset_random_states(checkpoint["env_reset_states"])
+        _base(collector.env).set_reset_random_states(checkpoint["env_reset_states"])
     collector.reset()
+    sync_weights(collector)
     restore_global_random_states(checkpoint["random"])
     state = checkpoint["state"]
     for env_steps, ret in state["history"]:  # the new folder holds the whole run

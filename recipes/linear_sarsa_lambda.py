@@ -58,7 +58,7 @@ PRESETS = {
     "dm_control": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs",
                        action_repeat=4),
     "gym": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs", action_repeat=1),
-    "cartpole-balance": dict(episodes=300, observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0),
+    "cartpole-balance": dict(episodes=500, observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0),
                              observation_high=(1.5, 1.0, 0.4, 2.0, 3.0)),
 }
 
@@ -99,7 +99,7 @@ class Config(BaseConfig):
 
     episodes: int | None = None
     """Budget: episodes per run. Preset: 30 on mountain car (the book's Figure 12.10 averages the first
-    50), 300 on cartpole-balance, 100 elsewhere."""
+    50), 500 on cartpole-balance (where the curve flattens, at about 920), 100 elsewhere."""
 
     runs: int | None = None
     """Independent runs, stepped as one batch. Preset: 10 on mountain car, 4 elsewhere."""

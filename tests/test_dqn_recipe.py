@@ -113,3 +113,38 @@ def test_bad_flags_are_named(tmp_path, capsys, flags, message):
 def test_resume_from_a_folder_without_a_checkpoint_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint.pt"):
         _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path))
+
+
+def test_dqn_runs_with_worker_processes(tmp_path):
+    summary = _run(tmp_path, "run", "--frames", "2000", "--collector", "multi", "--workers", "2")
+    assert summary["status"] == "finished" and summary["env_steps"] == 2000 and summary["updates"] > 0
+    assert summary["episodes"] == 2  # 250 agent steps per worker: each finishes one episode
+
+
+def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecutive():
+    from components.data import make_replay_buffer, sample_slices
+    from components.runtime.collection import flat_batch, make_collector, sync_weights
+
+    make_agent_env, _, network, policy, _ = dqn.build(dqn.Config(hidden=(8,), action_repeat=4, collector="multi"), 0)
+    collector = make_collector("multi", make_agent_env, policy, frames_per_batch=100, seed=0, workers=2)
+    buffer = make_replay_buffer(1000, 40, slice_len=5)
+    try:
+        iterator = iter(collector)
+        batch = next(iterator)
+        assert batch.batch_size == (2, 50)
+        buffer.extend(flat_batch(batch))
+        with torch.no_grad():
+            network.advantage.bias.add_(100.0)  # a change the workers only see after sync_weights
+        sync_weights(collector)
+        batch = next(iterator)
+        with torch.no_grad():
+            expected = network.action_values(batch["observation"])
+        torch.testing.assert_close(batch["action_value"], expected)  # the workers acted with the new weights
+        buffer.extend(flat_batch(batch))
+    finally:
+        collector.shutdown()
+    for _ in range(10):
+        sample = sample_slices(buffer)
+        steps = sample["step_count"].squeeze(-1)
+        assert (steps[:, 1:] - steps[:, :-1] == 1).all()
+        assert (sample["collector", "traj_ids"] == sample["collector", "traj_ids"][:, :1]).all()

@@ -1,0 +1,85 @@
+"""Collectors for off-policy training: one process, several worker processes, or Ray workers on many machines.
+
+Three of TorchRL's collectors behind one call, so a recipe offers ``--collector single|multi|ray``:
+
+* ``"single"`` -- :class:`torchrl.collectors.Collector`: the env is stepped in the training process, and
+  the policy it runs *is* the trained module (no weight copies). The only choice that keeps a run exactly
+  reproducible and resumable.
+* ``"multi"`` -- :class:`torchrl.collectors.MultiSyncCollector`: ``workers`` processes on this machine,
+  each with its own env (seeded ``seed + i``) and a copy of the policy; a batch holds
+  ``frames_per_batch`` steps from all of them. Worth it when stepping the env costs more than the
+  learner's update (dm-control's heavier tasks); on 2 cores it competes with the learner.
+* ``"ray"`` -- :class:`torchrl.collectors.distributed.RayCollector`: the same over Ray actors, which can
+  live on other machines of a Ray cluster (``ray_address``); without one Ray starts a local instance.
+  Ray is an optional extra (``pip install -e ".[ray]"``).
+
+With copies of the policy in other processes, call :func:`sync_weights` after training steps so the
+workers act with the current weights (TorchRL's ``update_policy_weights_``, which sends parameters and
+buffers, e.g. the ε schedule's step count). Batches come as ``[workers, T]`` from the multi-process
+collectors; :func:`flat_batch` gives every collector's batch as ``[N]`` in storage order (each worker's
+steps consecutive), which is what a replay buffer's slice sampler needs.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+
+__all__ = ["COLLECTORS", "make_collector", "sync_weights", "flat_batch"]
+
+COLLECTORS = ("single", "multi", "ray")
+
+
+def make_collector(kind: str, make_env: Callable[[int], object], policy, *, frames_per_batch: int, seed: int,
+                   workers: int = 2, ray_address: str | None = None):
+    """A TorchRL collector of ``kind`` that yields batches of ``frames_per_batch`` steps forever.
+
+    Args:
+        kind: ``"single"``, ``"multi"`` or ``"ray"``.
+        make_env: ``make_env(seed)`` returns a fresh env; for ``"multi"`` and ``"ray"`` it must pickle (a
+            module-level function or a ``functools.partial`` of one).
+        policy: the TensorDict policy.
+        frames_per_batch: steps per batch, over all workers.
+        seed: env seed of the single env, or of worker 0 (worker ``i`` gets ``seed + i``).
+        workers: processes (``"multi"``) or Ray actors (``"ray"``).
+        ray_address: a running Ray cluster to join (``"ray"`` only); ``None`` starts a local instance.
+
+    Raises:
+        ValueError: an unknown ``kind`` or ``workers < 1``.
+        ImportError: ``"ray"`` without Ray installed, saying how to install it.
+    """
+    if kind not in COLLECTORS:
+        raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {kind!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if kind == "single":
+        return Collector(make_env(seed), policy, frames_per_batch=frames_per_batch, total_frames=-1)
+    env_fns = [functools.partial(make_env, seed + i) for i in range(workers)]
+    if kind == "multi":
+        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                                       cat_results="stack")
+        collector.set_seed(seed)
+        return collector
+    try:
+        import ray  # noqa: F401
+        from torchrl.collectors.distributed import RayCollector
+    except ImportError as error:
+        raise ImportError('collector "ray" needs Ray: pip install -e ".[ray]" (or pip install ray)') from error
+    init = {"address": ray_address} if ray_address else {"num_cpus": workers + 1, "include_dashboard": False}
+    return RayCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=-1, sync=True,
+                        ray_init_config=init, remote_configs={"num_cpus": 1})
+
+
+def sync_weights(collector) -> None:
+    """Send the trained weights to the workers' policy copies (a no-op for the single collector, whose
+    policy is the trained module itself)."""
+    if not isinstance(collector, Collector):
+        collector.update_policy_weights_()
+
+
+def flat_batch(batch: TensorDictBase) -> TensorDictBase:
+    """A collector batch as ``[N]`` transitions, each worker's steps consecutive (``[workers, T]`` -> ``[workers·T]``)."""
+    return batch.reshape(-1) if batch.batch_dims > 1 else batch
