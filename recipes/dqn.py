@@ -266,11 +266,15 @@ def main(argv: list[str] | None = None) -> dict:
         collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                    seed=config.seed, workers=config.workers, ray_address=config.ray_address)
         state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
-                     history=[], evals=[])
+                     history=[], evals=[], eval_wall_s=[], wall_s_before=0.0)
         if config.resume is not None:
             state = resume(config.resume, loss, actor, optimizer, buffer, collector, run)
 
+        def wall_s() -> float:  # over the whole run, resumed parts included
+            return state["wall_s_before"] + run.wall_time_s
+
         def save(reason: str):
+            state["wall_s"] = wall_s()
             save_replay(buffer, run.path / "replay")
             run.save_checkpoint({"state": state, "loss": loss.state_dict(), "actor": actor.state_dict(),
                                  "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
@@ -282,6 +286,7 @@ def main(argv: list[str] | None = None) -> dict:
             eval_env.set_seed(config.seed + 1 + len(state["evals"]))  # the same episodes after a resume
             greedy = evaluate_policy(eval_env, policy, max_steps=100_000).mean().item()
             state["evals"].append((env_steps, greedy))
+            state["eval_wall_s"].append(round(wall_s(), 1))
             run.log(env_steps=env_steps, eval_return=greedy)
             state["next_eval"] = env_steps + config.eval_every
 
@@ -343,8 +348,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
               f"({state['updates']} updates; outputs in {run.path})")
         return run.write_summary(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
+                                 action_repeat=config.action_repeat,
                                  episodes=state["episodes"], updates=state["updates"], greedy_return=final,
-                                 evaluations=[list(e) for e in state["evals"]],
+                                 evaluations=[list(e) for e in state["evals"]], evaluation_wall_s=state["eval_wall_s"],
                                  final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
 
 
@@ -397,6 +403,7 @@ def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, run)
     sync_weights(collector)
     restore_global_random_states(checkpoint["random"])
     state = checkpoint["state"]
+    state["wall_s_before"] = state["wall_s"]
     for env_steps, ret in state["history"]:  # the new folder holds the whole run
         run.log(env_steps=env_steps, train_return=ret)
     for env_steps, ret in state["evals"]:

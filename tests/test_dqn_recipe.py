@@ -115,18 +115,39 @@ def test_resume_from_a_folder_without_a_checkpoint_says_so(tmp_path):
         _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path))
 
 
-def test_dqn_runs_with_worker_processes(tmp_path):
-    summary = _run(tmp_path, "run", "--frames", "2000", "--collector", "multi", "--workers", "2")
+def _needs(kind):
+    if kind == "ray":
+        pytest.importorskip("ray", reason='Ray is the optional extra ".[ray]" (.ci/run installs it)')
+
+
+@pytest.fixture
+def shut_down_ray():
+    yield
+    try:
+        import ray
+    except ImportError:
+        return
+    ray.shutdown()
+
+
+@pytest.mark.parametrize("kind", ["multi", "ray"])
+def test_dqn_runs_with_worker_processes(tmp_path, kind, shut_down_ray):
+    _needs(kind)
+    summary = _run(tmp_path, "run", "--frames", "2000", "--collector", kind, "--workers", "2")
     assert summary["status"] == "finished" and summary["env_steps"] == 2000 and summary["updates"] > 0
     assert summary["episodes"] == 2  # 250 agent steps per worker: each finishes one episode
 
 
-def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecutive():
+@pytest.mark.parametrize("kind", ["multi", "ray"])
+def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecutive(kind, shut_down_ray):
+    """Multi-process and Ray collectors (a local Ray instance): batches [workers, T], the workers act with
+    the weights sent by sync_weights, and slices sampled from the flattened batches are consecutive steps."""
+    _needs(kind)
     from components.data import make_replay_buffer, sample_slices
     from components.runtime.collection import flat_batch, make_collector, sync_weights
 
-    make_agent_env, _, network, policy, _ = dqn.build(dqn.Config(hidden=(8,), action_repeat=4, collector="multi"), 0)
-    collector = make_collector("multi", make_agent_env, policy, frames_per_batch=100, seed=0, workers=2)
+    make_agent_env, _, network, policy, _ = dqn.build(dqn.Config(hidden=(8,), action_repeat=4, collector=kind), 0)
+    collector = make_collector(kind, make_agent_env, policy, frames_per_batch=100, seed=0, workers=2)
     buffer = make_replay_buffer(1000, 40, slice_len=5)
     try:
         iterator = iter(collector)

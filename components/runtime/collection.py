@@ -25,8 +25,10 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 __all__ = ["COLLECTORS", "make_collector", "sync_weights", "flat_batch"]
 
@@ -59,8 +61,11 @@ def make_collector(kind: str, make_env: Callable[[int], object], policy, *, fram
         return Collector(make_env(seed), policy, frames_per_batch=frames_per_batch, total_frames=-1)
     env_fns = [functools.partial(make_env, seed + i) for i in range(workers)]
     if kind == "multi":
+        # atomic: workers keep a private copy of the weights and take new ones only at sync_weights, so a
+        # policy call never reads a half-updated network (TorchRL 0.16's default)
         collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                                       cat_results="stack")
+                                       cat_results="stack",
+                                       weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
         collector.set_seed(seed)
         return collector
     try:
@@ -69,8 +74,11 @@ def make_collector(kind: str, make_env: Callable[[int], object], policy, *, fram
     except ImportError as error:
         raise ImportError('collector "ray" needs Ray: pip install -e ".[ray]" (or pip install ray)') from error
     init = {"address": ray_address} if ray_address else {"num_cpus": workers + 1, "include_dashboard": False}
-    return RayCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=-1, sync=True,
-                        ray_init_config=init, remote_configs={"num_cpus": 1})
+    # RayCollector stops once total_frames are collected and reads -1 as "none": give it an endless budget
+    collector = RayCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=2**62, sync=True,
+                             ray_init_config=init, remote_configs={"num_cpus": 1})
+    collector.update_policy_weights_(policy)  # start the weight synchronisation before the first batch
+    return collector
 
 
 def sync_weights(collector) -> None:
@@ -80,6 +88,18 @@ def sync_weights(collector) -> None:
         collector.update_policy_weights_()
 
 
-def flat_batch(batch: TensorDictBase) -> TensorDictBase:
-    """A collector batch as ``[N]`` transitions, each worker's steps consecutive (``[workers, T]`` -> ``[workers·T]``)."""
-    return batch.reshape(-1) if batch.batch_dims > 1 else batch
+def flat_batch(batch: TensorDictBase, trajectory_key=("collector", "traj_ids")) -> TensorDictBase:
+    """A collector batch as ``[N]`` transitions, each worker's steps consecutive (``[workers, T]`` -> ``[workers·T]``).
+
+    The trajectory ids are made unique across workers (``id · workers + worker``): Ray's workers number their
+    trajectories each from 0, and a slice sampler would otherwise join the end of one worker's steps to the
+    start of the next worker's. (MultiSyncCollector's ids are unique already; the map keeps them so.)
+    """
+    if batch.batch_dims < 2:
+        return batch
+    if trajectory_key in batch.keys(True):
+        workers = batch.shape[0]
+        ids = batch.get(trajectory_key)
+        worker = torch.arange(workers, device=ids.device).reshape(workers, *([1] * (ids.ndim - 1)))
+        batch.set(trajectory_key, ids * workers + worker)
+    return batch.reshape(-1)

@@ -1,0 +1,98 @@
+"""Return of the dqn recipe on dm-control tasks at given env-step budgets, against a random policy and SAC.
+
+Run: ``MUJOCO_GL=egl python benchmarks/dqn_dm_control.py --tasks cartpole-swingup --seeds 0 1 2 --frames 500000``
+(``--checkpoints 100000 500000``: the budgets reported; ``--out``: where the runs go; every other flag after
+``--`` goes to the recipe, e.g. ``-- --head joint --n-steps 1``). Prints a Markdown table.
+
+For every task and seed it runs ``python -m recipes dqn --task T --seed S --frames F`` (in this process,
+one after the other) with a greedy evaluation at every reported budget, and reads its summary: the
+greedy return (``--eval-episodes`` episodes) at each budget, the wall time to get there, and the first
+budget at which the greedy return reached ``--reach`` (800, the issue's mark on cartpole-swingup).
+The baselines are measured in the same process: a uniformly random policy over the same discretized
+actions with the same action repeat (10 episodes), and the published reference, SAC at 500k env steps
+(from the issue: cartpole-swingup 835, cartpole-balance 984, ball_in_cup-catch 978, reacher-easy 918,
+walker-walk 953), given as a ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import pathlib
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402  (torch before dm_control: see components/envs/dm_control.py)
+
+from components.runtime.plots import standard_error  # noqa: E402
+from recipes import dqn  # noqa: E402
+
+SAC_500K = {"cartpole-swingup": 835, "cartpole-balance": 984, "ball_in_cup-catch": 978, "reacher-easy": 918,
+            "walker-walk": 953}
+
+
+def random_return(task: str, action_repeat: int, episodes: int = 10, seed: int = 0) -> float:
+    """Mean return of uniformly random discretized actions (the decoupled head's bins), ``episodes`` episodes."""
+    torch.manual_seed(seed)
+    env = dqn.make_training_env(task, action_repeat, "decoupled", 3, seed)
+    returns = []
+    for _ in range(episodes):
+        rollout = env.rollout(100_000, break_when_any_done=True)
+        returns.append(rollout["next", "reward"].sum().item())
+    return sum(returns) / len(returns)
+
+
+def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", nargs="*", default=list(SAC_500K))
+    parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=500_000, help="env steps per run")
+    parser.add_argument("--checkpoints", nargs="*", type=int, default=[100_000, 500_000],
+                        help="env-step budgets to report (each a multiple of the evaluation interval)")
+    parser.add_argument("--reach", type=float, default=800.0, help="report the env steps to reach this greedy return")
+    parser.add_argument("--eval-every", type=int, default=10_000)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/benchmark_dqn"))
+    args = parser.parse_args(argv)
+    checkpoints = [c for c in args.checkpoints if c <= args.frames]
+    rows = []
+    for task in args.tasks:
+        summaries = []
+        for seed in args.seeds:
+            out = args.out / f"{task}-seed{seed}"
+            summaries.append(dqn.main(["--task", task, "--seed", str(seed), "--frames", str(args.frames),
+                                       "--eval-every", str(args.eval_every), "--out", str(out), "--no-progress",
+                                       *extra]))
+        repeat = summaries[0].get("action_repeat") or dqn.Config.action_repeat
+        baseline = random_return(task, repeat)
+        for budget in checkpoints:
+            values, walls = [], []
+            for summary in summaries:
+                steps = [e[0] for e in summary["evaluations"]]
+                at = max(i for i, s in enumerate(steps) if s <= budget)
+                values.append(summary["evaluations"][at][1])
+                walls.append(summary["evaluation_wall_s"][at])
+            mean = sum(values) / len(values)
+            reference = SAC_500K.get(task)
+            rows.append((task, budget, mean, standard_error(torch.tensor(values)) if len(values) > 1 else float("nan"),
+                         baseline, reference, mean / reference if reference else float("nan"),
+                         sum(walls) / len(walls)))
+        reached = []
+        for summary in summaries:
+            hits = [e[0] for e in summary["evaluations"] if e[1] >= args.reach]
+            reached.append(hits[0] if hits else math.inf)
+        print(f"{task}: env steps to a greedy return >= {args.reach:g}, per seed: {reached}", flush=True)
+    print(f"\ndqn ({' '.join(extra) or 'defaults'}), seeds {args.seeds}, greedy return (mean ± s.e. over seeds)\n")
+    print("| task | env steps | dqn | random policy | SAC (500k) | dqn / SAC | wall time (s) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for task, budget, mean, se, baseline, reference, ratio, wall in rows:
+        print(f"| {task} | {budget:,} | {mean:.0f} ± {se:.0f} | {baseline:.0f} | {reference or '—'} | {ratio:.2f} | "
+              f"{wall:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
