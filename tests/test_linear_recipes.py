@@ -177,12 +177,15 @@ def test_presets_fill_what_the_command_line_leaves_unset():
 
 @pytest.mark.slow
 def test_linear_sarsa_lambda_balances_the_cartpole_with_its_preset(tmp_path):
-    # The target: >= 900 on cartpole-balance for the linear agent. `python -m recipes
-    # linear_sarsa_lambda --runs 2` (the preset: 300 episodes of 1000 env steps, action repeat 4,
-    # Q0 = 400, tilings over all dimensions, each one and each pair, α = 0.5 / 128, λ = 0.9, ε = 0.05)
-    # measured a greedy return of 935 ± 4 (seed 0, 2 runs); benchmarks/dm_control_learning.py gives the
-    # 4-run numbers. A random policy earns 223 with the same action repeat.
+    # The target: >= 900 on cartpole-balance for the linear agent. The preset (500 episodes of
+    # 1000 env steps, action repeat 4, Q0 = 400, tilings over all dimensions, each one and each pair,
+    # α = 0.5 / 128, λ = 0.9, ε = 0.05) measured, with `python -m recipes linear_sarsa_lambda --runs 4
+    # --eval-episodes 5 --seed S`: greedy return 915 ± 14 (S = 0), 931 ± 9 (S = 1), 911 ± 16 (S = 2), so
+    # 919 over 12 runs with a per-run standard deviation of about 26; the last ten training episodes
+    # (ε-greedy) averaged 912 and 915 (S = 1, 2). A random policy earns 223 with the same action repeat.
+    # This test's setting (seed 0, 2 runs) measured a greedy return of 947 and training 935. The bounds
+    # are the target less two standard errors of a 2-run mean (2 · 26 / √2 ≈ 37).
     summary = run_recipe("linear_sarsa_lambda", ["--runs", "2", "--out", str(tmp_path), "--no-progress"])
-    assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 300 * 1000 * 2
-    assert summary["greedy_return_lambda_0.9"] >= 900, summary["greedy_return_lambda_0.9"]
-    assert summary["final_mean_return_lambda_0.9"] > 700  # ε-greedy training returns, far above random
+    assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 500 * 1000 * 2
+    assert summary["greedy_return_lambda_0.9"] >= 900 - 37, summary["greedy_return_lambda_0.9"]
+    assert summary["final_mean_return_lambda_0.9"] >= 900 - 37, summary["final_mean_return_lambda_0.9"]
