@@ -37,11 +37,10 @@ import pathlib
 
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 
-from components.data import complete_returns_mask, make_replay_buffer, sample_slices, save_replay
+from components.data import complete_returns_mask, make_replay_buffer, sample_slices
 from components.envs import make_env, task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
@@ -50,7 +49,7 @@ from components.runtime import BaseConfig, RunDir, check_counts, check_finite, p
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
-from components.runtime.seeding import global_random_states, restore_global_random_states
+from components.runtime.checkpoint import load_training, save_training
 from components.runtime.video import record_episode
 
 
@@ -167,6 +166,10 @@ class Config(BaseConfig):
     ray_address: str | None = None
     """--collector ray: address of a running Ray cluster (default: start a local Ray instance)."""
 
+    threads: int = 1
+    """torch threads of the learner. Measured on the 2-core machine with another process running, one
+    gradient step (batch 255, 256 x 256 MLP) took 10.7 ms on 1 thread and 49 ms on 2."""
+
     resume: pathlib.Path | None = None
     """Continue the run in this folder from its checkpoint.pt (the budget is --frames in total)."""
 
@@ -194,7 +197,7 @@ class Config(BaseConfig):
             raise ValueError(f"--loss-function must be smooth_l1 or l2, got {self.loss_function!r}")
         if self.collector not in COLLECTORS:
             raise ValueError(f"--collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}")
-        check_counts(("--workers", self.workers))
+        check_counts(("--workers", self.workers), ("--threads", self.threads))
         if self.storage not in ("memory", "memmap"):
             raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
         if self.action_repeat != 1 and kind != "dm_control":
@@ -251,6 +254,15 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _train(config)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _train(config: Config) -> dict:
     with RunDir.create("dqn", config) as run:
         make_agent_env, env, network, policy, loss = build(config, config.seed)
         eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
@@ -275,11 +287,8 @@ def main(argv: list[str] | None = None) -> dict:
 
         def save(reason: str):
             state["wall_s"] = wall_s()
-            save_replay(buffer, run.path / "replay")
-            run.save_checkpoint({"state": state, "loss": loss.state_dict(), "actor": actor.state_dict(),
-                                 "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
-                                 "env_reset_states": reset_states(collector), "random": global_random_states(),
-                                 "reason": reason})
+            save_training(run, state=state, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer,
+                          collector=collector, reason=reason)
 
         def evaluate():
             env_steps = state["agent_steps"] * config.action_repeat
@@ -374,35 +383,9 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
     return out["loss"].item()
 
 
-def _base(env):
-    return env.base_env if isinstance(env, TransformedEnv) else env
-
-
-def reset_states(collector):
-    """What reproduces the last reset of a single collector's dm-control env, or ``None`` (workers' envs,
-    other tasks): a run resumed from ``None`` starts a fresh episode."""
-    base = _base(collector.env) if isinstance(collector, Collector) else None
-    return base.reset_random_states() if hasattr(base, "reset_random_states") else None
-
-
 def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, run) -> dict:
     """Load the checkpoint of ``folder`` into the run's parts; returns the loop's state."""
-    path = pathlib.Path(folder) / "checkpoint.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"--resume {folder}: no checkpoint.pt there (a dqn run writes one at its "
-                                f"checkpoints, at its end and on Ctrl-C)")
-    checkpoint = torch.load(path, weights_only=False)
-    loss.load_state_dict(checkpoint["loss"])
-    actor.load_state_dict(checkpoint["actor"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
-    buffer.loads(pathlib.Path(folder) / "replay")
-    collector.load_state_dict(checkpoint["collector"])
-    if checkpoint["env_reset_states"] is not None:  # dm-control: the next episode starts as it did after the checkpoint
-        _base(collector.env).set_reset_random_states(checkpoint["env_reset_states"])
-    collector.reset()
-    sync_weights(collector)
-    restore_global_random_states(checkpoint["random"])
-    state = checkpoint["state"]
+    state = load_training(folder, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
     state["wall_s_before"] = state["wall_s"]
     for env_steps, ret in state["history"]:  # the new folder holds the whole run
         run.log(env_steps=env_steps, train_return=ret)

@@ -54,6 +54,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from components.checks import check_unit_interval
+from components.objectives._inputs import per_step_entry
 from components.envs.model import check_discount
 from components.functional import n_step_returns
 from components.functional.importance import log_importance_ratios
@@ -156,16 +157,7 @@ class DeepQLoss(LossModule):
         return q_values.argmax(-1)
 
     def _per_step(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        value = tensordict.get(key, None)
-        if value is None:
-            raise KeyError(f"DeepQLoss needs {key!r} in the input")
-        shape = tensordict.batch_size
-        if value.shape != shape:
-            if value.numel() != shape.numel():
-                raise ValueError(f"{key!r} must have shape {list(shape)} (or with a trailing 1), "
-                                 f"got {list(value.shape)}")
-            value = value.reshape(shape)
-        return value
+        return per_step_entry(tensordict, key, "DeepQLoss")
 
     def _action(self, tensordict: TensorDictBase) -> torch.Tensor:
         action = tensordict.get(self.tensor_keys.action, None)

@@ -29,6 +29,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from components.checks import check_unit_interval
+from components.objectives._inputs import per_step_entry
 from components.envs.model import check_discount
 from components.functional import expected_values
 from components.functional.importance import log_importance_ratios, log_probabilities_of_actions
@@ -147,15 +148,7 @@ class OffPolicyTDLoss(LossModule):
         return self.value_network(inputs).get(keys.action_value)
 
     def _per_step(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        value = tensordict.get(key, None)
-        if value is None:
-            raise KeyError(f"OffPolicyTDLoss needs {key!r} in the input")
-        if value.shape != tensordict.batch_size:
-            if value.numel() != tensordict.batch_size.numel():
-                raise ValueError(f"{key!r} must have shape {list(tensordict.batch_size)} (or with a trailing 1), "
-                                 f"got {list(value.shape)}")
-            value = value.reshape(tensordict.batch_size)
-        return value
+        return per_step_entry(tensordict, key, "OffPolicyTDLoss")
 
     def returns(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The targets ``G_t`` ``[*B, T]`` (no gradient), for inspection and tests."""

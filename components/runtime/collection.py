@@ -73,12 +73,28 @@ def make_collector(kind: str, make_env: Callable[[int], object], policy, *, fram
         from torchrl.collectors.distributed import RayCollector
     except ImportError as error:
         raise ImportError('collector "ray" needs Ray: pip install -e ".[ray]" (or pip install ray)') from error
+    _lengthen_ray_rendezvous_timeout()
     init = {"address": ray_address} if ray_address else {"num_cpus": workers + 1, "include_dashboard": False}
     # RayCollector stops once total_frames are collected and reads -1 as "none": give it an endless budget
     collector = RayCollector(env_fns, policy, frames_per_batch=frames_per_batch, total_frames=2**62, sync=True,
                              ray_init_config=init, remote_configs={"num_cpus": 1})
     collector.update_policy_weights_(policy)  # start the weight synchronisation before the first batch
     return collector
+
+
+def _lengthen_ray_rendezvous_timeout(seconds: float = 600.0) -> None:
+    """TorchRL 0.15's Ray weight sync waits a fixed 60 s (``torchrl.weight_update._ray._DIST_TIMEOUT``) for
+    every worker to join its TCP store. Starting a worker (a Ray actor importing torch, TorchRL and
+    dm_control, then building its env and collector) took longer than that on the 2-core machine while two
+    other jobs ran, and the collector then fails with ``DistStoreError: wait timeout``. Allow longer."""
+    from datetime import timedelta
+
+    try:
+        from torchrl.weight_update import _ray
+    except ImportError:
+        return
+    if isinstance(getattr(_ray, "_DIST_TIMEOUT", None), timedelta):
+        _ray._DIST_TIMEOUT = max(_ray._DIST_TIMEOUT, timedelta(seconds=seconds))
 
 
 def sync_weights(collector) -> None:
