@@ -54,6 +54,7 @@ from components.objectives import DeepQLoss
 from components.runtime.evaluation import evaluate_policy
 
 torch.manual_seed(0)
+torch.set_num_threads(1)  # small matrices: one thread is faster here than two (the dqn recipe's --threads)
 env = TransformedEnv(make_env("cartpole-balance", seed=0, action_repeat=2), FactorizedActionDiscretizer(3))
 network = DecoupledQ(observation_dim=5, action_dims=1, bins=3, hidden=(256, 256))
 print(env.action_spec)
@@ -166,9 +167,9 @@ plt.show()
 # -----------------
 #
 # This page trains for 20k env steps so that the docs build quickly. The recipe's longer runs,
-# with the same parts (``benchmarks/dqn_dm_control.py``, results on the :doc:`../continuous` page):
-# on cartpole-balance the greedy return reaches 920 after 30k env steps and 988 after 100k, where
-# SAC's published result is 984 at 500k, and where the linear agent of tutorial 7 needed 500k steps to
-# reach 920. The same loss also takes Watkins's Q(λ) and Retrace targets over longer slices
+# with the same parts (``benchmarks/dqn_dm_control.py``, results on the :doc:`../deep_q` page): on
+# cartpole-balance the greedy return is 971 ± 9 after 50k env steps (3 seeds), where SAC's published
+# result is 984 at 500k and the linear agent of tutorial 7 needed 500k steps to reach 919; on
+# cartpole-swingup it reaches 800 after 80k env steps and 845 after 500k (SAC: 835). The same loss also takes Watkins's Q(λ) and Retrace targets over longer slices
 # (``DeepQLoss(correction="retrace", lmbda=0.95)``, the off-policy corrections of tutorial 6 with a
 # target network), and a joint head (:class:`~components.modules.MLPQ`) gives the lecture's DQN.
