@@ -38,6 +38,16 @@ def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
     assert (tmp_path / "run" / "replay").is_dir()
 
 
+def test_video_of_the_greedy_policy(tmp_path, capsys):
+    from PIL import Image
+
+    _run(tmp_path, "run", "--frames", "1000", "--video")
+    gif = tmp_path / "run" / "greedy_policy.gif"
+    assert gif.exists() and "video:" in capsys.readouterr().out
+    with Image.open(gif) as image:
+        assert image.n_frames > 10 and image.size == (320, 240)
+
+
 @pytest.mark.parametrize("flags", [[], ["--prioritized"]])
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, flags):
     """Stopped after two episodes and resumed for a third, the run ends with the very weights of one run
