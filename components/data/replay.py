@@ -48,6 +48,8 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
+from components.checks import check_count
+
 __all__ = ["make_replay_buffer", "sample_slices", "complete_returns_mask", "save_replay", "STORAGES", "TRAJECTORY_KEY"]
 
 STORAGES = ("memory", "memmap")
@@ -81,11 +83,11 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
             multiple of ``slice_len``, ``alpha`` or ``beta`` outside [0, 1], an unknown ``storage``.
     """
     for name, value in (("capacity", capacity), ("batch_size", batch_size)):
-        _check_positive_int(value, name)
+        check_count(value, name)
     if batch_size > capacity:
         raise ValueError(f"batch_size ({batch_size}) must not exceed capacity ({capacity})")
     if slice_len is not None:
-        _check_positive_int(slice_len, "slice_len")
+        check_count(slice_len, "slice_len")
         if batch_size % slice_len:
             raise ValueError(f"batch_size ({batch_size}) must be a multiple of slice_len ({slice_len}): a sample "
                              f"holds batch_size // slice_len whole slices")
@@ -143,7 +145,7 @@ def complete_returns_mask(done: torch.Tensor, n: int) -> torch.Tensor:
         done: ``("next", "done")`` of the slices, ``[*B, L]`` or ``[*B, L, 1]``.
         n: the n of the n-step return, a positive integer.
     """
-    _check_positive_int(n, "n")
+    check_count(n, "n")
     if done.ndim > 2 and done.shape[-1] == 1:  # [*B, L, 1], TorchRL's layout of flags
         done = done.squeeze(-1)
     done = done.bool()
@@ -172,8 +174,3 @@ def save_replay(buffer: TensorDictReplayBuffer, folder: str | pathlib.Path) -> p
     tmp.rename(folder)
     shutil.rmtree(old, ignore_errors=True)
     return folder
-
-
-def _check_positive_int(value, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")

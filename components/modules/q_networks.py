@@ -42,6 +42,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
+from components.checks import check_count
+
 __all__ = ["MLPQ", "DecoupledQ", "joint_action_value"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "silu": nn.SiLU}
@@ -76,7 +78,7 @@ class _QHead(TensorDictModuleBase):
     def __init__(self, observation_dim: int, out_shape: tuple[int, ...], hidden: Sequence[int], activation: str,
                  dueling: bool, observation_key: NestedKey, action_value_key: NestedKey):
         super().__init__()
-        observation_dim = _positive_int(observation_dim, "observation_dim")
+        observation_dim = check_count(observation_dim, "observation_dim")
         hidden = tuple(hidden)
         if not hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in hidden):
             raise ValueError(f"hidden must be a non-empty sequence of positive layer widths, got {list(hidden)}")
@@ -133,7 +135,7 @@ class MLPQ(_QHead):
     def __init__(self, observation_dim: int, n_actions: int, hidden: Sequence[int] = (256, 256), *,
                  activation: str = "relu", dueling: bool = False, observation_key: NestedKey = "observation",
                  action_value_key: NestedKey = "action_value"):
-        self.n_actions = _positive_int(n_actions, "n_actions")
+        self.n_actions = check_count(n_actions, "n_actions")
         super().__init__(observation_dim, (self.n_actions,), hidden, activation, dueling, observation_key,
                          action_value_key)
 
@@ -155,13 +157,7 @@ class DecoupledQ(_QHead):
     def __init__(self, observation_dim: int, action_dims: int, bins: int = 3, hidden: Sequence[int] = (256, 256), *,
                  activation: str = "relu", dueling: bool = False, observation_key: NestedKey = "observation",
                  action_value_key: NestedKey = "action_value"):
-        self.action_dims = _positive_int(action_dims, "action_dims")
-        self.bins = _positive_int(bins, "bins")
+        self.action_dims = check_count(action_dims, "action_dims")
+        self.bins = check_count(bins, "bins")
         super().__init__(observation_dim, (self.action_dims, self.bins), hidden, activation, dueling,
                          observation_key, action_value_key)
-
-
-def _positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return value
