@@ -334,3 +334,16 @@ def test_starting_in_one_state_and_the_stick_from_policy():
     assert policy[blackjack_state(17, 5, False)] == HIT and policy[blackjack_state(18, 5, True)] == STICK
     with pytest.raises(ValueError, match="threshold"):
         stick_from_policy(30)
+
+
+def test_a_deterministic_model_steps_by_lookup_and_draws_no_random_numbers():
+    """Cliff walking's P is one-hot: its steps (and its fixed start) must not consume the env's generator,
+    while a stochastic task's steps do; the transitions themselves are checked against P above."""
+    for task, deterministic in (("cliff-walking", True), ("random-walk-5", False)):
+        env = make_env(task, 64, seed=0)
+        td = env.reset()
+        before = env._rng.get_state()
+        for _ in range(3):
+            td["action"] = torch.zeros(64, dtype=torch.long)
+            td = env.step(td)["next"]
+        assert torch.equal(env._rng.get_state(), before) == deterministic, task

@@ -20,6 +20,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from components.envs.model import FiniteModel
+from components.functional.sampling import sample_from_cdf
 
 __all__ = ["FiniteMDP"]
 
@@ -76,6 +77,13 @@ class FiniteMDP(EnvBase):
         self._cdf[..., -1] = 1.0  # guard against round-off: every uniform draw lands in some s'
         self._initial_cdf = model.initial.cumsum(-1).contiguous()
         self._initial_cdf[-1] = 1.0
+        # A deterministic model (every row of P one-hot, as in the grid worlds and cliff walking) needs no
+        # draw: the inverse-CDF sample is the same for every uniform, so it is looked up once here. This
+        # skips a [*batch, S] row gather and a searchsorted per step, the bulk of a batched step's cost.
+        self._next_state_table = _deterministic_outcome(self._cdf)          # [S, A] or None
+        self._fixed_start = _deterministic_outcome(self._initial_cdf)       # [] or None
+        if self._next_state_table is not None:
+            self._next_reward_table = model.R.gather(-1, self._next_state_table.unsqueeze(-1)).squeeze(-1)
         self._state = torch.zeros(self.batch_size, dtype=torch.long)
         self._steps = torch.zeros(self.batch_size, dtype=torch.long)
         self._rng = torch.Generator()
@@ -202,12 +210,13 @@ class FiniteMDP(EnvBase):
         ``cdf`` is either one cumulative distribution ``[S]`` shared by all draws or one per draw,
         ``[*shape, S]``.
         """
-        uniform = torch.rand(shape + (1,), generator=self._rng, dtype=cdf.dtype)
-        index = torch.searchsorted(cdf, uniform, right=True)
-        return index.squeeze(-1).clamp_max(cdf.shape[-1] - 1)
+        return sample_from_cdf(cdf, shape, self._rng)
 
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        fresh = self._sample(self._initial_cdf, self.batch_size)
+        if self._fixed_start is not None:
+            fresh = self._fixed_start.expand(self.batch_size).clone()
+        else:
+            fresh = self._sample(self._initial_cdf, self.batch_size)
         reset_mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size)
@@ -227,8 +236,12 @@ class FiniteMDP(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").reshape(self.batch_size).long()
         state = self._state
-        next_state = self._sample(self._cdf[state, action], self.batch_size)
-        reward = self.R[state, action, next_state]
+        if self._next_state_table is not None:
+            next_state = self._next_state_table[state, action]
+            reward = self._next_reward_table[state, action]
+        else:
+            next_state = self._sample(self._cdf[state, action], self.batch_size)
+            reward = self.R[state, action, next_state]
         self._state = next_state
         self._steps = self._steps + 1
         terminated = self.terminal[next_state]
@@ -252,3 +265,15 @@ class FiniteMDP(EnvBase):
             f"FiniteMDP(name={self.name!r}, n_states={self.n_states}, n_actions={self.n_actions}, "
             f"gamma={self.gamma}, batch_size={tuple(self.batch_size)}, max_steps={self.max_steps})"
         )
+
+
+def _deterministic_outcome(cdf: torch.Tensor) -> torch.Tensor | None:
+    """The index every inverse-CDF draw from ``cdf`` ``[..., S]`` lands on, or None if it depends on the draw.
+
+    When all cumulative probabilities are 0 or 1 the sampler (``searchsorted(cdf, u, right=True)``) gives the
+    same index for every ``u`` in [0, 1): the number of leading zeros (``S - 1`` at most).
+    """
+    if not bool(((cdf == 0) | (cdf == 1)).all()):
+        return None
+    return (cdf == 0).sum(-1).clamp_max(cdf.shape[-1] - 1)
+

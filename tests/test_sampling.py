@@ -1,0 +1,56 @@
+"""components.functional.sampling: inverse-CDF draws against the probabilities they are drawn from."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from components.functional import sample_categorical, sample_from_cdf
+
+
+def frequencies(draws: torch.Tensor, k: int) -> torch.Tensor:
+    return torch.bincount(draws.reshape(-1), minlength=k).double() / draws.numel()
+
+
+@pytest.mark.parametrize("k", [4, 40])  # a broadcast comparison up to 16 entries, a binary search beyond
+def test_draw_frequencies_match_per_row_probabilities(k):
+    n = 40_000
+    generator = torch.Generator().manual_seed(0)
+    probabilities = torch.rand(k, generator=generator) ** 3  # uneven, some nearly zero
+    probabilities[k // 2] = 0.0
+    probabilities /= probabilities.sum()
+    draws = sample_categorical(probabilities.expand(n, k), generator)
+    assert draws.shape == (n,) and draws.dtype == torch.long
+    p = probabilities.double()
+    tolerance = 6 * (p * (1 - p) / n).sqrt() + 1e-12  # 6 binomial standard errors
+    assert ((frequencies(draws, k) - p).abs() <= tolerance).all()
+    assert not (draws == k // 2).any()
+
+
+@pytest.mark.parametrize("k", [3, 30])
+def test_a_shared_cdf_is_drawn_for_the_given_shape(k):
+    n = 30_000
+    probabilities = torch.arange(1, k + 1, dtype=torch.float64)
+    probabilities /= probabilities.sum()
+    draws = sample_from_cdf(probabilities.cumsum(-1), (100, n // 100), torch.Generator().manual_seed(1))
+    assert draws.shape == (100, n // 100)
+    tolerance = 6 * (probabilities * (1 - probabilities) / n).sqrt()
+    assert ((frequencies(draws, k) - probabilities).abs() <= tolerance).all()
+
+
+@pytest.mark.parametrize("k", [3, 30])
+def test_a_total_below_one_never_lands_on_a_zero_probability_entry(k):
+    """Round-off can leave a row's total a hair under 1; an unscaled uniform above it would pick the last
+    entry even though its probability is 0 (here 1 draw in 10 000 would)."""
+    probabilities = torch.zeros(k)
+    probabilities[0], probabilities[1] = 0.25, 0.7499
+    draws = sample_categorical(probabilities.expand(200_000, k), torch.Generator().manual_seed(2))
+    assert set(draws.unique().tolist()) == {0, 1}
+
+
+def test_the_same_generator_seed_gives_the_same_draws():
+    probabilities = torch.softmax(torch.randn(500, 5), -1)
+    first = sample_categorical(probabilities, torch.Generator().manual_seed(3))
+    again = sample_categorical(probabilities, torch.Generator().manual_seed(3))
+    other = sample_categorical(probabilities, torch.Generator().manual_seed(4))
+    assert torch.equal(first, again) and not torch.equal(first, other)
