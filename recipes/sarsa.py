@@ -82,7 +82,8 @@ def train(config: Config):
     env = make_tabular_env(config.task, [config.runs], seed=config.seed, state_bins=config.state_bins,
                            action_bins=config.action_bins, action_repeat=config.action_repeat)
     gamma = env.gamma if config.gamma is None else config.gamma
-    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init)
+    # sparse_grad: each SGD step touches only the rows read, not every run's whole table.
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init, sparse_grad=True)
     actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
     loss = TDControlLoss(q_table, target=config.target, gamma=gamma, n_steps=config.n_steps,

@@ -534,3 +534,31 @@ def test_state_visit_schedule_state_dict_round_trip_and_errors():
         schedule.value_at(torch.zeros(2, 1))
     with pytest.raises(ValueError, match="mask"):
         schedule.count_visits(torch.tensor([[0], [0]]), mask=torch.tensor([True, True]))
+
+
+@pytest.mark.parametrize("make", [lambda **kw: QTable(N_STATES, N_ACTIONS, **kw), lambda **kw: VTable(N_STATES, **kw)],
+                         ids=["QTable", "VTable"])
+@pytest.mark.parametrize("batch_shape, extra", [((), ()), ((), (T,)), ((N_RUNS,), ()), ((N_RUNS,), (T,)), ((2, 3), (T,))])
+def test_sparse_grad_gives_the_dense_gradient_and_update_with_only_the_rows_read(make, batch_shape, extra):
+    probe = make(batch_shape=batch_shape)
+    init = torch.randn(probe.table.shape, generator=torch.Generator().manual_seed(5))
+    dense, sparse = make(batch_shape=batch_shape, init=init), make(batch_shape=batch_shape, init=init, sparse_grad=True)
+    states = random_states(*batch_shape, *extra, seed=6)  # a trajectory reads some states twice
+    outputs = []
+    for table in (dense, sparse):
+        values = table(TensorDict(observation=states, batch_size=batch_shape)).get(table.out_key)
+        weights = torch.arange(values.numel(), dtype=values.dtype).reshape(values.shape)
+        (values.pow(2) * weights).sum().backward()
+        outputs.append(values)
+    torch.testing.assert_close(outputs[1], outputs[0])
+    assert sparse.table.grad.is_sparse and not dense.table.grad.is_sparse
+    assert sparse.table.grad._nnz() == states.numel()  # one entry per read, not one per table entry
+    torch.testing.assert_close(sparse.table.grad.to_dense(), dense.table.grad)
+    for table in (dense, sparse):
+        torch.optim.SGD(table.parameters(), lr=0.3).step()
+    torch.testing.assert_close(sparse.table.detach(), dense.table.detach())
+
+
+def test_sparse_grad_must_be_a_bool():
+    with pytest.raises(TypeError, match="sparse_grad must be True or False"):
+        QTable(N_STATES, N_ACTIONS, sparse_grad="yes")

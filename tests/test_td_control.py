@@ -184,11 +184,12 @@ def plain_td_control(init, alpha, gamma, episodes, target):
     return q
 
 
+@pytest.mark.parametrize("sparse_grad", [False, True])
 @pytest.mark.parametrize("target", ["sarsa", "q_learning"])
-def test_online_loop_matches_the_plain_python_algorithm(target):
+def test_online_loop_matches_the_plain_python_algorithm(target, sparse_grad):
     init = [[0.3, 0.0], [0.2, 0.1], [0.05, 0.0], [0.0, 0.0]]  # greedy first stays put: some learning needed
     env = FiniteMDP.from_tensors(*corridor(), batch_size=[3])
-    q_table = QTable(4, 2, batch_shape=[3], init=torch.tensor(init).expand(3, 4, 2))
+    q_table = QTable(4, 2, batch_shape=[3], init=torch.tensor(init).expand(3, 4, 2), sparse_grad=sparse_grad)
     actor = EpsilonGreedyActor(2, 0.0, batch_shape=[3])
     loss = TDControlLoss(q_table, target=target, gamma=0.9)
     optimizer = torch.optim.SGD(q_table.parameters(), lr=0.5)
@@ -198,6 +199,24 @@ def test_online_loop_matches_the_plain_python_algorithm(target):
         torch.testing.assert_close(q_table.values[run], expected)
     assert stats.finished.tolist() == [6, 6, 6]
     assert (stats.returns == -stats.lengths.double()).all()
+
+
+@pytest.mark.parametrize("target, n_steps", [("sarsa", 1), ("q_learning", 1), ("expected_sarsa", 1), ("sarsa", 3)])
+def test_a_sparse_gradient_table_learns_exactly_what_a_dense_one_does(target, n_steps):
+    """Same seeds, ε-greedy on cliff walking: every action and every update agree (n = 3 reads a window)."""
+    tables = []
+    for sparse_grad in (False, True):
+        env = make_env("cliff-walking", batch_size=[6], seed=1)
+        q_table = QTable(env.n_states, env.n_actions, batch_shape=[6], sparse_grad=sparse_grad)
+        actor = EpsilonGreedyActor(env.n_actions, 0.2, batch_shape=[6], generator=torch.Generator().manual_seed(2))
+        loss = TDControlLoss(q_table, target=target, gamma=0.95, n_steps=n_steps,
+                             target_policy=lambda q: torch.softmax(q, -1))
+        stats = run_online_control(env, q_table, actor, loss, torch.optim.SGD(q_table.parameters(), lr=0.4),
+                                   episodes=4, n_steps=n_steps)
+        tables.append((q_table.values, stats.lengths))
+    assert (tables[0][0] != 0).any()
+    torch.testing.assert_close(tables[1][0], tables[0][0])
+    assert torch.equal(tables[1][1], tables[0][1])
 
 
 def test_online_loop_counts_episodes_per_run_and_stops_learning_after_budget():

@@ -15,6 +15,14 @@ Independent runs are a leading batch dimension (DESIGN.md, "Independent runs are
 parameter, and run ``i`` reads only ``table[i]``. A loss summed over runs then gives every run exactly
 its own lecture update.
 
+**Sparse gradients.** With ``sparse_grad=True`` the gradient of ``table`` is a sparse tensor holding only
+the rows read, as ``nn.Embedding(sparse=True)`` gives (PyTorch's own lookup needs a 2-D weight, the
+batched table is ``[*batch_shape, S, A]``, hence :class:`_SparseRowLookup`). One SGD step then costs as
+much as the rows read, not the whole ``[n_runs, S, A]`` table: a batched step of 10 000 runs on cliff
+walking spends most of its time zero-filling, scatter-adding and adding the dense gradient otherwise
+(``benchmarks/tabular_q_learning.py``). The update is the same; ``torch.optim.SGD`` (without momentum
+or weight decay) and ``torch.optim.SparseAdam`` take sparse gradients, ``Adam`` does not.
+
 TorchRL has no tabular heads (its Q-value actors expect a network producing ``action_value``), hence this
 module. The tables write TorchRL's keys, so TorchRL's :class:`~torchrl.modules.QValueModule` /
 :class:`~torchrl.modules.QValueActor`, the kit's :class:`EpsilonGreedyActor`, rollouts and collectors
@@ -52,8 +60,12 @@ class _LookupTable(TensorDictModuleBase):
         observation_key: NestedKey,
         out_key: NestedKey,
         dtype: torch.dtype | None,
+        sparse_grad: bool = False,
     ):
         super().__init__()
+        if not isinstance(sparse_grad, bool):
+            raise TypeError(f"sparse_grad must be True or False, got {sparse_grad!r}")
+        self.sparse_grad = sparse_grad
         self.n_states = check_count(n_states, "n_states")
         self.batch_shape = torch.Size(batch_shape)
         self.observation_key = observation_key
@@ -101,9 +113,12 @@ class _LookupTable(TensorDictModuleBase):
         the backward of ``gather`` is a scatter-add, so gradients land only at the entries read.
         """
         self._check_observation(observation)
+        extra_shape = observation.shape[len(self.batch_shape):]
+        if self.sparse_grad:
+            rows = _SparseRowLookup.apply(self.table, observation.long(), len(self.batch_shape))
+            return rows.reshape(*self.batch_shape, *extra_shape, -1)
         table = self.table if self._has_action_dim else self.table.unsqueeze(-1)  # [*batch_shape, S, width]
         width = table.shape[-1]
-        extra_shape = observation.shape[len(self.batch_shape):]
         flat_index = observation.long().reshape(*self.batch_shape, -1)  # [*batch_shape, N]; gather wants int64
         rows = table.gather(-2, flat_index.unsqueeze(-1).expand(*flat_index.shape, width))
         return rows.reshape(*self.batch_shape, *extra_shape, width)
@@ -134,6 +149,44 @@ class _LookupTable(TensorDictModuleBase):
         )
 
 
+class _SparseRowLookup(torch.autograd.Function):
+    """``table[run, observation[run, ...]]`` whose backward is a sparse COO gradient of the rows read.
+
+    ``table`` is ``[*B, S, *row]`` (``row`` = ``[A]`` or ``[]``), ``observation`` ``[*B, *extra]`` integer.
+    Returns ``[*B, N, width]`` (``N`` = the extra elements, ``width`` = ``A`` or 1). The gradient has one
+    sparse entry per element read (repeats are summed when it is applied, as a dense scatter-add would).
+    """
+
+    @staticmethod
+    def forward(ctx, table, observation, batch_dims):
+        batch_shape, n_states = table.shape[:batch_dims], table.shape[batch_dims]
+        row_shape = table.shape[batch_dims + 1:]
+        runs = batch_shape.numel()
+        flat_states = observation.reshape(runs, -1)                                   # [runs, N]
+        per_run = flat_states.shape[1]
+        run_index = torch.arange(runs, device=table.device).unsqueeze(-1).expand(runs, per_run)
+        flat_rows = (run_index * n_states + flat_states).reshape(-1)                   # [runs * N]
+        rows = table.reshape(runs * n_states, *row_shape).index_select(0, flat_rows)
+        ctx.batch_shape, ctx.table_shape, ctx.row_shape = batch_shape, table.shape, row_shape
+        ctx.save_for_backward(run_index, flat_states)
+        return rows.reshape(*batch_shape, per_run, -1)
+
+    @staticmethod
+    def backward(ctx, grad_rows):
+        run_index, flat_states = ctx.saved_tensors
+        if len(ctx.batch_shape) == 1:
+            batch_index = (run_index.reshape(-1),)
+        else:  # () or several run dims: the flat run number back to its coordinates
+            batch_index = torch.unravel_index(run_index.reshape(-1), ctx.batch_shape) if ctx.batch_shape else ()
+        indices = torch.stack([*batch_index, flat_states.reshape(-1)])                # [len(B) + 1, runs * N]
+        values = grad_rows.reshape(-1, *ctx.row_shape)
+        # One read per run (acting, one-step updates) gives sorted, unique indices: already coalesced, which
+        # spares the optimizer a sort.
+        grad = torch.sparse_coo_tensor(indices, values, ctx.table_shape, check_invariants=False,
+                                       is_coalesced=flat_states.shape[1] == 1)
+        return grad, None, None
+
+
 class QTable(_LookupTable):
     """An action-value table ``Q(s, a)`` as a TensorDict module, one table per independent run.
 
@@ -158,6 +211,9 @@ class QTable(_LookupTable):
         observation_key: key of the state indices.
         out_key: key written, TorchRL's ``"action_value"`` by default.
         dtype: dtype of the table; default: ``init``'s floating dtype, else ``torch.get_default_dtype()``.
+        sparse_grad: give ``table`` a sparse gradient (the rows read only), for fast SGD steps on large
+            batches of runs (see the module docstring); default False (a dense gradient, which any
+            optimizer takes).
 
     Attributes:
         table: the ``nn.Parameter`` ``[*batch_shape, S, A]``.
@@ -184,9 +240,11 @@ class QTable(_LookupTable):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = "action_value",
         dtype: torch.dtype | None = None,
+        sparse_grad: bool = False,
     ):
         self.n_actions = check_count(n_actions, "n_actions")
-        super().__init__(n_states, (self.n_actions,), batch_shape, init, observation_key, out_key, dtype)
+        super().__init__(n_states, (self.n_actions,), batch_shape, init, observation_key, out_key, dtype,
+                         sparse_grad)
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -211,6 +269,7 @@ class VTable(_LookupTable):
         observation_key: key of the state indices.
         out_key: key written, TorchRL's ``"state_value"`` by default.
         dtype: dtype of the table (as for :class:`QTable`).
+        sparse_grad: a sparse gradient of the entries read (as for :class:`QTable`).
 
     Raises (when called): as :class:`QTable`.
     """
@@ -224,8 +283,9 @@ class VTable(_LookupTable):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = "state_value",
         dtype: torch.dtype | None = None,
+        sparse_grad: bool = False,
     ):
-        super().__init__(n_states, (), batch_shape, init, observation_key, out_key, dtype)
+        super().__init__(n_states, (), batch_shape, init, observation_key, out_key, dtype, sparse_grad)
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -134,11 +134,14 @@ class EligibilityTraceUpdater:
 
     # ------------------------------------------------------------------ the update
     def gradients(self, estimate: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``∇v`` per run and parameter: autograd of ``Σ_runs estimate`` (0 for parameters it does not use)."""
+        """``∇v`` per run and parameter: autograd of ``Σ_runs estimate`` (0 for parameters it does not use).
+
+        Dense tensors even for a table with ``sparse_grad=True``: the traces they enter are dense."""
         estimate = self._check_estimate(estimate)
         names = list(self.params)
         grads = torch.autograd.grad(estimate.sum(), [self.params[n] for n in names], allow_unused=True)
-        return {n: torch.zeros_like(self.params[n]) if g is None else g.detach() for n, g in zip(names, grads)}
+        return {n: torch.zeros_like(self.params[n]) if g is None else (g.to_dense() if g.is_sparse else g).detach()
+                for n, g in zip(names, grads)}
 
     def accumulate(self, estimate: torch.Tensor) -> dict[str, torch.Tensor]:
         """Decay the traces and add ``∇estimate``: ``e ← γλ e + ∇v`` (or the replacing / dutch rule).
