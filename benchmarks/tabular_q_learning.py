@@ -1,14 +1,18 @@
 """Agent-steps per second of batched tabular Q-learning vs a tight plain-Python loop, same process.
 
 The kit runs every independent run as one batch (``make_env(task, batch_size=[runs])``, a
-``QTable`` with ``batch_shape=[runs]``, ``TDControlLoss`` and ``run_online_control``). The baseline is
+``QTable`` with ``batch_shape=[runs]`` and ``sparse_grad=True``, ``TDControlLoss`` and
+``run_online_control``). The baseline is
 the lecture's Q-learning box written as plainly and tightly as Python allows: lists for Q, the
 model's deterministic next-state table, ``random.random()``; it runs the same number of runs one after
 the other. Both do the same work: every run learns until it has finished ``--episodes`` episodes.
 The result is a ratio measured in one process run, so machine load affects both sides alike.
 
-    python benchmarks/tabular_q_learning.py --runs 1000 --episodes 500     # the issue's setting
-    python benchmarks/tabular_q_learning.py --runs 200 --episodes 100      # quick
+    python benchmarks/tabular_q_learning.py --runs 1000 10000 --episodes 500   # the docs' table
+    python benchmarks/tabular_q_learning.py --runs 200 --episodes 100          # quick
+
+``--runs`` takes several batch sizes, one table row each: per-step overhead dominates small batches,
+memory traffic large ones.
 
 Two more columns measure the ceiling: the same Q-learning step fused into ~15 bare tensor operations,
 eagerly and through ``torch.compile``.
@@ -33,7 +37,7 @@ from components.runtime.threads import single_thread
 def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
     torch.manual_seed(seed)
     env = make_env(task, batch_size=[runs], seed=seed)
-    q_table = QTable(env.n_states, env.n_actions, batch_shape=[runs])
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[runs], sparse_grad=True)
     actor = EpsilonGreedyActor(env.n_actions, epsilon, batch_shape=[runs], generator=torch.Generator().manual_seed(seed))
     loss = TDControlLoss(q_table, target="q_learning", gamma=env.gamma)
     optimizer = torch.optim.SGD(q_table.parameters(), lr=alpha)
@@ -138,30 +142,32 @@ def plain_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="cliff-walking")
-    parser.add_argument("--runs", type=int, default=1000)
+    parser.add_argument("--runs", type=int, nargs="+", default=[1000, 10000],
+                        help="numbers of independent runs (one batch each, one table row each)")
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--alpha", type=float, default=0.5)
     parser.add_argument("--epsilon", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    for name in ("runs", "episodes"):
+        values = getattr(args, name)
+        if min(values if isinstance(values, list) else [values]) < 1:
+            parser.error(f"--{name} must be positive integers, got {values}")
 
-    kit_steps, kit_seconds, kit_return = kit_q_learning(args.task, args.runs, args.episodes, args.alpha,
-                                                        args.epsilon, args.seed)
-    plain_steps, plain_seconds, plain_return = plain_q_learning(args.task, args.runs, args.episodes, args.alpha,
-                                                                args.epsilon, args.seed)
-    fused_steps, fused_seconds = fused_tensor_q_learning(args.task, args.runs, args.episodes, args.alpha,
-                                                         args.epsilon, args.seed)
-    compiled_steps, compiled_seconds = fused_tensor_q_learning(args.task, args.runs, args.episodes, args.alpha,
-                                                               args.epsilon, args.seed, compiled=True)
-    kit_rate, plain_rate = kit_steps / kit_seconds, plain_steps / plain_seconds
-    fused_rate, compiled_rate = fused_steps / fused_seconds, compiled_steps / compiled_seconds
     print("| task | runs x episodes | kit agent-steps/s | plain-Python agent-steps/s | kit / plain | "
           "fused-tensor ceiling / plain | compiled fused / plain | final return kit / plain |")
-    print("|---|---|---|---|---|---|---|---|")
-    print(f"| {args.task} | {args.runs} x {args.episodes} | {kit_rate:,.0f} | {plain_rate:,.0f} | "
-          f"{kit_rate / plain_rate:.1f}x | {fused_rate / plain_rate:.1f}x | {compiled_rate / plain_rate:.1f}x | "
-          f"{kit_return:.1f} / {plain_return:.1f} |")
-
+    print("|---|---|---|---|---|---|---|---|", flush=True)
+    for runs in args.runs:
+        common = (args.task, runs, args.episodes, args.alpha, args.epsilon, args.seed)
+        kit_steps, kit_seconds, kit_return = kit_q_learning(*common)
+        plain_steps, plain_seconds, plain_return = plain_q_learning(*common)
+        fused_steps, fused_seconds = fused_tensor_q_learning(*common)
+        compiled_steps, compiled_seconds = fused_tensor_q_learning(*common, compiled=True)
+        kit_rate, plain_rate = kit_steps / kit_seconds, plain_steps / plain_seconds
+        fused_rate, compiled_rate = fused_steps / fused_seconds, compiled_steps / compiled_seconds
+        print(f"| {args.task} | {runs} x {args.episodes} | {kit_rate:,.0f} | {plain_rate:,.0f} | "
+              f"{kit_rate / plain_rate:.1f}x | {fused_rate / plain_rate:.1f}x | {compiled_rate / plain_rate:.1f}x | "
+              f"{kit_return:.1f} / {plain_return:.1f} |", flush=True)
 
 if __name__ == "__main__":
     main()
