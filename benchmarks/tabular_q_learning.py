@@ -14,7 +14,7 @@ The result is a ratio measured in one process run, so machine load affects both 
 ``--runs`` takes several batch sizes, one table row each: per-step overhead dominates small batches,
 memory traffic large ones.
 
-Two more columns measure the ceiling: the same Q-learning step fused into ~15 bare tensor operations,
+Two more columns measure the ceiling: the same Q-learning step fused into ~25 bare tensor operations,
 eagerly and through ``torch.compile``.
 Prints a Markdown table row; the docs quote it.
 """
@@ -50,36 +50,48 @@ def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: f
 
 def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int,
                             compiled: bool = False, steps_per_call: int = 8):
-    """The ceiling for a batched implementation on this CPU: the whole Q-learning step as ~15 bare tensor
-    operations (no TensorDict, no modules, no bookkeeping beyond episode counts), ``steps_per_call`` steps
-    per call. With ``compiled=True`` the calls go through ``torch.compile`` (inductor fuses them into one C++
-    loop; compiling takes about a minute, not counted; its random numbers come from inductor's own
-    generator, seeded by ``torch.manual_seed``).
+    """The ceiling for a batched implementation on this CPU: the whole Q-learning step as ~25 bare tensor
+    operations on a flat ``[runs * S * A]`` table (no TensorDict, no modules, no bookkeeping beyond episode
+    counts), ``steps_per_call`` steps per call. The next state and reward are looked up (deterministic
+    tasks only, like the plain baseline; the kit's ``FiniteMDP`` does the same for them); one uniform per
+    run decides exploration and, rescaled, the random action, and ``A`` more break ties. With ``compiled=True`` the calls go through ``torch.compile``
+    (inductor fuses them into C++ loops; compiling takes about a minute, not counted; its random numbers
+    come from inductor's own generator, seeded by ``torch.manual_seed``). More than 8 steps per call
+    made gcc 12 fail on the generated kernel here.
 
     Not a component: it exists to measure how far a fused tabular path could go.
     """
     env = make_env(task)
-    cdf = env.P.cumsum(-1)
-    cdf[..., -1] = 1.0
-    R, terminal, start, gamma = env.R, env.terminal, int(env.initial.argmax()), env.gamma
     n_states, n_actions = env.n_states, env.n_actions
+    cdf = env.P.cumsum(-1).reshape(n_states * n_actions, n_states)
+    cdf[..., -1] = 1.0
+    if not bool(((cdf == 0) | (cdf == 1)).all()):
+        raise ValueError(f"the fused ceiling needs a deterministic task, {task!r} is stochastic")
+    next_state_of = (cdf == 0).sum(-1).clamp_max(n_states - 1)                       # [S * A], if deterministic
+    reward_of = env.R.reshape(n_states * n_actions, n_states).gather(-1, next_state_of.unsqueeze(-1)).squeeze(-1)
+    terminal, start, gamma = env.terminal, int(env.initial.argmax()), env.gamma
+    row_start = torch.arange(runs) * n_states
+    actions = torch.arange(n_actions)
 
     def q_learning_steps(q, state, finished):
-        rows = torch.arange(runs)
         learned = torch.zeros((), dtype=torch.long)
         for _ in range(steps_per_call):
-            values = q[rows, state]
+            values = q[((row_start + state) * n_actions).unsqueeze(-1) + actions]      # [runs, A]
+            noise = torch.rand(runs, n_actions + 1)
             greedy = values == values.amax(-1, keepdim=True)
-            noise = torch.rand(runs, n_actions + 3)
             greedy_action = torch.where(greedy, noise[:, :n_actions], -1.0).argmax(-1)
-            random_action = (noise[:, n_actions] * n_actions).long().clamp_max(n_actions - 1)
-            action = torch.where(noise[:, n_actions + 1] < epsilon, random_action, greedy_action)
-            next_state = (cdf[state, action] < noise[:, n_actions + 2:]).sum(-1).clamp_max(n_states - 1)
+            explore = noise[:, n_actions] < epsilon
+            random_action = (noise[:, n_actions] / epsilon * n_actions).long().clamp_max(n_actions - 1)
+            action = torch.where(explore, random_action, greedy_action)
+            pair = state * n_actions + action
+            next_state, reward = next_state_of[pair], reward_of[pair]
             done = terminal[next_state]
-            target = R[state, action, next_state] + torch.where(done, 0.0, gamma * q[rows, next_state].amax(-1))
+            next_values = q[((row_start + next_state) * n_actions).unsqueeze(-1) + actions]
+            target = reward + torch.where(done, 0.0, gamma * next_values.amax(-1))
+            entry = (row_start + state) * n_actions + action
+            old = q[entry]
             learning = finished < episodes
-            old = q[rows, state, action]
-            q.index_put_((rows, state, action), torch.where(learning, old + alpha * (target - old), old))
+            q[entry] = torch.where(learning, old + alpha * (target - old), old)
             learned = learned + learning.sum()
             finished = finished + (done & learning).long()
             state = torch.where(done, start, next_state)
@@ -88,7 +100,7 @@ def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, e
     step = torch.compile(q_learning_steps, dynamic=False) if compiled else q_learning_steps
     with single_thread():
         torch.manual_seed(seed)
-        q = torch.zeros(runs, n_states, n_actions)
+        q = torch.zeros(runs * n_states * n_actions)
         state, finished = torch.full((runs,), start), torch.zeros(runs, dtype=torch.long)
         if compiled:
             step(q.clone(), state, finished)  # compile outside the timing
