@@ -1,8 +1,10 @@
 """`FiniteMDP`: a batched TorchRL environment that samples from a :class:`FiniteModel`.
 
-Every step of every copy is one vectorised draw ``s' ~ P[s, a, :]`` (inverse-CDF sampling with
-``torch.searchsorted``), so ``batch_size=[1000]`` steps a thousand independent copies -- a thousand
-independent runs of an experiment -- for the price of one tensor operation, with no Python loop.
+Every step of every copy is one vectorised draw ``s' ~ P[s, a, :]`` (inverse-CDF sampling,
+:func:`~components.functional.sampling.sample_from_cdf`), so ``batch_size=[1000]`` steps a thousand
+independent copies -- a thousand independent runs of an experiment -- for the price of one tensor
+operation, with no Python loop. A deterministic model (every ``P[s, a]`` one-hot) is not sampled at all:
+its next states and rewards are looked up, and its steps draw no random numbers.
 
 The environment is a plain :class:`torchrl.envs.EnvBase`, so TorchRL's rollouts, collectors, transforms
 and ``check_env_specs`` work on it. Its model stays readable: ``env.P``, ``env.R``, ``env.terminal``,
