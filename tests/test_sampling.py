@@ -5,7 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from components.functional import sample_categorical, sample_from_cdf
+from components.functional import sample_from_cdf
+
+
+def sample_categorical(probabilities, generator):
+    return sample_from_cdf(probabilities.cumsum(-1), generator=generator)
 
 
 def frequencies(draws: torch.Tensor, k: int) -> torch.Tensor:

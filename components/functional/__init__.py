@@ -14,7 +14,7 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
 * :mod:`~components.functional.off_policy` -- importance-corrected TD targets, off-policy n-step SARSA,
   and the general off-policy λ-return with trace coefficients (importance sampling, tree backup,
   Retrace, Watkins's Q(λ)).
-* :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions.
+* :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions (the finite MDPs' sampler).
 
 Conventions
 -----------
@@ -79,7 +79,7 @@ from components.functional.off_policy import (
     trace_coefficients,
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
-from components.functional.sampling import sample_categorical, sample_from_cdf
+from components.functional.sampling import sample_from_cdf
 from components.functional.td import (
     expected_sarsa_targets,
     expected_values,
@@ -102,7 +102,6 @@ __all__ = [
     "greedy_probabilities",
     # sampling
     "sample_from_cdf",
-    "sample_categorical",
     # returns
     "discounted_returns",
     "n_step_returns",

@@ -5,16 +5,16 @@ probability exceeds it: ``index = #{j : cdf_j <= u}``. Because ``u < cdf[-1]`` t
 index of positive probability even when round-off leaves the total a hair below 1, and a zero-probability
 action is never chosen.
 
-Why not ``torch.multinomial``: for the many short rows of batched tabular agents (``[n_runs, A]``) it
-draws through ``exponential_`` and costs about 10x a uniform draw and a comparison
-(``benchmarks/tabular_q_learning.py``); both give a sample of the same distribution.
+Used by :class:`~components.envs.FiniteMDP` for its transitions and start states. Rows up to 16 entries
+are counted with one broadcast comparison, longer ones binary-searched (``torch.searchsorted``); both
+give the same index.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["sample_from_cdf", "sample_categorical"]
+__all__ = ["sample_from_cdf"]
 
 # Rows up to this length are counted with one broadcast comparison; longer ones are binary-searched.
 _COMPARE_UP_TO = 16
@@ -40,7 +40,3 @@ def sample_from_cdf(cdf: torch.Tensor, shape: torch.Size | tuple | None = None,
         index = torch.searchsorted(cdf, uniform, right=True).squeeze(-1)
     return index.clamp_max(cdf.shape[-1] - 1)
 
-
-def sample_categorical(probabilities: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """One index per row of ``probabilities`` ``[*B, K]`` (non-negative, summing to about 1): ``[*B]`` int64."""
-    return sample_from_cdf(probabilities.cumsum(-1), generator=generator)
