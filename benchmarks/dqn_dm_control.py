@@ -21,6 +21,7 @@ Runs can be split over processes (e.g. one per core, ``OMP_NUM_THREADS=1``) that
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -96,6 +97,39 @@ def load_summary(folder: pathlib.Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+# Flags that differ from run to run by design, left out when telling a run's settings.
+PER_RUN_FLAGS = {"task", "seed", "out", "progress", "frames", "eval_every", "eval_episodes", "resume", "threads"}
+
+
+def non_default_flags(folder: pathlib.Path) -> list[str]:
+    """The recipe flags of the run in ``folder`` (its ``config.json``) that differ from ``dqn.Config``'s defaults."""
+    path = folder / "config.json"
+    if not path.exists():
+        return ["(no config.json)"]
+    saved = json.loads(path.read_text())
+    task = saved["task"]
+
+    def differing(given: dict) -> set:
+        built = dqn.Config(task=task, **given)  # with the values the config derives from the others
+        return {f.name for f in dataclasses.fields(dqn.Config) if f.name not in PER_RUN_FLAGS and f.name in saved
+                and saved[f.name] != (list(v) if isinstance(v := getattr(built, f.name), tuple) else v)}
+
+    candidates = differing({})
+    # Keep the flags the run needs: a value derived from another flag (--slice-len from --n-steps) is left out.
+    needed = []
+    for name in sorted(candidates):
+        rest = {other: saved[other] for other in candidates if other != name}
+        try:
+            if name in differing(rest):
+                needed.append(name)
+        except (ValueError, TypeError):
+            needed.append(name)
+    flags = []
+    for name in [f.name for f in dataclasses.fields(dqn.Config) if f.name in needed]:
+        value, flag = saved[name], "--" + name.replace("_", "-")
+        flags.append(flag if value is True else f"--no-{flag[2:]}" if value is False else f"{flag} {value}")
+    return flags
+
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -119,7 +153,7 @@ def main(argv=None) -> None:
     if args.window < 1:
         parser.error(f"--window must be a positive integer, got {args.window}")
     checkpoints = [c for c in args.checkpoints if c <= args.frames]
-    rows, curves = [], {}
+    rows, curves, settings = [], {}, set()
     for task in args.tasks:
         summaries = []
         for seed in args.seeds:
@@ -129,6 +163,7 @@ def main(argv=None) -> None:
                 if summary is None or summary.get("status") != "finished":
                     print(f"{task} seed {seed}: no finished run in {out}, left out", flush=True)
                     continue
+                settings.add(" ".join(non_default_flags(out)) or "recipe defaults")
             else:
                 summary = dqn.main(["--task", task, "--seed", str(seed), "--frames", str(args.frames),
                                     "--eval-every", str(args.eval_every), "--out", str(out), "--no-progress",
@@ -156,7 +191,11 @@ def main(argv=None) -> None:
             reached.append(hits[0] if hits else math.inf)
         print(f"{task}: env steps to a greedy return >= {args.reach:g}, per seed {[s['seed'] for s in summaries]}: "
               f"{reached}", flush=True)
-    print(f"\ndqn ({' '.join(extra) or 'recipe defaults'}); greedy return, the mean of the last {args.window} "
+    if not args.report:
+        settings = {" ".join(extra) or "recipe defaults"}
+    if len(settings) > 1:
+        print(f"\nwarning: the runs in {args.out} were not all run with the same flags: {sorted(settings)}")
+    print(f"\ndqn ({'; '.join(sorted(settings))}); greedy return, the mean of the last {args.window} "
           f"evaluations at each budget, mean ± s.e. over seeds\n")
     print("| task | env steps | dqn | per seed | seeds | random policy | SAC (500k) | dqn / SAC | wall time (s) |")
     print("| --- | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: |")

@@ -191,3 +191,22 @@ def test_dqn_learns_cartpole_balance_far_above_a_random_policy(tmp_path):
     summary = dqn.main(["--frames", "40000", "--out", str(tmp_path / "run"), "--no-progress"])
     assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 40_000
     assert summary["greedy_return"] >= 945 - 3 * 31, summary["greedy_return"]
+
+
+def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_path):
+    """``--report`` reads each run's config.json: a table of --prioritized runs must not say "defaults"."""
+    import dataclasses
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "dqn_dm_control.py"
+    spec = importlib.util.spec_from_file_location("dqn_dm_control", path)
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    for name, changes, expected in [("plain", {}, []), ("per", {"prioritized": True, "seed": 3}, ["--prioritized"]),
+                                    ("no_double", {"double": False, "n_steps": 5}, ["--no-double", "--n-steps 5"])]:
+        config = dataclasses.asdict(dqn.Config(task="cartpole-balance", **changes))
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "config.json").write_text(json.dumps(config, default=str))
+        assert benchmark.non_default_flags(folder) == expected
