@@ -276,4 +276,3 @@ def _deterministic_outcome(cdf: torch.Tensor) -> torch.Tensor | None:
     if not bool(((cdf == 0) | (cdf == 1)).all()):
         return None
     return (cdf == 0).sum(-1).clamp_max(cdf.shape[-1] - 1)
-

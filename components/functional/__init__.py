@@ -14,7 +14,8 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
 * :mod:`~components.functional.off_policy` -- importance-corrected TD targets, off-policy n-step SARSA,
   and the general off-policy λ-return with trace coefficients (importance sampling, tree backup,
   Retrace, Watkins's Q(λ)).
-* :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions (the finite MDPs' sampler).
+* :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions
+  (the finite MDPs' sampler).
 
 Conventions
 -----------

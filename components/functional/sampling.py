@@ -2,8 +2,8 @@
 
 One uniform ``u`` per draw, scaled by the row's total mass, picks the first index whose cumulative
 probability exceeds it: ``index = #{j : cdf_j <= u}``. Because ``u < cdf[-1]`` the draw lands on an
-index of positive probability even when round-off leaves the total a hair below 1, and a zero-probability
-action is never chosen.
+index of positive probability even when round-off leaves the total a hair below 1: a zero-probability
+entry is never drawn.
 
 Used by :class:`~components.envs.FiniteMDP` for its transitions and start states. Rows up to 16 entries
 are counted with one broadcast comparison, longer ones binary-searched (``torch.searchsorted``); both
@@ -39,4 +39,3 @@ def sample_from_cdf(cdf: torch.Tensor, shape: torch.Size | tuple | None = None,
     else:
         index = torch.searchsorted(cdf, uniform, right=True).squeeze(-1)
     return index.clamp_max(cdf.shape[-1] - 1)
-
