@@ -34,6 +34,14 @@ from components.runtime.online import run_online_control
 from components.runtime.threads import single_thread
 
 
+def deterministic_outcomes(env):
+    """The env's ``(next_state, reward)`` tables ``[S, A]``; the plain and fused loops need a deterministic task."""
+    outcomes = env.deterministic_outcomes
+    if outcomes is None:
+        raise ValueError(f"the plain and fused loops need a deterministic task, {env.name!r} is stochastic")
+    return outcomes
+
+
 def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
     torch.manual_seed(seed)
     env = make_env(task, batch_size=[runs], seed=seed)
@@ -52,23 +60,19 @@ def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, e
                             compiled: bool = False, steps_per_call: int = 8):
     """The ceiling for a batched implementation on this CPU: the whole Q-learning step as ~25 bare tensor
     operations on a flat ``[runs * S * A]`` table (no TensorDict, no modules, no bookkeeping beyond episode
-    counts), ``steps_per_call`` steps per call. The next state and reward are looked up (deterministic
-    tasks only, like the plain baseline; the kit's ``FiniteMDP`` does the same for them); one uniform per
-    run decides exploration and, rescaled, the random action, and ``A`` more break ties. With ``compiled=True`` the calls go through ``torch.compile``
-    (inductor fuses them into C++ loops; compiling takes about a minute, not counted; its random numbers
-    come from inductor's own generator, seeded by ``torch.manual_seed``). More than 8 steps per call
-    made gcc 12 fail on the generated kernel here.
+    counts), ``steps_per_call`` steps per call. The next state and reward are looked up in the env's
+    ``deterministic_outcomes`` (deterministic tasks only, like the plain baseline); one uniform per run
+    decides exploration and, rescaled, the random action, and ``A`` more break ties. With
+    ``compiled=True`` the calls go through ``torch.compile`` (inductor fuses them into C++ loops;
+    compiling takes about a minute, not counted; its random numbers come from inductor's own generator,
+    seeded by ``torch.manual_seed``). More than 8 steps per call made gcc 12 fail on the generated
+    kernel here.
 
     Not a component: it exists to measure how far a fused tabular path could go.
     """
     env = make_env(task)
     n_states, n_actions = env.n_states, env.n_actions
-    cdf = env.P.cumsum(-1).reshape(n_states * n_actions, n_states)
-    cdf[..., -1] = 1.0
-    if not bool(((cdf == 0) | (cdf == 1)).all()):
-        raise ValueError(f"the fused ceiling needs a deterministic task, {task!r} is stochastic")
-    next_state_of = (cdf == 0).sum(-1).clamp_max(n_states - 1)                       # [S * A], if deterministic
-    reward_of = env.R.reshape(n_states * n_actions, n_states).gather(-1, next_state_of.unsqueeze(-1)).squeeze(-1)
+    next_state_of, reward_of = (table.reshape(-1) for table in deterministic_outcomes(env))  # [S * A] each
     terminal, start, gamma = env.terminal, int(env.initial.argmax()), env.gamma
     row_start = torch.arange(runs) * n_states
     actions = torch.arange(n_actions)
@@ -115,12 +119,8 @@ def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, e
 def plain_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
     """The lecture's Q-learning box in plain Python, one run after another (deterministic tasks only)."""
     env = make_env(task)
-    P, R = env.P, env.R
-    if not torch.all((P == 0) | (P == 1)):
-        raise ValueError(f"the plain baseline needs a deterministic task, {task!r} is stochastic")
     n_states, n_actions = env.n_states, env.n_actions
-    next_state = P.argmax(-1).tolist()                                   # [S][A]
-    reward = R.gather(-1, P.argmax(-1, keepdim=True)).squeeze(-1).tolist()  # [S][A]
+    next_state, reward = (table.tolist() for table in deterministic_outcomes(env))  # [S][A] each
     terminal = env.terminal.tolist()
     start_state = int(env.initial.argmax())
     gamma = env.gamma
@@ -161,10 +161,8 @@ def main() -> None:
     parser.add_argument("--epsilon", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    for name in ("runs", "episodes"):
-        values = getattr(args, name)
-        if min(values if isinstance(values, list) else [values]) < 1:
-            parser.error(f"--{name} must be positive integers, got {values}")
+    if min(args.runs) < 1 or args.episodes < 1:
+        parser.error(f"--runs and --episodes must be positive integers, got {args.runs} and {args.episodes}")
 
     print("| task | runs x episodes | kit agent-steps/s | plain-Python agent-steps/s | kit / plain | "
           "fused-tensor ceiling / plain | compiled fused / plain | final return kit / plain |")
@@ -180,6 +178,7 @@ def main() -> None:
         print(f"| {args.task} | {runs} x {args.episodes} | {kit_rate:,.0f} | {plain_rate:,.0f} | "
               f"{kit_rate / plain_rate:.1f}x | {fused_rate / plain_rate:.1f}x | {compiled_rate / plain_rate:.1f}x | "
               f"{kit_return:.1f} / {plain_return:.1f} |", flush=True)
+
 
 if __name__ == "__main__":
     main()

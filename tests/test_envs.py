@@ -347,3 +347,13 @@ def test_a_deterministic_model_steps_by_lookup_and_draws_no_random_numbers():
             td["action"] = torch.zeros(64, dtype=torch.long)
             td = env.step(td)["next"]
         assert torch.equal(env._rng.get_state(), before) == deterministic, task
+
+
+def test_deterministic_outcomes_are_the_models_one_hot_rows_and_none_when_stochastic():
+    env = make_env("cliff-walking")
+    next_state, reward = env.deterministic_outcomes
+    assert torch.equal(next_state, env.P.argmax(-1))
+    assert torch.equal(reward, env.R.gather(-1, env.P.argmax(-1, keepdim=True)).squeeze(-1))
+    next_state[0, 0] = 5  # a copy: the env's own table is untouched
+    assert torch.equal(env.deterministic_outcomes[0], env.P.argmax(-1))
+    assert make_env("random-walk-5").deterministic_outcomes is None

@@ -135,6 +135,17 @@ class FiniteMDP(EnvBase):
         return self.model.n_actions
 
     @property
+    def deterministic_outcomes(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(next_state, reward)``, both ``[S, A]``, when every ``P[s, a]`` is one-hot; else None.
+
+        What the env steps by for a deterministic model (cliff walking, the grid worlds); plain-Python
+        baselines and planners can read the same tables.
+        """
+        if self._next_state_table is None:
+            return None
+        return self._next_state_table.clone(), self._next_reward_table.clone()
+
+    @property
     def state(self) -> torch.Tensor:
         """The current state of every copy (a copy of the internal tensor)."""
         return self._state.clone()

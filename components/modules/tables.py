@@ -174,10 +174,11 @@ class _SparseRowLookup(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_rows):
         run_index, flat_states = ctx.saved_tensors
-        if len(ctx.batch_shape) == 1:
-            batch_index = (run_index.reshape(-1),)
-        else:  # () or several run dims: the flat run number back to its coordinates
-            batch_index = torch.unravel_index(run_index.reshape(-1), ctx.batch_shape) if ctx.batch_shape else ()
+        flat_runs = run_index.reshape(-1)
+        if len(ctx.batch_shape) <= 1:
+            batch_index = (flat_runs,)[:len(ctx.batch_shape)]  # no run dim, or the run number itself
+        else:  # several run dims: the flat run number back to its coordinates
+            batch_index = torch.unravel_index(flat_runs, ctx.batch_shape)
         indices = torch.stack([*batch_index, flat_states.reshape(-1)])                # [len(B) + 1, runs * N]
         values = grad_rows.reshape(-1, *ctx.row_shape)
         # One read per run (acting, one-step updates) gives sorted, unique indices: already coalesced, which
