@@ -156,6 +156,32 @@ def test_same_seed_same_episodes_and_copies_independent():
     assert not all(torch.equal(a[:, 0], a[:, i]) for i in range(1, 8))
 
 
+@pytest.mark.parametrize("seed", [0, 11])
+def test_env_stream_does_not_draw_in_step_with_a_generator_of_the_same_seed(seed):
+    # Two generators seeded with the same number draw the same uniforms. Seeded with the raw seed, this
+    # env's coin-flip start would copy the actor's first coin flips exactly (agreement 1.0).
+    n = 20000
+    coin_start = FiniteModel.from_tensors(torch.eye(2).unsqueeze(1), torch.zeros(2, 1, 2),
+                                          initial=torch.tensor([0.5, 0.5]))
+    starts = FiniteMDP(coin_start, batch_size=[n], seed=seed).reset()["observation"]
+    actor_flips = (torch.rand(n, generator=torch.Generator().manual_seed(seed)) >= 0.5).long()
+    agreement = (starts == actor_flips).double().mean().item()
+    assert abs(agreement - 0.5) < 6 * (0.25 / n) ** 0.5
+    # ...and the env's own seed still fixes its episodes.
+    again = FiniteMDP(coin_start, batch_size=[n], seed=seed).reset()["observation"]
+    assert torch.equal(starts, again)
+
+
+def test_mountain_car_stream_does_not_draw_in_step_with_a_generator_of_the_same_seed():
+    from components.envs import MountainCar
+
+    n, seed = 20000, 3
+    positions = MountainCar([n], seed=seed).reset()["observation"][:, 0].double()
+    uniforms = torch.rand(n, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    correlation = torch.corrcoef(torch.stack([positions, uniforms]))[0, 1].item()
+    assert abs(correlation) < 6 / n ** 0.5  # the raw seed gives correlation 1
+
+
 def test_partial_reset_only_touches_masked_copies():
     env = make_env("cliff-walking", 4)
     env.reset()

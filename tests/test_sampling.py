@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from components.functional import sample_from_cdf
+from components.functional import sample_from_cdf, spawn_seeds
 
 
 def sample_categorical(probabilities, generator):
@@ -58,3 +58,17 @@ def test_the_same_generator_seed_gives_the_same_draws():
     again = sample_categorical(probabilities, torch.Generator().manual_seed(3))
     other = sample_categorical(probabilities, torch.Generator().manual_seed(4))
     assert torch.equal(first, again) and not torch.equal(first, other)
+
+
+def test_spawned_seeds_are_reproducible_prefix_stable_and_not_the_seed():
+    seeds = spawn_seeds(7, 4)
+    assert seeds == spawn_seeds(7, 4) and spawn_seeds(7, 2) == seeds[:2]
+    assert len(set(seeds)) == 4 and 7 not in seeds and spawn_seeds(8, 1) != seeds[:1]
+    assert all(0 <= s < 2**32 for s in seeds)
+    assert spawn_seeds(-1, 1) == spawn_seeds(2**64 - 1, 1)  # negative seeds wrap instead of failing
+
+
+@pytest.mark.parametrize("seed, n, error", [(1.5, 1, TypeError), (True, 1, TypeError), (0, -1, ValueError)])
+def test_spawn_seeds_rejects_bad_input_by_name(seed, n, error):
+    with pytest.raises(error, match="seed must be an int" if error is TypeError else "n must be"):
+        spawn_seeds(seed, n)

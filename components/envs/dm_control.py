@@ -27,7 +27,7 @@ Keys and specs (TorchRL's names):
   entries, so ``step_mdp`` carries them to the root like any observation.
 
 Seeding: copy ``i`` draws its initial states from ``numpy.random.RandomState(s_i)`` with
-``s_i = SeedSequence(seed).generate_state(n)[i]``, so the same seed gives the same episodes for the
+``s_i = spawn_seeds(seed, n)[i]`` (:func:`~components.functional.sampling.spawn_seeds`), so the same seed gives the same episodes for the
 same actions, copy 0 of a batch behaves as an unbatched env with that seed, and ``set_seed`` takes
 effect at the next reset. Random actions (``env.rollout`` without a policy) come from torch's global
 generator, as in TorchRL: seed it with ``torch.manual_seed``.
@@ -90,12 +90,9 @@ from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from components.functional.sampling import spawn_seeds
+
 __all__ = ["DMControl", "LoopedEnv", "list_dm_control_tasks", "parse_dm_control_name"]
-
-
-def _copy_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent 32-bit seeds from one seed (prefix-stable: copy 0 is the same for every n)."""
-    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(n)]
 
 
 class _LoopState:
@@ -168,7 +165,7 @@ class LoopedEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        for i, s in enumerate(_copy_seeds(seed, self._n)):
+        for i, s in enumerate(spawn_seeds(seed, self._n)):
             self._copy_seed(i, s)
 
     # ------------------------------------------------------------------ conversions

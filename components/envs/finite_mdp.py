@@ -22,7 +22,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from components.envs.model import FiniteModel
-from components.functional.sampling import sample_from_cdf
+from components.functional.sampling import sample_from_cdf, spawn_seeds
 
 __all__ = ["FiniteMDP"]
 
@@ -41,7 +41,8 @@ class FiniteMDP(EnvBase):
             env straight from ``P``, ``R``, ... tensors.
         batch_size: shape of the batch of independent copies, e.g. ``[100]`` for 100 runs.
         max_steps: optional time limit; the step that reaches it is marked ``truncated``.
-        seed: seed of the env's own random generator (the same seed gives the same episodes).
+        seed: seed of the env's own random generator (the same seed gives the same episodes); the generator
+            is seeded with ``spawn_seeds(seed, 1)[0]``, so it never draws in step with one seeded with ``seed``.
         render_fn: optional ``render_fn(env, values=None, policy=None, trajectory=None, ax=None, title=None)``
             returning a matplotlib Figure; default: a bar chart of the values
             (:func:`~components.envs.drawing.draw_state_values`).
@@ -214,7 +215,7 @@ class FiniteMDP(EnvBase):
         self.done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=batch)
 
     def _set_seed(self, seed: int | None) -> None:
-        self._rng.manual_seed(int(seed))
+        self._rng.manual_seed(spawn_seeds(seed, 1)[0])  # not seed itself: see spawn_seeds
 
     def _sample(self, cdf: torch.Tensor, shape: torch.Size) -> torch.Tensor:
         """Inverse-CDF draw of indices of shape ``shape``.

@@ -28,6 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from components.functional.sampling import spawn_seeds
+
 __all__ = ["MountainCar"]
 
 
@@ -153,7 +155,7 @@ class MountainCar(EnvBase):
         self.done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=batch)
 
     def _set_seed(self, seed: int | None) -> None:
-        self._rng.manual_seed(int(seed))
+        self._rng.manual_seed(spawn_seeds(seed, 1)[0])  # not seed itself: see spawn_seeds
 
     def _observation(self) -> torch.Tensor:
         return torch.stack([self._position, self._velocity], -1).to(torch.float32)

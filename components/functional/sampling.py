@@ -1,4 +1,4 @@
-"""Drawing from categorical distributions by inverse CDF, with a seeded generator.
+"""Drawing from categorical distributions by inverse CDF, with a seeded generator; seeds for the generators.
 
 One uniform ``u`` per draw, scaled by the row's total mass, picks the first index whose cumulative
 probability exceeds it: ``index = #{j : cdf_j <= u}``. Because ``u < cdf[-1]`` the draw lands on an
@@ -8,13 +8,21 @@ entry is never drawn.
 Used by :class:`~components.envs.FiniteMDP` for its transitions and start states. Rows up to 16 entries
 are counted with one broadcast comparison, longer ones binary-searched (``torch.searchsorted``); both
 give the same index.
+
+:func:`spawn_seeds` gives a component the seed of its own random stream. Two ``torch.Generator`` objects
+seeded with the same integer produce the same stream, so an environment seeded with ``seed`` and an actor
+whose generator is ``torch.Generator().manual_seed(seed)`` would draw the same uniforms in lock step: a
+start-state or card draw then copies an exploration coin flip. That biased an importance-sampling estimate
+by 80 standard errors in this kit once. Components that own a generator therefore seed it with
+``spawn_seeds(seed, 1)[0]``, never with ``seed`` itself.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-__all__ = ["sample_from_cdf"]
+__all__ = ["sample_from_cdf", "spawn_seeds"]
 
 # Rows up to this length are counted with one broadcast comparison; longer ones are binary-searched.
 _COMPARE_UP_TO = 16
@@ -39,3 +47,21 @@ def sample_from_cdf(cdf: torch.Tensor, shape: torch.Size | tuple | None = None,
     else:
         index = torch.searchsorted(cdf, uniform, right=True).squeeze(-1)
     return index.clamp_max(cdf.shape[-1] - 1)
+
+
+def spawn_seeds(seed: int, n: int) -> list[int]:
+    """``n`` 32-bit seeds derived from ``seed``, statistically independent of it and of each other.
+
+    NumPy's ``SeedSequence`` hashes the seed, so the derived streams do not line up with a generator
+    seeded with ``seed`` itself. Prefix-stable: the first seeds are the same for every ``n``, so copy 0 of
+    a batch of environments sees the same episodes whatever the batch size.
+
+    Args:
+        seed: any int; a negative one is taken modulo ``2**64`` (``SeedSequence`` needs ``seed >= 0``).
+        n: how many seeds, ``n >= 0``.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}: {seed!r}")
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    return [int(s) for s in np.random.SeedSequence(int(seed) % 2**64).generate_state(n)]
