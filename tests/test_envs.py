@@ -363,8 +363,8 @@ def test_starting_in_one_state_and_the_stick_from_policy():
 
 
 def test_a_deterministic_model_steps_by_lookup_and_draws_no_random_numbers():
-    """Cliff walking's P is one-hot: its steps must not consume the env's generator, while a stochastic
-    task's steps do; the transitions themselves are checked against P above."""
+    """Cliff walking's P is one-hot: its steps (and its fixed start) must not consume the env's generator,
+    while a stochastic task's steps do; the transitions themselves are checked against P above."""
     for task, deterministic in (("cliff-walking", True), ("random-walk-5", False)):
         env = make_env(task, 64, seed=0)
         td = env.reset()

@@ -5,11 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from components.functional import sample_from_cdf, spawn_seeds
-
-
-def sample_categorical(probabilities, generator):
-    return sample_from_cdf(probabilities.cumsum(-1), generator=generator)
+from components.functional import sample_categorical, sample_from_cdf, spawn_seeds
 
 
 def frequencies(draws: torch.Tensor, k: int) -> torch.Tensor:

@@ -3,8 +3,8 @@
 Every step of every copy is one vectorised draw ``s' ~ P[s, a, :]`` (inverse-CDF sampling,
 :func:`~components.functional.sampling.sample_from_cdf`), so ``batch_size=[1000]`` steps a thousand
 independent copies -- a thousand independent runs of an experiment -- for the price of one tensor
-operation, with no Python loop. A deterministic model (every ``P[s, a]`` one-hot) is not sampled: its
-next states and rewards are looked up, and its steps draw no random numbers (its resets still do).
+operation, with no Python loop. A deterministic model (every ``P[s, a]`` one-hot) is not sampled at all:
+its next states and rewards are looked up, and its steps draw no random numbers.
 
 The environment is a plain :class:`torchrl.envs.EnvBase`, so TorchRL's rollouts, collectors, transforms
 and ``check_env_specs`` work on it. Its model stays readable: ``env.P``, ``env.R``, ``env.terminal``,
@@ -84,6 +84,7 @@ class FiniteMDP(EnvBase):
         # draw: the inverse-CDF sample is the same for every uniform, so it is looked up once here. This
         # skips a [*batch, S] row gather and a searchsorted per step, the bulk of a batched step's cost.
         self._next_state_table = _deterministic_outcome(self._cdf)          # [S, A] or None
+        self._fixed_start = _deterministic_outcome(self._initial_cdf)       # [] or None
         if self._next_state_table is not None:
             self._next_reward_table = model.R.gather(-1, self._next_state_table.unsqueeze(-1)).squeeze(-1)
         self._state = torch.zeros(self.batch_size, dtype=torch.long)
@@ -226,9 +227,10 @@ class FiniteMDP(EnvBase):
         return sample_from_cdf(cdf, shape, self._rng)
 
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        # Drawn even when the start is fixed: skipping the draw would shift the env's random stream against
-        # generators seeded with the same number (an actor's), which lines their draws up one for one.
-        fresh = self._sample(self._initial_cdf, self.batch_size)
+        if self._fixed_start is not None:
+            fresh = self._fixed_start.expand(self.batch_size).clone()
+        else:
+            fresh = self._sample(self._initial_cdf, self.batch_size)
         reset_mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size)

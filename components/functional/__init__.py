@@ -15,7 +15,8 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
   and the general off-policy λ-return with trace coefficients (importance sampling, tree backup,
   Retrace, Watkins's Q(λ)).
 * :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions
-  (the finite MDPs' sampler), and the derived seeds that keep components' random streams apart.
+  (the finite MDPs' and the ε-greedy actor's sampler), and the derived seeds that keep components'
+  random streams apart.
 
 Conventions
 -----------
@@ -80,7 +81,7 @@ from components.functional.off_policy import (
     trace_coefficients,
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
-from components.functional.sampling import sample_from_cdf, spawn_seeds
+from components.functional.sampling import sample_categorical, sample_from_cdf, spawn_seeds
 from components.functional.td import (
     expected_sarsa_targets,
     expected_values,
@@ -103,6 +104,7 @@ __all__ = [
     "greedy_probabilities",
     # sampling
     "sample_from_cdf",
+    "sample_categorical",
     "spawn_seeds",
     # returns
     "discounted_returns",

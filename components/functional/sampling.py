@@ -5,9 +5,14 @@ probability exceeds it: ``index = #{j : cdf_j <= u}``. Because ``u < cdf[-1]`` t
 index of positive probability even when round-off leaves the total a hair below 1: a zero-probability
 entry is never drawn.
 
-Used by :class:`~components.envs.FiniteMDP` for its transitions and start states. Rows up to 16 entries
-are counted with one broadcast comparison, longer ones binary-searched (``torch.searchsorted``); both
-give the same index.
+Used by :class:`~components.envs.FiniteMDP` for its transitions and start states, and by
+:class:`~components.modules.EpsilonGreedyActor` for its actions (:func:`sample_categorical`). Rows up to
+16 entries are counted with one broadcast comparison, longer ones binary-searched
+(``torch.searchsorted``); both give the same index.
+
+Why not ``torch.multinomial``: for the many short rows of batched tabular agents (``[n_runs, A]``) it
+draws through ``exponential_`` and costs about 10x a uniform draw and a comparison
+(``benchmarks/tabular_q_learning.py``); both give a sample of the same distribution.
 
 :func:`spawn_seeds` gives a component the seed of its own random stream. Two ``torch.Generator`` objects
 seeded with the same integer produce the same stream, so an environment seeded with ``seed`` and an actor
@@ -22,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["sample_from_cdf", "spawn_seeds"]
+__all__ = ["sample_from_cdf", "sample_categorical", "spawn_seeds"]
 
 # Rows up to this length are counted with one broadcast comparison; longer ones are binary-searched.
 _COMPARE_UP_TO = 16
@@ -47,6 +52,11 @@ def sample_from_cdf(cdf: torch.Tensor, shape: torch.Size | tuple | None = None,
     else:
         index = torch.searchsorted(cdf, uniform, right=True).squeeze(-1)
     return index.clamp_max(cdf.shape[-1] - 1)
+
+
+def sample_categorical(probabilities: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """One index per row of ``probabilities`` ``[*B, K]`` (non-negative, summing to about 1): ``[*B]`` int64."""
+    return sample_from_cdf(probabilities.cumsum(-1), generator=generator)
 
 
 def spawn_seeds(seed: int, n: int) -> list[int]:

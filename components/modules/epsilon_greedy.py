@@ -24,6 +24,7 @@ from torchrl.data import Categorical
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from components.checks import check_count
+from components.functional.sampling import sample_categorical
 from components.modules.schedules import ConstantSchedule, EpsilonSchedule, _check_in_range
 
 __all__ = ["epsilon_greedy_probabilities", "EpsilonGreedyActor"]
@@ -71,8 +72,9 @@ class EpsilonGreedyActor(TensorDictModuleBase):
     Reads ``action_value`` ``[*batch_shape, *extra, A]`` (e.g. written by :class:`QTable`) and writes
 
     * ``action``: int64 index ``[*batch_shape, *extra]``, drawn from ``π(·|s)`` of
-      :func:`epsilon_greedy_probabilities` -- one ``torch.multinomial`` draw per batch element, so ties
-      between greedy actions are broken uniformly at random;
+      :func:`epsilon_greedy_probabilities` -- one inverse-CDF draw per batch element
+      (:func:`~components.functional.sampling.sample_categorical`), so ties between greedy actions are
+      broken uniformly at random;
     * ``action_log_prob``: ``log π(action|s)`` ``[*batch_shape, *extra]``, the log-probability of the action
       under the policy that took it (the behaviour policy μ). Stored with every transition, it makes
       importance ratios ``π(a|s)/μ(a|s)`` computable later, after μ's ε has moved on (lecture note 000,
@@ -204,8 +206,7 @@ class EpsilonGreedyActor(TensorDictModuleBase):
             else:
                 epsilon = self.epsilon
             probabilities = epsilon_greedy_probabilities(q_values, epsilon)
-            flat = probabilities.reshape(-1, self.n_actions)
-            action = torch.multinomial(flat, 1, generator=self.generator).reshape(probabilities.shape[:-1])
+            action = sample_categorical(probabilities, self.generator)
         else:
             action = q_values.argmax(-1)  # documented: the first maximal index
             probabilities = torch.nn.functional.one_hot(action, self.n_actions).to(q_values.dtype)
