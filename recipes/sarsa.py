@@ -74,16 +74,18 @@ class Config(TabularTaskConfig):
                      ("--max-steps", self.max_steps))
 
 
-def train(config: Config):
-    """Build the env, the Q-table, the ε-greedy actor and the loss, and run online TD control.
+def train(config: Config, *, sparse_grad: bool = True):
+    """Build the env, the Q-table, the ε-greedy actor, the loss and the SGD optimizer for online TD control.
 
-    Returns ``(env, q_table, stats)``.
+    ``sparse_grad=True`` makes each SGD step touch only the rows read, not every run's whole table
+    (:class:`~components.modules.QTable`); an updater that keeps dense traces of the gradient passes False.
+
+    Returns ``(env, q_table, actor, loss, optimizer)``.
     """
     env = make_tabular_env(config.task, [config.runs], seed=config.seed, state_bins=config.state_bins,
                            action_bins=config.action_bins, action_repeat=config.action_repeat)
     gamma = env.gamma if config.gamma is None else config.gamma
-    # sparse_grad: each SGD step touches only the rows read, not every run's whole table.
-    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init, sparse_grad=True)
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init, sparse_grad=sparse_grad)
     actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
     loss = TDControlLoss(q_table, target=config.target, gamma=gamma, n_steps=config.n_steps,

@@ -57,8 +57,9 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    # The env, Q-table, ε-greedy actor and TD loss are SARSA's; the traces replace its optimizer.
-    env, q_table, actor, loss, _ = train(config)
+    # The env, Q-table, ε-greedy actor and TD loss are SARSA's; the traces replace its optimizer. The traces
+    # are dense [runs, S, A] tensors, so a sparse gradient would only be densified again every step.
+    env, q_table, actor, loss, _ = train(config, sparse_grad=False)
     gamma = loss.gamma
     traces = EligibilityTraceUpdater(q_table, gamma=gamma, lmbda=config.lmbda, kind=config.trace, alpha=config.alpha)
     watkins = config.target == "q_learning"
