@@ -446,7 +446,8 @@ def test_n_step_transitions_give_the_n_step_returns():
 @pytest.mark.parametrize("n", [1, 3, 16])
 def test_online_n_step_td_equals_the_books_algorithm(n):
     """Sutton & Barto §7.1 box: at time t update τ = t − n + 1 with G_{τ:τ+n} from the current V."""
-    td = random_walk(2, 150, seed=8, task="random-walk-19")
+    td = random_walk(2, 400, seed=8, task="random-walk-19")  # episodes from the centre last ~100 steps
+    assert td["next", "done"].any(-2).all(), "each run needs a complete episode to compare"
     alpha, gamma = 0.3, 1.0
     V = VTable(21, batch_shape=[2], init=0.0, dtype=F64)
     loss = TDPredictionLoss(V, gamma=gamma)
