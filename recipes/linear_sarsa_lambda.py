@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
             results[f"mean_steps_per_episode_lambda_{lmbda:g}_se"] = standard_error(per_run_mean)
             last = returns[label][:, -min(10, returns[label].shape[1]):].mean(1)
             results[f"final_mean_return_lambda_{lmbda:g}"] = last.mean().item()
+            results[f"final_mean_return_lambda_{lmbda:g}_se"] = standard_error(last)
             greedy[label] = evaluate_policy(env, policy, episodes=config.eval_episodes,
                                             max_steps=config.max_steps or 100_000).mean(1)
             results[f"greedy_return_lambda_{lmbda:g}"] = greedy[label].mean().item()
