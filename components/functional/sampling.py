@@ -11,15 +11,16 @@ Used by :class:`~components.envs.FiniteMDP` for its transitions and start states
 (``torch.searchsorted``); both give the same index.
 
 Why not ``torch.multinomial``: for the many short rows of batched tabular agents (``[n_runs, A]``) it
-draws through ``exponential_`` and costs about 10x a uniform draw and a comparison
-(``benchmarks/tabular_q_learning.py``); both give a sample of the same distribution.
+draws through ``exponential_`` and costs 4x (1000 rows of 4) to 7x (10 000 rows) a uniform draw and a
+comparison; both give a sample of the same distribution.
 
 :func:`spawn_seeds` gives a component the seed of its own random stream. Two ``torch.Generator`` objects
 seeded with the same integer produce the same stream, so an environment seeded with ``seed`` and an actor
 whose generator is ``torch.Generator().manual_seed(seed)`` would draw the same uniforms in lock step: a
 start-state or card draw then copies an exploration coin flip. That biased an importance-sampling estimate
-by 80 standard errors in this kit once. Components that own a generator therefore seed it with
-``spawn_seeds(seed, 1)[0]``, never with ``seed`` itself.
+by 80 standard errors in this kit once. The environments therefore seed their generator with
+``spawn_seeds(seed, 1)[0]``, never with ``seed`` itself; a generator made by the recipe (the actor's,
+``torch.Generator().manual_seed(seed)``) then has a stream of its own.
 """
 
 from __future__ import annotations
