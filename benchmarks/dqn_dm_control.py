@@ -39,10 +39,14 @@ SAC_500K = {"cartpole-swingup": 835, "cartpole-balance": 984, "ball_in_cup-catch
             "walker-walk": 953}
 
 
-def random_return(task: str, action_repeat: int, episodes: int = 10, seed: int = 0) -> float:
-    """Mean return of uniformly random discretized actions (the decoupled head's bins), ``episodes`` episodes."""
+def random_return(task: str, run_config: dict, episodes: int = 10, seed: int = 0) -> float:
+    """Mean return of uniformly random actions over the bins a run acted in, ``episodes`` episodes.
+
+    ``run_config``: the run's saved ``config.json`` (its action repeat, head and bins; the recipe's
+    defaults for what it lacks)."""
     torch.manual_seed(seed)
-    env = dqn.make_training_env(task, action_repeat, "decoupled", 3, seed)
+    setting = {name: run_config.get(name, getattr(dqn.Config, name)) for name in ("action_repeat", "head", "action_bins")}
+    env = dqn.make_training_env(task, setting["action_repeat"], setting["head"], setting["action_bins"], seed)
     returns = []
     for _ in range(episodes):
         rollout = env.rollout(100_000, break_when_any_done=True)
@@ -173,8 +177,8 @@ def main(argv=None) -> None:
             summaries.append(summary)
         if not summaries:
             continue
-        repeat = summaries[0].get("action_repeat") or dqn.Config.action_repeat
-        baseline = random_return(task, repeat)
+        first_config = args.out / f"{task}-seed{summaries[0]['seed']}" / "config.json"
+        baseline = random_return(task, json.loads(first_config.read_text()) if first_config.exists() else {})
         curves[task] = (summaries, baseline)
         for budget in checkpoints:
             runs = [s for s in summaries if s["env_steps"] >= budget]

@@ -8,6 +8,7 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from components.runtime import NonFiniteError
 from recipes import dqn
@@ -210,3 +211,26 @@ def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_pat
         folder.mkdir()
         (folder / "config.json").write_text(json.dumps(config, default=str))
         assert benchmark.non_default_flags(folder) == expected
+
+
+def test_the_benchmark_random_baseline_acts_in_the_runs_bins(monkeypatch):
+    """The random policy of the report's table must use the bins, head and action repeat its runs used."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "dqn_dm_control.py"
+    spec = importlib.util.spec_from_file_location("dqn_dm_control", path)
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    built = []
+
+    class OneStepEnv:  # stands in for the dm-control env: one step of reward 2
+        def rollout(self, *args, **kwargs):
+            return TensorDict({"next": {"reward": torch.full((1, 1), 2.0)}}, batch_size=[1])
+
+    monkeypatch.setattr(benchmark.dqn, "make_training_env", lambda *args: built.append(args) or OneStepEnv())
+    assert benchmark.random_return("cartpole-balance", {"action_bins": 5, "head": "joint", "action_repeat": 4},
+                                   episodes=2) == 2.0
+    assert built[-1][:4] == ("cartpole-balance", 4, "joint", 5)
+    benchmark.random_return("cartpole-balance", {}, episodes=1)
+    assert built[-1][1:4] == (dqn.Config.action_repeat, dqn.Config.head, dqn.Config.action_bins)
