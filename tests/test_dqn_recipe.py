@@ -194,9 +194,8 @@ def test_dqn_learns_cartpole_balance_far_above_a_random_policy(tmp_path):
     assert summary["greedy_return"] >= 945 - 3 * 31, summary["greedy_return"]
 
 
-def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_path):
-    """``--report`` reads each run's config.json: a table of --prioritized runs must not say "defaults"."""
-    import dataclasses
+def load_benchmark_script():
+    """benchmarks/dqn_dm_control.py as a module (benchmarks/ is not a package)."""
     import importlib.util
     import pathlib
 
@@ -204,6 +203,14 @@ def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_pat
     spec = importlib.util.spec_from_file_location("dqn_dm_control", path)
     benchmark = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(benchmark)
+    return benchmark
+
+
+def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_path):
+    """``--report`` reads each run's config.json: a table of --prioritized runs must not say "defaults"."""
+    import dataclasses
+
+    benchmark = load_benchmark_script()
     for name, changes, expected in [("plain", {}, []), ("per", {"prioritized": True, "seed": 3}, ["--prioritized"]),
                                     ("no_double", {"double": False, "n_steps": 5}, ["--no-double", "--n-steps 5"])]:
         config = dataclasses.asdict(dqn.Config(task="cartpole-balance", **changes))
@@ -215,13 +222,7 @@ def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_pat
 
 def test_the_benchmark_random_baseline_acts_in_the_runs_bins(monkeypatch):
     """The random policy of the report's table must use the bins, head and action repeat its runs used."""
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "dqn_dm_control.py"
-    spec = importlib.util.spec_from_file_location("dqn_dm_control", path)
-    benchmark = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(benchmark)
+    benchmark = load_benchmark_script()
     built = []
 
     class OneStepEnv:  # stands in for the dm-control env: one step of reward 2

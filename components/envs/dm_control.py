@@ -29,8 +29,8 @@ Keys and specs (TorchRL's names):
 Seeding: copy ``i`` draws its initial states from ``numpy.random.RandomState(s_i)`` with
 ``s_i = spawn_seeds(seed, n)[i]`` (:func:`~components.functional.sampling.spawn_seeds`), so the same
 seed gives the same episodes for the same actions, copy 0 of a batch behaves as an unbatched env with
-that seed, and ``set_seed`` takes effect at the next reset. Random actions (``env.rollout`` without a policy) come from torch's global
-generator, as in TorchRL: seed it with ``torch.manual_seed``.
+that seed, and ``set_seed`` takes effect at the next reset. Random actions (``env.rollout`` without a
+policy) come from torch's global generator, as in TorchRL: seed it with ``torch.manual_seed``.
 
 Speed. On the project's machine a raw loop ``timestep = env.step(action)`` costs 25-150 µs per
 step (cheetah-run ~28 µs, cartpole-swingup ~80 µs, walker-walk ~120 µs). TorchRL's
