@@ -35,19 +35,25 @@ _COMPARE_UP_TO = 16
 
 
 def sample_from_cdf(cdf: torch.Tensor, shape: torch.Size | tuple | None = None,
-                    generator: torch.Generator | None = None) -> torch.Tensor:
+                    generator: torch.Generator | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
     """Indices drawn from cumulative distributions ``cdf`` (non-decreasing along the last dim).
 
     Args:
         cdf: ``[*shape, K]`` (one distribution per draw) or ``[K]`` (shared by all draws).
         shape: the shape of the draws; default ``cdf.shape[:-1]``.
         generator: the ``torch.Generator`` of the uniform draws (``None``: torch's global one).
+        uniform: optional uniforms in [0, 1) of shape ``shape``, used instead of drawing them (a compiled
+            loop draws its uniforms for many steps at once, outside the graph).
 
     Returns:
         int64 indices in ``[0, K - 1]`` of shape ``shape``.
     """
     shape = cdf.shape[:-1] if shape is None else torch.Size(shape)
-    uniform = torch.rand(shape + (1,), generator=generator, dtype=cdf.dtype, device=cdf.device) * cdf[..., -1:]
+    if uniform is None:
+        uniform = torch.rand(shape + (1,), generator=generator, dtype=cdf.dtype, device=cdf.device)
+    else:
+        uniform = uniform.reshape(shape + (1,)).to(cdf.dtype)
+    uniform = uniform * cdf[..., -1:]
     if cdf.shape[-1] <= _COMPARE_UP_TO:
         index = (cdf <= uniform).sum(-1)
     else:

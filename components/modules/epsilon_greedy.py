@@ -60,6 +60,13 @@ def epsilon_greedy_probabilities(q_values: torch.Tensor, epsilon: float | torch.
         q_values = q_values.to(torch.get_default_dtype())
     epsilon = _check_in_range(epsilon, "epsilon", 0.0, 1.0).to(q_values.device, q_values.dtype)
     epsilon = _align_with_leading_dims(epsilon, q_values.shape[:-1], "epsilon").unsqueeze(-1)
+    return _epsilon_greedy_formula(q_values, epsilon)
+
+
+def _epsilon_greedy_formula(q_values: torch.Tensor, epsilon) -> torch.Tensor:
+    """:func:`epsilon_greedy_probabilities` without its checks: ``q_values`` floating ``[*B, A]``, ``epsilon``
+    a number or a tensor already shaped to broadcast (``[*B, 1]``). It has no data-dependent branch, so
+    ``torch.compile`` traces it into one graph (:class:`~components.runtime.fused_control.FusedTabularControl`)."""
     n_actions = q_values.shape[-1]
     is_greedy = q_values == q_values.amax(-1, keepdim=True)
     n_greedy = is_greedy.sum(-1, keepdim=True)
