@@ -8,21 +8,22 @@ model's deterministic next-state table, ``random.random()``; it runs the same nu
 the other. Both do the same work: every run learns until it has finished ``--episodes`` episodes.
 The result is a ratio measured in one process run, so machine load affects both sides alike.
 
-    python benchmarks/tabular_q_learning.py --runs 1000 10000 --episodes 500   # the docs' table
+    python benchmarks/tabular_q_learning.py --runs 1000 10000 --episodes 500 --repeats 3   # the docs' table
     python benchmarks/tabular_q_learning.py --runs 200 --episodes 100          # quick
 
 ``--runs`` takes several batch sizes, one table row each: per-step overhead dominates small batches,
 memory traffic large ones.
 
-Two more columns measure the ceiling: the same Q-learning step fused into ~25 bare tensor operations,
-eagerly and through ``torch.compile``.
-Prints a Markdown table row; the docs quote it.
+Two more columns time the kit's fused engine, ``FusedTabularControl`` (the whole step on bare tensors, a
+flat table, looked-up transitions), eagerly and through ``torch.compile``. Prints a Markdown table row
+each; the docs quote them.
 """
 
 from __future__ import annotations
 
 import argparse
 import random
+import statistics
 import time
 
 import torch
@@ -31,14 +32,14 @@ from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
 from components.objectives import TDControlLoss
 from components.runtime.online import run_online_control
-from components.runtime.threads import single_thread
+from components.runtime.fused_control import FusedTabularControl
 
 
 def deterministic_outcomes(env):
-    """The env's ``(next_state, reward)`` tables ``[S, A]``; the plain and fused loops need a deterministic task."""
+    """The env's ``(next_state, reward)`` tables ``[S, A]``; the plain loop needs a deterministic task."""
     outcomes = env.deterministic_outcomes
     if outcomes is None:
-        raise ValueError(f"the plain and fused loops need a deterministic task, {env.name!r} is stochastic")
+        raise ValueError(f"the plain loop needs a deterministic task, {env.name!r} is stochastic")
     return outcomes
 
 
@@ -56,64 +57,21 @@ def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: f
     return agent_steps, seconds, stats.returns[:, -min(100, episodes):].mean().item()
 
 
-def fused_tensor_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int,
-                            compiled: bool = False, steps_per_call: int = 8):
-    """The ceiling for a batched implementation on this CPU: the whole Q-learning step as ~25 bare tensor
-    operations on a flat ``[runs * S * A]`` table (no TensorDict, no modules, no bookkeeping beyond episode
-    counts), ``steps_per_call`` steps per call. The next state and reward are looked up in the env's
-    ``deterministic_outcomes`` (deterministic tasks only, like the plain baseline); one uniform per run
-    decides exploration and, rescaled, the random action, and ``A`` more break ties. With
-    ``compiled=True`` the calls go through ``torch.compile`` (inductor fuses them into C++ loops;
-    compiling takes about a minute, not counted; its random numbers come from inductor's own generator,
-    seeded by ``torch.manual_seed``). More than 8 steps per call made gcc 12 fail on the generated
-    kernel here.
-
-    Not a component: it exists to measure how far a fused tabular path could go.
-    """
-    env = make_env(task)
-    n_states, n_actions = env.n_states, env.n_actions
-    next_state_of, reward_of = (table.reshape(-1) for table in deterministic_outcomes(env))  # [S * A] each
-    terminal, start, gamma = env.terminal, int(env.initial.argmax()), env.gamma
-    row_start = torch.arange(runs) * n_states
-    actions = torch.arange(n_actions)
-
-    def q_learning_steps(q, state, finished):
-        learned = torch.zeros((), dtype=torch.long)
-        for _ in range(steps_per_call):
-            values = q[((row_start + state) * n_actions).unsqueeze(-1) + actions]      # [runs, A]
-            noise = torch.rand(runs, n_actions + 1)
-            greedy = values == values.amax(-1, keepdim=True)
-            greedy_action = torch.where(greedy, noise[:, :n_actions], -1.0).argmax(-1)
-            explore = noise[:, n_actions] < epsilon
-            random_action = (noise[:, n_actions] / epsilon * n_actions).long().clamp_max(n_actions - 1)
-            action = torch.where(explore, random_action, greedy_action)
-            pair = state * n_actions + action
-            next_state, reward = next_state_of[pair], reward_of[pair]
-            done = terminal[next_state]
-            next_values = q[((row_start + next_state) * n_actions).unsqueeze(-1) + actions]
-            target = reward + torch.where(done, 0.0, gamma * next_values.amax(-1))
-            entry = (row_start + state) * n_actions + action
-            old = q[entry]
-            learning = finished < episodes
-            q[entry] = torch.where(learning, old + alpha * (target - old), old)
-            learned = learned + learning.sum()
-            finished = finished + (done & learning).long()
-            state = torch.where(done, start, next_state)
-        return state, finished, learned
-
-    step = torch.compile(q_learning_steps, dynamic=False) if compiled else q_learning_steps
-    with single_thread():
-        torch.manual_seed(seed)
-        q = torch.zeros(runs * n_states * n_actions)
-        state, finished = torch.full((runs,), start), torch.zeros(runs, dtype=torch.long)
-        if compiled:
-            step(q.clone(), state, finished)  # compile outside the timing
-        agent_steps, begin = 0, time.perf_counter()
-        while bool((finished < episodes).any()):
-            state, finished, learned = step(q, state, finished)
-            agent_steps += int(learned)
-        seconds = time.perf_counter() - begin
-    return agent_steps, seconds
+def engine_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int,
+                      compiled: bool):
+    """The kit's fused engine (:class:`~components.runtime.fused_control.FusedTabularControl`): the same
+    Q-learning on a flat table, ``steps_per_call`` steps per call, eagerly or through ``torch.compile``.
+    Compiled, a first run of the same size compiles the step (about a minute, not counted); the timed run
+    starts again from the initial tables and the seed's first uniform."""
+    engine = FusedTabularControl(make_env(task), runs=runs, target="q_learning", alpha=alpha, epsilon=epsilon,
+                                 seed=seed, compile=compiled)
+    if compiled:
+        engine.run(episodes)
+        engine.reset()
+    start = time.perf_counter()
+    stats = engine.run(episodes)
+    seconds = time.perf_counter() - start
+    return int(stats.lengths.sum()), seconds, stats.returns[:, -min(100, episodes):].mean().item()
 
 
 def plain_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int):
@@ -160,25 +118,31 @@ def main() -> None:
     parser.add_argument("--alpha", type=float, default=0.5)
     parser.add_argument("--epsilon", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="measure everything this many times; the table shows each ratio's median repeat")
     args = parser.parse_args()
-    if min(args.runs) < 1 or args.episodes < 1:
-        parser.error(f"--runs and --episodes must be positive integers, got {args.runs} and {args.episodes}")
+    if min(args.runs) < 1 or args.episodes < 1 or args.repeats < 1:
+        parser.error(f"--runs, --episodes and --repeats must be positive integers, got {args.runs}, "
+                     f"{args.episodes} and {args.repeats}")
 
-    print("| task | runs x episodes | kit agent-steps/s | plain-Python agent-steps/s | kit / plain | "
-          "fused-tensor ceiling / plain | compiled fused / plain | final return kit / plain |")
-    print("|---|---|---|---|---|---|---|---|", flush=True)
+    print("| task | runs x episodes | plain-Python agent-steps/s | composed kit / plain | fused engine, eager / plain | "
+          "fused engine, compiled / plain | final return plain / composed / eager / compiled |")
+    print("|---|---|---|---|---|---|---|", flush=True)
     for runs in args.runs:
         common = (args.task, runs, args.episodes, args.alpha, args.epsilon, args.seed)
-        kit_steps, kit_seconds, kit_return = kit_q_learning(*common)
-        plain_steps, plain_seconds, plain_return = plain_q_learning(*common)
-        fused_steps, fused_seconds = fused_tensor_q_learning(*common)
-        compiled_steps, compiled_seconds = fused_tensor_q_learning(*common, compiled=True)
-        kit_rate, plain_rate = kit_steps / kit_seconds, plain_steps / plain_seconds
-        fused_rate, compiled_rate = fused_steps / fused_seconds, compiled_steps / compiled_seconds
-        print(f"| {args.task} | {runs} x {args.episodes} | {kit_rate:,.0f} | {plain_rate:,.0f} | "
-              f"{kit_rate / plain_rate:.1f}x | {fused_rate / plain_rate:.1f}x | {compiled_rate / plain_rate:.1f}x | "
-              f"{kit_return:.1f} / {plain_return:.1f} |", flush=True)
-
+        ratios, finals, plain_rates = [], None, []
+        for _ in range(args.repeats):  # each repeat measures all four back to back: its ratios share its load
+            measured = {"plain": plain_q_learning(*common), "kit": kit_q_learning(*common),
+                        "eager": engine_q_learning(*common, compiled=False),
+                        "compiled": engine_q_learning(*common, compiled=True)}
+            rate = {name: steps / seconds for name, (steps, seconds, _) in measured.items()}
+            ratios.append([rate[name] / rate["plain"] for name in ("kit", "eager", "compiled")])
+            plain_rates.append(rate["plain"])
+            finals = " / ".join(f"{measured[name][2]:.1f}" for name in ("plain", "kit", "eager", "compiled"))
+        median = torch.tensor(ratios).median(0).values.tolist()  # the median repeat of each column
+        shown = " | ".join(f"{ratio:.1f}x" for ratio in median)
+        print(f"| {args.task} | {runs} x {args.episodes} | {statistics.median(plain_rates):,.0f} | {shown} | {finals} |",
+              flush=True)
 
 if __name__ == "__main__":
     main()

@@ -10,6 +10,12 @@ max_a Q(S', a); `--n-steps n` uses the n-step return. `--runs N` trains N indepe
 batched run; the plots show their mean and standard error::
 
     python -m recipes sarsa --task windy-gridworld --episodes 170 --runs 10
+
+`--engine fused` runs the same one-step algorithm on a finite MDP through the compiled engine
+(:class:`~components.runtime.fused_control.FusedTabularControl`): a minute to compile, then about 10x a
+plain-Python loop, for experiments with thousands of runs::
+
+    python -m recipes q_learning --engine fused --runs 10000 --episodes 500 --no-compare
 """
 
 from __future__ import annotations
@@ -25,9 +31,13 @@ from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
 from components.runtime import RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import make_tabular_env
 from components.runtime.evaluation import evaluate_policy
+from components.runtime.fused_control import FusedTabularControl
 from components.runtime.online import run_online_control
 from components.runtime.video import record_episode
 from components.runtime.reporting import report_solution
+
+
+ENGINES = ("composed", "fused")
 
 
 @dataclasses.dataclass
@@ -62,10 +72,19 @@ class Config(TabularTaskConfig):
     max_steps: int = 1_000_000
     """Safety cap on batched env steps (a policy that never reaches the goal stops here)."""
 
+    engine: str = "composed"
+    """composed: the kit's modules and losses stepped by run_online_control (any task, n-step); fused: one
+    compiled step on bare tensors (finite MDPs, one-step targets; compiling takes about a minute)."""
+
     def __post_init__(self):
         super().__post_init__()
         if self.target not in TD_CONTROL_TARGETS:
             raise ValueError(f"--target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {self.target!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.engine == "fused" and (task_kind(self.task) != "finite" or self.n_steps != 1):
+            raise ValueError(f"--engine fused runs one-step targets on finite MDPs; got --task {self.task} "
+                             f"--n-steps {self.n_steps} (use --engine composed)")
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -94,14 +113,30 @@ def train(config: Config, *, sparse_grad: bool = True):
     return env, q_table, actor, loss, optimizer
 
 
+def learn(config: Config, progress=None):
+    """Train with ``config.engine``; returns ``(stats, q_table, env, actor)``.
+
+    The fused engine's tables come back as a :class:`~components.modules.QTable` (and the env and actor that
+    :func:`train` builds), so that what follows the training is the same for both engines.
+    """
+    env, q_table, actor, loss, optimizer = train(config)
+    if config.engine == "composed":
+        stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
+                                   n_steps=config.n_steps, progress=progress, max_steps=config.max_steps)
+        return stats, q_table, env, actor
+    engine = FusedTabularControl(make_env(config.task), runs=config.runs, target=config.target, alpha=config.alpha,
+                                 epsilon=config.epsilon, gamma=config.gamma, init=config.init, seed=config.seed)
+    stats = engine.run(config.episodes, progress=progress, max_steps=config.max_steps)
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=engine.q_values)
+    return stats, q_table, env, actor
+
+
 def run(config: Config, recipe: str) -> dict:
     """Train, then log, plot and summarise; shared by the sarsa, expected_sarsa, q_learning and nstep_sarsa recipes."""
     seed_everything(config.seed)
-    env, q_table, actor, loss, optimizer = train(config)
     with RunDir.create(recipe, config) as run_dir:
         bar = run_dir.progress(total=config.episodes, desc=f"{config.target} episodes", unit="ep")
-        stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
-                                   n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
+        stats, q_table, env, actor = learn(config, bar)
         label = config.target if config.n_steps == 1 else f"{config.n_steps}-step {config.target}"
         summary = report_control(run_dir, config, stats, q_table, label, env=env, actor=actor)
         if config.video:
@@ -161,10 +196,8 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
         curves, results = {}, {}
         for target in targets:
             variant = dataclasses.replace(config, target=target)
-            env, q_table, actor, loss, optimizer = train(variant)
             bar = run_dir.progress(total=config.episodes, desc=f"{target} episodes", unit="ep")
-            stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
-                                       n_steps=config.n_steps, progress=bar, max_steps=config.max_steps)
+            stats, q_table, env, actor = learn(variant, bar)
             returns = stats.completed_returns()
             curves[target] = returns
             if config.video:

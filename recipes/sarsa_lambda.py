@@ -51,6 +51,8 @@ class Config(SarsaConfig):
             raise ValueError(f"--trace must be accumulating or replacing, got {self.trace!r}")
         if self.n_steps != 1:
             raise ValueError("--n-steps must be 1: traces replace n-step returns here")
+        if self.engine != "composed":
+            raise ValueError("--engine must be composed: the fused engine has no eligibility traces")
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -103,6 +103,7 @@ def test_default_command_of_the_readme(tmp_path):
     ("q_learning", ["--task", "cliff-walking", "--no-compare"]),
     ("expected_sarsa", ["--task", "gridworld-4x3"]),
     ("nstep_sarsa", ["--task", "cliff-walking", "--n-steps", "3"]),
+    ("q_learning", ["--task", "cliff-walking", "--no-compare", "--engine", "fused"]),  # compiles: ~1 min
 ])
 def test_td_control_recipes_smoke(recipe, extra, tmp_path):
     summary = run_recipe(recipe, extra + ["--episodes", "4", "--runs", "2", "--out", str(tmp_path), "--no-progress"])
@@ -117,8 +118,14 @@ def test_td_control_recipes_smoke(recipe, extra, tmp_path):
 
 def test_td_control_flags_are_checked(tmp_path, capsys):
     for argv, flag in ((["--target", "watkins"], "--target"), (["--alpha", "0"], "--alpha"),
-                       (["--epsilon", "1.5"], "--epsilon"), (["--n-steps", "0"], "--n-steps")):
+                       (["--epsilon", "1.5"], "--epsilon"), (["--n-steps", "0"], "--n-steps"),
+                       (["--engine", "turbo"], "--engine must be one of"),
+                       (["--engine", "fused", "--n-steps", "2"], "--engine fused runs"),
+                       (["--engine", "fused", "--task", "mountain-car"], "--engine fused runs")):
         with pytest.raises(SystemExit) as exit_info:
             run_recipe("sarsa", argv + ["--out", str(tmp_path / "x")])
         assert exit_info.value.code == 2
         assert flag in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe("sarsa_lambda", ["--engine", "fused", "--out", str(tmp_path / "x")])
+    assert exit_info.value.code == 2 and "--engine must be composed" in capsys.readouterr().err

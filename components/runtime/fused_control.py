@@ -75,7 +75,7 @@ class FusedTabularControl:
 
     def __init__(self, env: FiniteMDP, *, runs: int, target: str = "q_learning", alpha: float = 0.5,
                  epsilon: float = 0.1, gamma: float | None = None, init: float = 0.0, seed: int = 0,
-                 compile: bool = True, steps_per_call: int = 8):
+                 compile: bool = True, steps_per_call: int = 16):
         if not isinstance(env, FiniteMDP):
             raise TypeError(f"env must be a FiniteMDP (a tabular task), got {type(env).__name__}; "
                             "use run_online_control for other environments")
@@ -110,12 +110,19 @@ class FusedTabularControl:
         choices += ["start"] * (self._fixed_start is None)
         self._channel = {name: i for i, name in enumerate(choices)}
 
+        self._seed, self._init = seed, float(init)
         self._generator = torch.Generator().manual_seed(spawn_seeds(seed, 1)[0])
-        self._table = torch.full((self.runs * self.n_states * self.n_actions,), float(init))
+        self._table = torch.full((self.runs * self.n_states * self.n_actions,), self._init)
         self.q_values = self._table.view(self.runs, self.n_states, self.n_actions)
         self._row_start = torch.arange(self.runs) * self.n_states
         self._compile = bool(compile)
         self._step_fn = None
+
+    def reset(self) -> None:
+        """Back to the initial tables and the seed's first uniform, keeping the compiled step (a benchmark
+        compiles with one run, then times the next from the same start)."""
+        self._table.fill_(self._init)
+        self._generator.manual_seed(spawn_seeds(self._seed, 1)[0])
 
     # -- the fused step -------------------------------------------------------------------------------
 
