@@ -163,6 +163,7 @@ def test_runs_are_independent_and_the_seed_reproduces_them():
 @pytest.mark.parametrize("kwargs, match", [
     (dict(target="watkins"), "target must be one of sarsa, expected_sarsa, q_learning"),
     (dict(alpha=0.0), r"alpha must lie in \(0, 1\]"),
+    (dict(alpha="fast"), r"alpha must be a number in \[0, 1\]"),
     (dict(epsilon=1.5), r"epsilon must lie in \[0, 1\]"),
     (dict(gamma=2.0), r"gamma must lie in \[0, 1\]"),
     (dict(runs=0), "runs"),

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import torch
 
-from components.checks import check_count
+from components.checks import check_count, check_unit_interval
 from components.envs.finite_mdp import FiniteMDP
 from components.functional.sampling import sample_from_cdf, spawn_seeds
 from components.functional.td import _bootstrap_values
@@ -81,16 +81,13 @@ class FusedTabularControl:
                             "use run_online_control for other environments")
         if target not in TD_CONTROL_TARGETS:
             raise ValueError(f"target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {target!r}")
-        if not 0.0 < float(alpha) <= 1.0:
-            raise ValueError(f"alpha must lie in (0, 1], got {alpha}")
-        if not 0.0 <= float(epsilon) <= 1.0:
-            raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
-        gamma = env.gamma if gamma is None else float(gamma)
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
+        alpha = check_unit_interval(alpha, "alpha")
+        if alpha == 0.0:
+            raise ValueError("alpha must lie in (0, 1], got 0.0")
+        self.target, self.alpha, self.epsilon = target, alpha, check_unit_interval(epsilon, "epsilon")
+        self.gamma = env.gamma if gamma is None else check_unit_interval(gamma, "gamma")
         self.runs = check_count(runs, "runs")
         self.steps_per_call = check_count(steps_per_call, "steps_per_call")
-        self.target, self.alpha, self.epsilon, self.gamma = target, float(alpha), float(epsilon), gamma
         self.n_states, self.n_actions = env.n_states, env.n_actions
         self.max_steps = env.max_steps
 

@@ -151,6 +151,36 @@ fig.axes[0].set_ylim(-100, 0)
 # known; the kit keeps the last n transitions of every run in an :class:`~components.data.NStepWindow`
 # and the same loss computes the n-step return (``TDControlLoss(..., n_steps=n)``).
 #
+# Thousands of runs: the fused engine
+# -----------------------------------
+#
+# The loop above pays for its TensorDicts, modules, autograd and optimizer at every step, a few
+# milliseconds whatever the batch: ideal for reading and for swapping parts, slow for an experiment with
+# thousands of seeds. :class:`~components.runtime.fused_control.FusedTabularControl` runs the same one-step
+# SARSA, Expected SARSA or Q-learning on a finite MDP with the whole step on bare tensors (a flat table
+# read and written by index, the model's transitions looked up) and, by default, fuses 16 steps into one
+# C++ loop nest with ``torch.compile``. It reuses the kit's ε-greedy formula, its inverse-CDF draw and the
+# one bootstrap rule of the TD targets, and ``tests/test_fused_control.py`` checks it against the
+# lecture's boxes fed the same random numbers. Compiling takes about a minute; after that it runs about
+# ten times faster than the plain-Python lecture loop (:doc:`/benchmarks`). Here it runs eagerly
+# (``compile=False``, the same code without the compilation), 1000 runs of Q-learning on cliff walking:
+
+from components.runtime.fused_control import FusedTabularControl
+
+engine = FusedTabularControl(make_env("cliff-walking"), runs=1000, target="q_learning", alpha=0.5, epsilon=0.1,
+                             compile=False)
+stats = engine.run(episodes=200)
+last = stats.returns[:, -100:].mean(1)
+print(f"Q-learning, 1000 runs: {last.mean():.1f} ± {last.std() / len(last) ** 0.5:.1f} over the last 100 "
+      f"episodes (per-run spread {last.std():.1f})")
+plot_curves(None, {"Q-learning": stats.returns}, "episode", "sum of rewards during episode",
+            "cliff walking, 1000 runs of the fused engine (mean ± s.e.)").axes[0].set_ylim(-100, 0)
+
+# %%
+# With a thousand runs the standard error of the mean curve is a fraction of a reward, and the curve
+# settles at the book's -50. The recipes take ``--engine fused``
+# (``python -m recipes q_learning --engine fused --runs 10000 --episodes 500``).
+#
 # Running the recipes
 # -------------------
 #
