@@ -126,6 +126,7 @@ def learn(config: Config, progress=None):
         return stats, q_table, env, actor
     engine = FusedTabularControl(make_env(config.task), runs=config.runs, target=config.target, alpha=config.alpha,
                                  epsilon=config.epsilon, gamma=config.gamma, init=config.init, seed=config.seed)
+    print(f"{config.target}: compiling the fused step (about a minute), then {config.runs} runs")
     stats = engine.run(config.episodes, progress=progress, max_steps=config.max_steps)
     q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=engine.q_values)
     return stats, q_table, env, actor
