@@ -130,15 +130,15 @@ class FusedTabularControl:
 
     def _draw_action(self, values, uniform):
         probabilities = _epsilon_greedy_formula(values, self.epsilon)
-        return sample_from_cdf(_running_sum(probabilities), uniform=uniform), probabilities
+        return sample_from_cdf(_running_sum(probabilities), uniform=uniform)
 
     def _draw_start(self, uniforms):
         if self._fixed_start is not None:
             return torch.full((self.runs,), self._fixed_start)
         return sample_from_cdf(self._start_cdf, (self.runs,), uniform=uniforms[self._channel["start"]])
 
-    def _steps(self, table, uniforms, state, action, fresh, clock, episode_return, episode_length,
-               finished, returns, lengths, episodes: int):
+    def _steps(self, table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths,
+               episodes: int):
         """``steps_per_call`` steps of every run; ``uniforms`` ``[steps_per_call, channels, runs]``.
 
         ``table``, ``returns`` and ``lengths`` are updated in place; the per-run state is returned.
@@ -146,13 +146,12 @@ class FusedTabularControl:
         ``A'`` was drawn at the previous step); ``clock`` counts the steps of the current episode.
         """
         run_index = torch.arange(self.runs)
-        learned = torch.zeros((), dtype=torch.long)
         active_steps = torch.zeros((), dtype=torch.long)
         for k in range(self.steps_per_call):
             u = uniforms[k]
             learning = finished < episodes
             values, first = self._rows(table, state)
-            behaviour, _ = self._draw_action(values, u[self._channel["behaviour"]])
+            behaviour = self._draw_action(values, u[self._channel["behaviour"]])
             action = behaviour if self.target != "sarsa" else torch.where(fresh, behaviour, action)
 
             pair = state * self.n_actions + action
@@ -167,7 +166,7 @@ class FusedTabularControl:
 
             next_values, _ = self._rows(table, next_state)
             if self.target == "sarsa":  # A' from S' before the update, as the book's box
-                next_action, _ = self._draw_action(next_values, u[self._channel["next_action"]])
+                next_action = self._draw_action(next_values, u[self._channel["next_action"]])
                 bootstrap = next_values.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
             elif self.target == "expected_sarsa":
                 bootstrap = (_epsilon_greedy_formula(next_values, self.epsilon) * next_values).sum(-1)
@@ -181,12 +180,10 @@ class FusedTabularControl:
 
             # Bookkeeping of EpisodeStats.update: record the episode if it is within the budget.
             episode_return = episode_return + reward
-            episode_length = episode_length + 1
             recorded = done & learning
             column = finished.clamp_max(episodes - 1)
             returns[run_index, column] = torch.where(recorded, episode_return, returns[run_index, column])
-            lengths[run_index, column] = torch.where(recorded, episode_length, lengths[run_index, column])
-            learned = learned + learning.sum()
+            lengths[run_index, column] = torch.where(recorded, clock, lengths[run_index, column])
             active_steps = active_steps + learning.any().long()
             finished = finished + done.long()
 
@@ -197,8 +194,7 @@ class FusedTabularControl:
             fresh = done
             clock = torch.where(done, 0, clock)
             episode_return = torch.where(done, 0.0, episode_return)
-            episode_length = torch.where(done, 0, episode_length)
-        return state, action, fresh, clock, episode_return, episode_length, finished, learned, active_steps
+        return state, action, fresh, clock, episode_return, finished, active_steps
 
     # -- the loop -------------------------------------------------------------------------------------
 
@@ -221,16 +217,15 @@ class FusedTabularControl:
         fresh = torch.ones(self.runs, dtype=torch.bool)
         clock = torch.zeros(self.runs, dtype=torch.long)
         episode_return = torch.zeros(self.runs)
-        episode_length = torch.zeros(self.runs, dtype=torch.long)
         finished = torch.zeros(self.runs, dtype=torch.long)
         steps, shown = 0, 0
         step = self._compiled_step()
         with single_thread():
             while bool((finished < episodes).any()) and (max_steps is None or steps < max_steps):
                 uniforms = torch.rand(self.steps_per_call, len(self._channel), self.runs, generator=self._generator)
-                (state, action, fresh, clock, episode_return, episode_length, finished, _,
-                 active_steps) = step(self._table, uniforms, state, action, fresh, clock, episode_return,
-                                      episode_length, finished, returns, lengths, episodes)
+                state, action, fresh, clock, episode_return, finished, active_steps = step(
+                    self._table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths,
+                    episodes)
                 steps += int(active_steps)
                 if progress is not None:
                     slowest = int(finished.min().clamp_max(episodes))
