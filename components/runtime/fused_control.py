@@ -178,12 +178,12 @@ class FusedTabularControl:
             old = table[entry]
             table[entry] = torch.where(learning, old + self.alpha * (target - old), old)
 
-            # Bookkeeping of EpisodeStats.update: record the episode if it is within the budget.
+            # Bookkeeping of EpisodeStats.update: record the episode if it is within the budget. Every run
+            # writes, the others into the spare last column (no read, and that column stays in cache).
             episode_return = episode_return + reward
-            recorded = done & learning
-            column = finished.clamp_max(episodes - 1)
-            returns[run_index, column] = torch.where(recorded, episode_return, returns[run_index, column])
-            lengths[run_index, column] = torch.where(recorded, clock, lengths[run_index, column])
+            column = torch.where(done & learning, finished, episodes)
+            returns[run_index, column] = episode_return
+            lengths[run_index, column] = clock
             active_steps = active_steps + learning.any().long()
             finished = finished + done.long()
 
@@ -210,8 +210,8 @@ class FusedTabularControl:
         if max_steps is not None:
             max_steps = check_count(max_steps, "max_steps")
         stats = EpisodeStats(self.runs, episodes)
-        returns = torch.full((self.runs, episodes), float("nan"))
-        lengths = torch.zeros(self.runs, episodes, dtype=torch.long)
+        returns = torch.full((self.runs, episodes + 1), float("nan"))  # the last column: scratch for _steps
+        lengths = torch.zeros(self.runs, episodes + 1, dtype=torch.long)
         state = self._draw_start(torch.rand(len(self._channel), self.runs, generator=self._generator))
         action = torch.zeros(self.runs, dtype=torch.long)
         fresh = torch.ones(self.runs, dtype=torch.bool)
@@ -232,8 +232,8 @@ class FusedTabularControl:
                     if slowest > shown:
                         progress.update(slowest - shown)
                         shown = slowest
-        stats.returns = returns.double()
-        stats.lengths = lengths
+        stats.returns = returns[:, :episodes].double()
+        stats.lengths = lengths[:, :episodes].contiguous()
         stats.finished = finished
         stats.steps = steps
         return stats
