@@ -199,7 +199,8 @@ class FusedTabularControl:
     # -- the loop -------------------------------------------------------------------------------------
 
     def run(self, episodes: int, *, progress=None, max_steps: int | None = None) -> EpisodeStats:
-        """Learn until every run has finished ``episodes`` episodes (or ``max_steps`` batched steps).
+        """Learn until every run has finished ``episodes`` episodes (or about ``max_steps`` batched steps:
+        the cap is checked every ``steps_per_call`` steps).
 
         Returns the :class:`~components.runtime.episodes.EpisodeStats` of the runs (returns, lengths,
         finished, steps), as :func:`~components.runtime.online.run_online_control` does. ``progress``: an
