@@ -148,6 +148,11 @@ class FiniteMDP(EnvBase):
         return self._next_state_table.clone(), self._next_reward_table.clone()
 
     @property
+    def fixed_start(self) -> int | None:
+        """The start state when the start distribution is one-hot (every reset draws nothing); else None."""
+        return None if self._fixed_start is None else int(self._fixed_start)
+
+    @property
     def state(self) -> torch.Tensor:
         """The current state of every copy (a copy of the internal tensor)."""
         return self._state.clone()

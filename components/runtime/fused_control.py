@@ -99,16 +99,15 @@ class FusedTabularControl:
             self._transition_cdf = env.P.reshape(-1, env.n_states).cumsum(-1).contiguous()
             self._reward_of = env.R.reshape(-1).to(torch.get_default_dtype()).contiguous()
         self._terminal = env.terminal.contiguous()
-        initial = env.initial.to(torch.get_default_dtype())
-        self._fixed_start = int(initial.argmax()) if bool((initial == 1).any()) else None
-        self._start_cdf = initial.cumsum(-1).contiguous()
+        self._fixed_start = env.fixed_start
+        self._start_cdf = env.initial.to(torch.get_default_dtype()).cumsum(-1).contiguous()
         # Uniform channels: one uniform per run, step and random choice the step makes.
         choices = ["behaviour"] + ["next_action"] * (target == "sarsa") + ["transition"] * (not self._deterministic)
         choices += ["start"] * (self._fixed_start is None)
         self._channel = {name: i for i, name in enumerate(choices)}
 
-        self._seed, self._init = seed, float(init)
-        self._generator = torch.Generator().manual_seed(spawn_seeds(seed, 1)[0])
+        self._stream_seed, self._init = spawn_seeds(seed, 1)[0], float(init)
+        self._generator = torch.Generator().manual_seed(self._stream_seed)
         self._table = torch.full((self.runs * self.n_states * self.n_actions,), self._init)
         self.q_values = self._table.view(self.runs, self.n_states, self.n_actions)
         self._row_start = torch.arange(self.runs) * self.n_states
@@ -119,7 +118,7 @@ class FusedTabularControl:
         """Back to the initial tables and the seed's first uniform, keeping the compiled step (a benchmark
         compiles with one run, then times the next from the same start)."""
         self._table.fill_(self._init)
-        self._generator.manual_seed(spawn_seeds(self._seed, 1)[0])
+        self._generator.manual_seed(self._stream_seed)
 
     # -- the fused step -------------------------------------------------------------------------------
 
