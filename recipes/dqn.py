@@ -43,6 +43,7 @@ from torchrl.objectives import SoftUpdate
 from components.data import complete_returns_mask, make_replay_buffer, sample_slices
 from components.envs import make_env, task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
+from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
 from components.runtime import BaseConfig, RunDir, check_counts, check_finite, parse_config, plot_curves, seed_everything
@@ -239,9 +240,11 @@ def build(config: Config, seed: int):
         n_actions = n_actions_of(env)
         network = MLPQ(observation_dim, n_actions, config.hidden, dueling=config.dueling)
     decay = max(1, config.epsilon_decay_steps // config.action_repeat)  # the schedule counts agent steps
-    # One process: a seeded generator of the actor's own (saved in checkpoints). Workers hold copies of
-    # the actor; they draw from their own torch generators, which the collector seeds apart.
-    generator = torch.Generator().manual_seed(seed) if config.collector == "single" else None
+    # One process: a seeded generator of the actor's own (saved in checkpoints), on a named stream so that
+    # it never runs in step with the replay sampler's or torch's global one. Workers hold copies of the
+    # actor; they draw from their own torch generators, which the collector seeds apart.
+    generator = (torch.Generator().manual_seed(spawn_seeds(seed, 1, stream="actor")[0])
+                 if config.collector == "single" else None)
     actor = EpsilonGreedyActor(n_actions, LinearSchedule(config.epsilon_start, config.epsilon_end, decay),
                                generator=generator)
     loss = DeepQLoss(network, gamma=config.gamma, n_steps=1 if config.correction else config.n_steps,
@@ -274,7 +277,7 @@ def _train(config: Config) -> dict:
         buffer = make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
                                     prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
                                     storage=config.storage, scratch_dir=run.path / "replay_storage",
-                                    generator=torch.Generator().manual_seed(config.seed))
+                                    generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
         collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                    seed=config.seed, workers=config.workers, ray_address=config.ray_address)
         state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,

@@ -235,3 +235,14 @@ def test_the_benchmark_random_baseline_acts_in_the_runs_bins(monkeypatch):
     assert built[-1][:4] == ("cartpole-balance", 4, "joint", 5)
     benchmark.random_return("cartpole-balance", {}, episodes=1)
     assert built[-1][1:4] == (dqn.Config.action_repeat, dqn.Config.head, dqn.Config.action_bins)
+
+
+def test_the_actor_and_the_replay_draw_from_streams_of_their_own(tmp_path):
+    """Seeded with the run's seed itself, the actor's generator would replay torch's global stream (which
+    initialised the network) and the replay sampler's: each component gets a named stream instead."""
+    config = dqn.parse_config(dqn.Config, [*TINY, "--seed", "5"])
+    *_, policy, _ = dqn.build(config, config.seed)
+    actor_state = policy[1].generator.get_state()
+    same_seed = torch.Generator().manual_seed(5).get_state()
+    replay = torch.Generator().manual_seed(dqn.spawn_seeds(5, 1, stream="replay")[0]).get_state()
+    assert not torch.equal(actor_state, same_seed) and not torch.equal(actor_state, replay)

@@ -64,7 +64,20 @@ def test_spawned_seeds_are_reproducible_prefix_stable_and_not_the_seed():
     assert spawn_seeds(-1, 1) == spawn_seeds(2**64 - 1, 1)  # negative seeds wrap instead of failing
 
 
+def test_named_streams_differ_from_the_environments_and_from_each_other():
+    env_seeds, actor, replay = spawn_seeds(7, 3), spawn_seeds(7, 3, "actor"), spawn_seeds(7, 3, "replay")
+    assert actor == spawn_seeds(7, 3, "actor") and spawn_seeds(7, 1, "actor") == actor[:1]
+    assert not set(actor) & set(env_seeds) and not set(actor) & set(replay) and not set(replay) & set(env_seeds)
+    assert spawn_seeds(8, 1, "actor") != actor[:1]
+
+
 @pytest.mark.parametrize("seed, n, error", [(1.5, 1, TypeError), (True, 1, TypeError), (0, -1, ValueError)])
 def test_spawn_seeds_rejects_bad_input_by_name(seed, n, error):
     with pytest.raises(error, match="seed must be an int" if error is TypeError else "n must be"):
         spawn_seeds(seed, n)
+
+
+@pytest.mark.parametrize("stream", ["", 3])
+def test_spawn_seeds_rejects_a_bad_stream_name(stream):
+    with pytest.raises(ValueError, match="stream must be None or a non-empty str"):
+        spawn_seeds(0, 1, stream)

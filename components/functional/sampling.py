@@ -21,10 +21,14 @@ whose generator is ``torch.Generator().manual_seed(seed)`` would draw the same u
 start-state or card draw then copies an exploration coin flip. That biased an importance-sampling estimate
 by 80 standard errors in this kit once. The environments therefore seed their generator with
 ``spawn_seeds(seed, 1)[0]``, never with ``seed`` itself; a generator made by the recipe (the actor's,
-``torch.Generator().manual_seed(seed)``) then has a stream of its own.
+``torch.Generator().manual_seed(seed)``) then has a stream of its own. A recipe with more than one
+generator of its own names them (``spawn_seeds(seed, 1, stream="replay")``), so that no two are seeded
+with the same integer.
 """
 
 from __future__ import annotations
+
+import zlib
 
 import numpy as np
 import torch
@@ -67,19 +71,29 @@ def sample_categorical(probabilities: torch.Tensor, generator: torch.Generator |
     return sample_from_cdf(probabilities.cumsum(-1), generator=generator)
 
 
-def spawn_seeds(seed: int, n: int) -> list[int]:
+def spawn_seeds(seed: int, n: int, stream: str | None = None) -> list[int]:
     """``n`` 32-bit seeds derived from ``seed``, statistically independent of it and of each other.
 
     NumPy's ``SeedSequence`` hashes the seed, so the derived streams do not line up with a generator
     seeded with ``seed`` itself. Prefix-stable: the first seeds are the same for every ``n``, so copy 0 of
     a batch of environments sees the same episodes whatever the batch size.
 
+    ``stream`` names a family of seeds: ``spawn_seeds(seed, n, "replay")`` hashes the name into the
+    ``SeedSequence``'s spawn key, so its seeds are independent of ``spawn_seeds(seed, n)`` (the
+    environments') and of every other name. A recipe with several generators of its own (the actor's,
+    the replay sampler's) gives each a name instead of seeding them all with ``seed``.
+
     Args:
         seed: any int; a negative one is taken modulo ``2**64`` (``SeedSequence`` needs ``seed >= 0``).
         n: how many seeds, ``n >= 0``.
+        stream: ``None`` (the environments' family) or a non-empty name.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise TypeError(f"seed must be an int, got {type(seed).__name__}: {seed!r}")
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
-    return [int(s) for s in np.random.SeedSequence(int(seed) % 2**64).generate_state(n)]
+    if stream is not None and (not isinstance(stream, str) or not stream):
+        raise ValueError(f"stream must be None or a non-empty str, got {stream!r}")
+    # crc32, not hash(): the same name must give the same seeds in every process.
+    spawn_key = () if stream is None else (zlib.crc32(stream.encode()),)
+    return [int(s) for s in np.random.SeedSequence(int(seed) % 2**64, spawn_key=spawn_key).generate_state(n)]

@@ -49,6 +49,7 @@ from torchrl.objectives import SoftUpdate
 from components.data import complete_returns_mask, make_replay_buffer, sample_slices
 from components.envs import make_env
 from components.envs.discretize import FactorizedActionDiscretizer
+from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule
 from components.objectives import DeepQLoss
 from components.runtime.evaluation import evaluate_policy
@@ -63,9 +64,13 @@ print(network)
 # %%
 # The behaviour policy is ε-greedy on every dimension's head, with ε falling from 1 to 0.05 over the
 # first 10k env steps (5k agent steps: each action is repeated twice). The actor writes
-# ``action_log_prob``, the behaviour log-probability that Retrace would need later.
+# ``action_log_prob``, the behaviour log-probability that Retrace would need later. The actor draws
+# from a generator of its own, seeded from a named stream of seed 0: seeding it with 0 itself would
+# make it repeat the very numbers that ``torch.manual_seed(0)`` gave the network's initial weights, and
+# the replay memory's draws below (see :func:`~components.functional.spawn_seeds`).
 
-actor = EpsilonGreedyActor(3, LinearSchedule(1.0, 0.05, steps=5_000), generator=torch.Generator().manual_seed(0))
+actor = EpsilonGreedyActor(3, LinearSchedule(1.0, 0.05, steps=5_000),
+                           generator=torch.Generator().manual_seed(spawn_seeds(0, 1, stream="actor")[0]))
 policy = TensorDictSequential(network, actor)
 
 # %%
@@ -85,7 +90,8 @@ policy = TensorDictSequential(network, actor)
 # slice, the first 3 have their whole 3-step return inside it (:func:`~components.data.complete_returns_mask`);
 # only they are updated.
 
-buffer = make_replay_buffer(capacity=100_000, batch_size=255, slice_len=5, generator=torch.Generator().manual_seed(0))
+buffer = make_replay_buffer(capacity=100_000, batch_size=255, slice_len=5,
+                            generator=torch.Generator().manual_seed(spawn_seeds(0, 1, stream="replay")[0]))
 loss = DeepQLoss(network, gamma=0.99, n_steps=3, double_dqn=True, loss_function="smooth_l1")
 target_updater = SoftUpdate(loss, tau=0.005)   # TorchRL's Polyak update of w⁻
 optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
