@@ -182,6 +182,15 @@ def test_a_non_tabular_env_is_refused_with_a_pointer_to_the_composed_loop():
         FusedTabularControl(make_env("cliff-walking"), runs=2, compile=False).run(0)
 
 
+def test_without_a_cpp_compiler_compile_true_says_what_to_do(monkeypatch):
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(inductor_config.cpp, "cxx", ("no-such-c++-compiler-here",))
+    with pytest.raises(RuntimeError, match="needs a C\\+\\+ compiler.*compile=False"):
+        FusedTabularControl(make_env("cliff-walking"), runs=2)
+    FusedTabularControl(make_env("cliff-walking"), runs=2, compile=False)  # eager needs none
+
+
 @pytest.mark.slow
 def test_cliff_walking_with_the_compiled_engine_reproduces_example_6_6():
     """Sutton & Barto Example 6.6 (ε = 0.1, α = 0.5), as tests/test_td_control.py checks the composed loop:

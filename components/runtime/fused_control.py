@@ -112,6 +112,8 @@ class FusedTabularControl:
         self.q_values = self._table.view(self.runs, self.n_states, self.n_actions)
         self._row_start = torch.arange(self.runs) * self.n_states
         self._compile = bool(compile)
+        if self._compile:
+            _require_cpp_compiler()
         self._step_fn = None
 
     def reset(self) -> None:
@@ -245,6 +247,22 @@ class FusedTabularControl:
             self._step_fn = (torch.compile(self._steps, dynamic=False, fullgraph=True, options={"cpp.simdlen": 1})
                              if self._compile else self._steps)
         return self._step_fn
+
+
+def _require_cpp_compiler() -> None:
+    """Fail at construction, with what to do, when inductor's CPU backend has no C++ compiler to call
+    (otherwise the first ``run`` fails deep inside ``torch.compile`` with a long traceback)."""
+    try:  # inductor's own search (config.cpp.cxx), so the check agrees with what compiling will use
+        from torch._inductor import cpp_builder, exc
+    except ImportError:  # a torch without inductor's internals where we expect them: let compile decide
+        return
+    try:
+        cpp_builder.get_cpp_compiler()
+    except exc.InvalidCxxCompiler as error:
+        raise RuntimeError(
+            "compile=True needs a C++ compiler for torch.compile's CPU backend (g++, or the compiler named "
+            "in torch._inductor.config.cpp.cxx) and none was found; install one (e.g. `apt install g++`) "
+            "or pass compile=False (the same results, eager, about 5x slower)") from error
 
 
 def _running_sum(probabilities: torch.Tensor) -> torch.Tensor:
