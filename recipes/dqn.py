@@ -2,16 +2,17 @@
 
 Lecture notes 001 and 004 ("Deep Q-learning"), with the refinements that make it work on continuous
 control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off-bang bins, double Q,
-3-step returns)::
+3-step returns, prioritized replay)::
 
     initialise replay memory D, network Q(·; w), target weights w⁻ ← w
     for each step:
         a ← ε-greedy(Q(s, ·; w))                          EpsilonGreedyActor (per action dimension if decoupled)
         store (s, a, r, s') in D                          make_replay_buffer(...).extend(batch)
-        sample slices of D                                sample_slices / buffer.sample
+        sample slices of D, starting at i w.p. ∝ p_i^α     sample_slices / buffer.sample (prioritized)
         y ← r + … + γ^n Q(s_{t+n}, argmax_a Q(s_{t+n}, a; w); w⁻)     DeepQLoss (double DQN, n-step or Retrace)
         w ← w − η ∇_w ℓ(y − Q(s, a; w))                   Adam on the Huber loss
         w⁻ ← (1 − τ) w⁻ + τ w                             torchrl.objectives.SoftUpdate
+        p_i ← |y − Q(s, a; w)| for the sampled steps      buffer.update_tensordict_priority
 
 Steps are collected by TorchRL's ``Collector`` in batches of ``--frames-per-batch`` agent steps; every
 ``--eval-every`` env steps the greedy policy plays ``--eval-episodes`` episodes. A checkpoint (networks,
@@ -25,7 +26,8 @@ repeated k times counts k)::
     python -m recipes dqn                                           # cartpole-balance, a short run
     python -m recipes dqn --task cartpole-swingup --frames 500000
     python -m recipes dqn --head joint --n-steps 1 --no-double      # the lecture's DQN
-    python -m recipes dqn --correction retrace --slice-len 8 --prioritized
+    python -m recipes dqn --correction retrace --slice-len 8
+    python -m recipes dqn --no-prioritized                          # uniform replay
     python -m recipes dqn --resume runs/dqn/cartpole-balance-seed0 --frames 100000
 """
 
@@ -105,8 +107,10 @@ class Config(BaseConfig):
     storage: str = "memory"
     """Replay storage: memory or memmap (files in the run folder)."""
 
-    prioritized: bool = False
-    """Proportional prioritized replay (Schaul et al. 2016)."""
+    prioritized: bool = True
+    """Proportional prioritized replay (Schaul et al. 2016), as DecQN; --no-prioritized samples uniformly.
+    On the five benchmark tasks it met the target on four where uniform replay met it on three
+    (docs/deep_q.rst)."""
 
     priority_alpha: float = 0.6
     """Prioritized replay: how much priorities count (0 = uniform)."""

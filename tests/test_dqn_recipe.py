@@ -26,7 +26,7 @@ def _run(tmp_path, name, *flags):
 @pytest.mark.parametrize("flags", [
     [],                                                                       # decoupled, double, 3-step
     ["--head", "joint", "--n-steps", "1", "--no-double"],                     # the lecture's DQN
-    ["--correction", "retrace", "--slice-len", "4", "--prioritized", "--dueling"],
+    ["--correction", "retrace", "--slice-len", "4", "--no-prioritized", "--dueling"],
     ["--storage", "memmap", "--n-steps", "2"],
 ])
 def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
@@ -49,7 +49,7 @@ def test_video_of_the_greedy_policy(tmp_path, capsys):
         assert image.n_frames > 10 and image.size == (320, 240)
 
 
-@pytest.mark.parametrize("flags", [[], ["--prioritized"]])
+@pytest.mark.parametrize("flags", [[], ["--no-prioritized"]])
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, flags):
     """Stopped after two episodes and resumed for a third, the run ends with the very weights of one run
     of three episodes (the env's reset generators, the actor's and the buffer's generators, the global
@@ -207,11 +207,11 @@ def load_benchmark_script():
 
 
 def test_the_benchmark_report_names_the_flags_its_runs_were_trained_with(tmp_path):
-    """``--report`` reads each run's config.json: a table of --prioritized runs must not say "defaults"."""
+    """``--report`` reads each run's config.json: a table of --no-prioritized runs must not say "defaults"."""
     import dataclasses
 
     benchmark = load_benchmark_script()
-    for name, changes, expected in [("plain", {}, []), ("per", {"prioritized": True, "seed": 3}, ["--prioritized"]),
+    for name, changes, expected in [("plain", {}, []), ("uniform", {"prioritized": False, "seed": 3}, ["--no-prioritized"]),
                                     ("no_double", {"double": False, "n_steps": 5}, ["--no-double", "--n-steps 5"])]:
         config = dataclasses.asdict(dqn.Config(task="cartpole-balance", **changes))
         folder = tmp_path / name

@@ -89,8 +89,17 @@ policy = TensorDictSequential(network, actor)
 # Hasselt et al. 2016), which removes most of the max operator's overestimation. Of the 5 steps of a
 # slice, the first 3 have their whole 3-step return inside it (:func:`~components.data.complete_returns_mask`);
 # only they are updated.
+#
+# The memory is **prioritized** (Schaul et al. 2016, as DecQN): a slice starts at step :math:`i` with
+# probability :math:`P(i) = p_i^\alpha / \sum_j p_j^\alpha`, where :math:`p_i = |\delta_i|` is the size
+# of that step's last TD error, so the transitions the network predicts worst are replayed most. New
+# steps get the largest priority so far, so each is replayed at least once soon. Sampling by priority
+# changes the distribution the loss averages over; the sample carries importance weights
+# :math:`w_i = (N P(i))^{-\beta} / \max_j w_j` (``priority_weight``) that the loss multiplies in,
+# the same correction as the off-policy importance sampling of tutorial 6, here only partly applied
+# (:math:`\beta = 0.4`). After each gradient step the buffer stores the new :math:`|\delta|`.
 
-buffer = make_replay_buffer(capacity=100_000, batch_size=255, slice_len=5,
+buffer = make_replay_buffer(capacity=100_000, batch_size=255, slice_len=5, prioritized=True, alpha=0.6, beta=0.4,
                             generator=torch.Generator().manual_seed(spawn_seeds(0, 1, stream="replay")[0]))
 loss = DeepQLoss(network, gamma=0.99, n_steps=3, double_dqn=True, loss_function="smooth_l1")
 target_updater = SoftUpdate(loss, tau=0.005)   # TorchRL's Polyak update of w⁻
@@ -128,6 +137,7 @@ for batch in collector:
             torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
             optimizer.step()
             target_updater.step()
+            buffer.update_tensordict_priority(sample.reshape(-1))  # the loss wrote td_error: new p_i
     if (agent_steps * 2) % 4_000 == 0:
         evaluations.append((agent_steps * 2, evaluate_policy(eval_env, policy).mean().item()))
 collector.shutdown()
