@@ -257,6 +257,15 @@ def build(config: Config, seed: int):
     return make_agent_env, env, network, TensorDictSequential(network, actor), loss
 
 
+def build_replay(config: Config, scratch_dir: pathlib.Path | None = None):
+    """The replay memory of ``config`` (uniform or prioritized; transitions or slices), its sampler on a
+    generator of its own (the ``"replay"`` stream of the seed)."""
+    return make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
+                              prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
+                              storage=config.storage, scratch_dir=scratch_dir,
+                              generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
     config = parse_config(Config, argv)
@@ -278,10 +287,7 @@ def _train(config: Config) -> dict:
         actor = policy[1]
         optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
         target_updater = SoftUpdate(loss, tau=config.tau)
-        buffer = make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
-                                    prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
-                                    storage=config.storage, scratch_dir=run.path / "replay_storage",
-                                    generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
+        buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
         collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                    seed=config.seed, workers=config.workers, ray_address=config.ray_address)
         state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
