@@ -184,14 +184,15 @@ def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecu
 
 @pytest.mark.slow
 def test_dqn_learns_cartpole_balance_far_above_a_random_policy(tmp_path):
-    # `python benchmarks/dqn_dm_control.py --tasks cartpole-balance --seeds 0 1 2 --frames 100000` measured
-    # greedy returns after 40k env steps of 973, 951 and 912 for seeds 0-2 (mean 945, standard deviation
-    # 31; after 20k, the recipe's default budget, they still scatter: 820, 728, 409), against 274 for a
-    # uniformly random policy over the same bins (10 episodes, same run). The bound is that mean less
-    # three standard deviations, 3.1 times the random policy's return.
+    # `python benchmarks/dqn_dm_control.py --tasks cartpole-balance --seeds 0 1 2 --frames 40000` (the recipe's
+    # defaults: prioritized replay, 2 evaluation episodes) measured greedy returns after 40k env steps of
+    # 937, 972 and 957 for seeds 0-2 (mean 955, standard deviation 18), against 274 for a uniformly random
+    # policy over the same bins (10 episodes). The bound is that mean less three standard deviations, 902,
+    # 3.3 times the random policy's return. (With uniform replay, the default until 2026-12-14, 100k-step
+    # runs of the same seeds were at 973, 951 and 912 after 40k env steps.)
     summary = dqn.main(["--frames", "40000", "--out", str(tmp_path / "run"), "--no-progress"])
     assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 40_000
-    assert summary["greedy_return"] >= 945 - 3 * 31, summary["greedy_return"]
+    assert summary["greedy_return"] >= 955 - 3 * 18, summary["greedy_return"]
 
 
 def load_benchmark_script():
