@@ -1,16 +1,19 @@
 """What prioritized replay costs the dqn recipe: time per gradient step, prioritized against uniform.
 
 Run: ``MUJOCO_GL=egl python benchmarks/dqn_replay_cost.py --tasks cartpole-swingup walker-walk --fill 250000``
-(``--updates``: gradient steps per timed block; ``--repeats``: blocks per replay kind). Prints a Markdown table.
+(``--updates``: gradient steps per timed block; ``--repeats``: blocks per variant). Prints a Markdown table.
 
-For each task it builds the recipe's agent twice (``dqn.build``, ``dqn.build_replay``, the recipe's
-defaults), once with ``--no-prioritized`` and once with prioritized replay, and fills both memories
-with the same ``--fill`` agent steps: one batch of real steps (random actions, the collector's
-trajectory ids) copied over and over under new trajectory ids. Then it times the recipe's own
-``dqn.update`` (sample, loss, backward, Adam, target update and, for prioritized replay, the priority
-update) in blocks of ``--updates`` steps, alternating the two kinds so that both see the same load on
-this shared machine. The table gives each kind's median milliseconds per gradient step and the median
-over repeats of the ratio prioritized / uniform. Timings are for comparison within one run only.
+For each task it builds the recipe's agent (``dqn.build``, ``dqn.build_replay``, the recipe's defaults)
+four times: uniform or prioritized replay, with the episode-boundary cache of
+:func:`~components.data.make_replay_buffer` on (the recipe) or off (TorchRL's default). All four
+memories are filled with the same ``--fill`` agent steps: one batch of real steps (random actions, the
+collector's trajectory ids) copied over and over under new trajectory ids. Then it times the recipe's
+own ``dqn.update`` (sample, loss, backward, Adam, target update and, for prioritized replay, the
+priority update) in blocks of ``--updates`` steps, writing ``--frames-per-batch`` new steps before
+every ``--frames-per-batch`` updates, as the recipe does (a write clears the cache). The variants take
+turns block by block, so that they see the same load on this shared machine. The table gives each
+variant's median milliseconds per gradient step and medians over repeats of the ratios of blocks timed
+side by side. Timings are for comparison within one run only.
 """
 
 from __future__ import annotations
@@ -40,25 +43,34 @@ def one_batch_of_steps(config: dqn.Config, steps: int):
         collector.shutdown()
 
 
-def filled_agent(config: dqn.Config, batch, fill: int):
+def filled_agent(config: dqn.Config, batch, fill: int, cache_boundaries: bool):
     """The recipe's loss, optimizer, target updater and replay, the replay holding ``fill`` agent steps."""
     _, _, _, _, loss = dqn.build(config, config.seed)
-    buffer = dqn.build_replay(config)
-    trajectories = batch[TRAJECTORY_KEY]
-    offset = int(trajectories.max()) + 1
-    for copy in range(max(1, fill // batch.numel())):
-        shifted = batch.clone()
-        shifted[TRAJECTORY_KEY] = trajectories + copy * offset  # every copy its own episodes
-        buffer.extend(shifted)
-    return loss, torch.optim.Adam(loss.parameters(), lr=config.lr), SoftUpdate(loss, tau=config.tau), buffer
+    buffer = dqn.build_replay(config, cache_boundaries=cache_boundaries)
+    agent = dict(loss=loss, optimizer=torch.optim.Adam(loss.parameters(), lr=config.lr),
+                 target_updater=SoftUpdate(loss, tau=config.tau), buffer=buffer, batch=batch, copies=0)
+    for _ in range(max(1, fill // batch.numel())):
+        write(agent, batch.numel())
+    return agent
 
 
-def time_updates(config: dqn.Config, agent, updates: int) -> float:
-    """Milliseconds per ``dqn.update`` over ``updates`` gradient steps."""
-    loss, optimizer, target_updater, buffer = agent
+def write(agent: dict, steps: int) -> None:
+    """Extend the agent's memory with the first ``steps`` steps of its batch, under new trajectory ids."""
+    batch = agent["batch"][:steps].clone()
+    trajectories = agent["batch"][TRAJECTORY_KEY]
+    batch[TRAJECTORY_KEY] = trajectories[:steps] + agent["copies"] * (int(trajectories.max()) + 1)
+    agent["copies"] += 1
+    agent["buffer"].extend(batch)
+
+
+def time_updates(config: dqn.Config, agent: dict, updates: int) -> float:
+    """Milliseconds per ``dqn.update`` over ``updates`` gradient steps, with the recipe's writes in between."""
+    per_write = max(1, round(config.frames_per_batch * config.updates_per_step))
     start = time.perf_counter()
     for step in range(updates):
-        dqn.update(config, loss, optimizer, target_updater, buffer, step)
+        if step % per_write == 0:
+            write(agent, config.frames_per_batch)
+        dqn.update(config, agent["loss"], agent["optimizer"], agent["target_updater"], agent["buffer"], step)
     return (time.perf_counter() - start) * 1000 / updates
 
 
@@ -73,24 +85,33 @@ def main(argv=None) -> None:
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be a positive integer, got {getattr(args, name)}")
     torch.set_num_threads(1)  # the recipe's default --threads
-    print("| task | replay steps | uniform (ms / update) | prioritized (ms / update) | prioritized / uniform |")
-    print("| --- | ---: | ---: | ---: | ---: |")
+    variants = [(kind, cache) for kind in ("uniform", "prioritized") for cache in (True, False)]
+    print("| task | replay steps | uniform (ms / update) | prioritized (ms / update) | prioritized / uniform "
+          "| prioritized, no cache (ms / update) | no cache / cache, prioritized | no cache / cache, uniform |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for task in args.tasks:
-        configs = {kind: dqn.parse_config(dqn.Config, ["--task", task, "--no-progress",
-                                                       "--prioritized" if kind == "prioritized" else "--no-prioritized"])
-                   for kind in ("uniform", "prioritized")}
+        configs = {kind: dqn.parse_config(dqn.Config, ["--task", task, "--no-progress", flag])
+                   for kind, flag in (("uniform", "--no-prioritized"), ("prioritized", "--prioritized"))}
         batch = one_batch_of_steps(configs["uniform"], 2000)
-        agents = {kind: filled_agent(config, batch, args.fill) for kind, config in configs.items()}
-        for kind in agents:  # warm-up: allocator, first priorities written
-            time_updates(configs[kind], agents[kind], 20)
-        times = {kind: [] for kind in agents}
+        agents = {(kind, cache): filled_agent(configs[kind], batch, args.fill, cache) for kind, cache in variants}
+        for (kind, cache), agent in agents.items():  # warm-up: allocator, first priorities written
+            time_updates(configs[kind], agent, 20)
+        times = {variant: [] for variant in variants}
         for repeat in range(args.repeats):
-            order = ("uniform", "prioritized") if repeat % 2 == 0 else ("prioritized", "uniform")
-            for kind in order:
-                times[kind].append(time_updates(configs[kind], agents[kind], args.updates))
-        ratio = statistics.median(p / u for p, u in zip(times["prioritized"], times["uniform"]))
-        print(f"| {task} | {len(agents['uniform'][3]):,} | {statistics.median(times['uniform']):.1f} | "
-              f"{statistics.median(times['prioritized']):.1f} | {ratio:.2f}x |", flush=True)
+            for variant in (variants if repeat % 2 == 0 else variants[::-1]):
+                times[variant].append(time_updates(configs[variant[0]], agents[variant], args.updates))
+
+        def ms(variant):
+            return statistics.median(times[variant])
+
+        def ratio(numerator, denominator):
+            return statistics.median(a / b for a, b in zip(times[numerator], times[denominator]))
+
+        stored = len(agents[("uniform", True)]["buffer"])
+        print(f"| {task} | {stored:,} | {ms(('uniform', True)):.1f} | {ms(('prioritized', True)):.1f} | "
+              f"{ratio(('prioritized', True), ('uniform', True)):.2f}x | {ms(('prioritized', False)):.1f} | "
+              f"{ratio(('prioritized', False), ('prioritized', True)):.2f}x | "
+              f"{ratio(('uniform', False), ('uniform', True)):.2f}x |", flush=True)
 
 
 if __name__ == "__main__":

@@ -257,12 +257,13 @@ def build(config: Config, seed: int):
     return make_agent_env, env, network, TensorDictSequential(network, actor), loss
 
 
-def build_replay(config: Config, scratch_dir: pathlib.Path | None = None):
+def build_replay(config: Config, scratch_dir: pathlib.Path | None = None, cache_boundaries: bool = True):
     """The replay memory of ``config`` (uniform or prioritized; transitions or slices), its sampler on a
-    generator of its own (the ``"replay"`` stream of the seed)."""
+    generator of its own (the ``"replay"`` stream of the seed). ``cache_boundaries``: see
+    :func:`~components.data.make_replay_buffer` (``False`` only to measure what the cache saves)."""
     return make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
                               prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
-                              storage=config.storage, scratch_dir=scratch_dir,
+                              storage=config.storage, scratch_dir=scratch_dir, cache_boundaries=cache_boundaries,
                               generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
 
 

@@ -63,6 +63,33 @@ def test_priorities_change_what_is_sampled(slice_len):
     assert weights.max() <= 1.0 + 1e-6 and weights.min() < 0.1  # rare (low-priority) draws are down-weighted
 
 
+@pytest.mark.parametrize("prioritized", [False, True])
+def test_cached_episode_boundaries_give_the_samples_of_recomputed_ones(prioritized):
+    """The cache must be cleared by every write: extend past capacity (the storage wraps), sample and
+    update priorities in between, and the cached buffer must draw exactly what the uncached one draws."""
+    buffers = [make_replay_buffer(300, 20, slice_len=4, prioritized=prioritized, cache_boundaries=cache,
+                                  generator=torch.Generator().manual_seed(5)) for cache in (True, False)]
+    lengths = torch.Generator().manual_seed(6)
+    first_episode = 0
+    for write in range(8):
+        episode_lengths = torch.randint(5, 40, (3,), generator=lengths).tolist()
+        data = _episodes(episode_lengths)
+        data["collector", "traj_ids"] += first_episode
+        first_episode += len(episode_lengths)
+        for buffer in buffers:
+            buffer.extend(data)
+        for _ in range(3):
+            samples = [sample_slices(buffer) for buffer in buffers]
+            torch.testing.assert_close(samples[0]["index"], samples[1]["index"])
+            if prioritized:
+                priority = torch.rand(samples[0].numel(), generator=lengths) + 0.01
+                for buffer, sample in zip(buffers, samples):
+                    buffer.update_priority(sample["index"].reshape(-1), priority)
+    assert buffers[0]._sampler.cache_values and not buffers[1]._sampler.cache_values
+    if prioritized:  # the part that loops over episodes was kept, not recomputed
+        assert "preceding_stop_idx" in buffers[0]._sampler._cache and not buffers[1]._sampler._cache
+
+
 def test_slices_are_consecutive_steps_of_one_episode():
     torch.manual_seed(1)
     buffer = make_replay_buffer(1000, 40, slice_len=5)

@@ -59,7 +59,7 @@ TRAJECTORY_KEY: NestedKey = ("collector", "traj_ids")
 def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None = None, prioritized: bool = False,
                        alpha: float = 0.6, beta: float = 0.4, storage: str = "memory",
                        scratch_dir: str | pathlib.Path | None = None, trajectory_key: NestedKey = TRAJECTORY_KEY,
-                       generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
+                       generator: torch.Generator | None = None, cache_boundaries: bool = True) -> TensorDictReplayBuffer:
     """A TorchRL replay buffer of ``capacity`` transitions that samples ``batch_size`` of them at a time.
 
     Args:
@@ -72,6 +72,11 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
         storage: ``"memory"`` or ``"memmap"`` (files under ``scratch_dir``, a temporary folder if ``None``).
         trajectory_key: the key that tells episodes apart, for slices (the collector's trajectory ids).
         generator: a ``torch.Generator`` for sampling (the same seed gives the same batches).
+        cache_boundaries: slices: keep the episode boundaries (and, prioritized, the steps that cannot
+            start a slice) between writes instead of recomputing them at every sample (TorchRL's
+            ``cache_values``; ``extend`` clears the cache, so the samples are the same either way). Finding
+            them scans the whole storage, and the prioritized sampler then loops in Python over the stored
+            episodes: at 250k stored steps that doubled the cost of a dqn gradient step.
 
     Returns:
         a ``TensorDictReplayBuffer`` (``TensorDictPrioritizedReplayBuffer`` for prioritized transitions).
@@ -109,7 +114,8 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
                                       generator=generator)
     # truncated_key=None: TorchRL would otherwise mark the last step of every slice as truncated and done,
     # which hides where episodes really end (the loss bootstraps at a slice end anyway).
-    slices = dict(slice_len=slice_len, traj_key=trajectory_key, strict_length=True, truncated_key=None)
+    slices = dict(slice_len=slice_len, traj_key=trajectory_key, strict_length=True, truncated_key=None,
+                  cache_values=bool(cache_boundaries))
     if prioritized:
         sampler = PrioritizedSliceSampler(max_capacity=capacity, alpha=alpha, beta=beta, **slices)
     else:
