@@ -186,9 +186,11 @@ plt.show()
 # -----------------
 #
 # This page trains for 20k env steps so that the docs build quickly. The recipe's longer runs,
-# with the same parts (``benchmarks/dqn_dm_control.py``, results on the :doc:`../deep_q` page): on
-# cartpole-balance the greedy return is 971 ± 9 after 50k env steps (3 seeds), where SAC's published
-# result is 984 at 500k and the linear agent of tutorial 7 needed 500k steps to reach 919; on
-# cartpole-swingup it reaches 800 after 80k env steps and 845 after 500k (SAC: 835). The same loss also takes Watkins's Q(λ) and Retrace targets over longer slices
-# (``DeepQLoss(correction="retrace", lmbda=0.95)``, the off-policy corrections of tutorial 6 with a
-# target network), and a joint head (:class:`~components.modules.MLPQ`) gives the lecture's DQN.
+# with the same parts (``benchmarks/dqn_dm_control.py``, results on the :doc:`../deep_q` page, three
+# seeds each): on cartpole-balance the greedy return first reaches 800 after 20k to 30k env steps and is
+# 976 ± 2 at 100k, where SAC's published result is 984 at 500k and the linear agent of tutorial 7
+# needed 500k steps to reach 919; cartpole-swingup reaches 800 after 60k to 100k env steps and 849 ± 6
+# at 500k (SAC: 835); at 500k the agent is within 5% of SAC or above on four of the five benchmark
+# tasks (walker-walk: 0.90). The same loss also takes Watkins's Q(λ) and Retrace targets over longer
+# slices (``DeepQLoss(correction="retrace", lmbda=0.95)``, the off-policy corrections of tutorial 6 with
+# a target network), and a joint head (:class:`~components.modules.MLPQ`) gives the lecture's DQN.
