@@ -182,13 +182,17 @@ def test_a_non_tabular_env_is_refused_with_a_pointer_to_the_composed_loop():
         FusedTabularControl(make_env("cliff-walking"), runs=2, compile=False).run(0)
 
 
-def test_without_a_cpp_compiler_compile_true_says_what_to_do(monkeypatch):
+def test_without_a_cpp_compiler_compile_true_says_what_to_do():
     import torch._inductor.config as inductor_config
 
-    monkeypatch.setattr(inductor_config.cpp, "cxx", ("no-such-c++-compiler-here",))
-    with pytest.raises(RuntimeError, match="needs a C\\+\\+ compiler.*compile=False"):
-        FusedTabularControl(make_env("cliff-walking"), runs=2)
-    FusedTabularControl(make_env("cliff-walking"), runs=2, compile=False)  # eager needs none
+    compilers = inductor_config.cpp.cxx
+    # inductor's own patch(), not pytest's monkeypatch: undoing a monkeypatch deletes the config entry,
+    # and every later torch.compile in the session then fails.
+    with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler-here",)}):
+        with pytest.raises(RuntimeError, match="needs a C\\+\\+ compiler.*compile=False"):
+            FusedTabularControl(make_env("cliff-walking"), runs=2)
+        FusedTabularControl(make_env("cliff-walking"), runs=2, compile=False)  # eager needs none
+    assert inductor_config.cpp.cxx == compilers  # restored for the tests that compile after this one
 
 
 @pytest.mark.slow
