@@ -8,7 +8,7 @@ control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off
     for each step:
         a ← ε-greedy(Q(s, ·; w))                          EpsilonGreedyActor (per action dimension if decoupled)
         store (s, a, r, s') in D                          make_replay_buffer(...).extend(batch)
-        sample slices of D, starting at i w.p. ∝ p_i^α     sample_slices / buffer.sample (prioritized)
+        sample slices of D, starting at i w.p. ∝ p_i^α    sample_slices / buffer.sample (prioritized)
         y ← r + … + γ^n Q(s_{t+n}, argmax_a Q(s_{t+n}, a; w); w⁻)     DeepQLoss (double DQN, n-step or Retrace)
         w ← w − η ∇_w ℓ(y − Q(s, a; w))                   Adam on the Huber loss
         w⁻ ← (1 − τ) w⁻ + τ w                             torchrl.objectives.SoftUpdate
