@@ -48,7 +48,8 @@ def filled_agent(config: dqn.Config, batch, fill: int, cache_boundaries: bool):
     _, _, _, _, loss = dqn.build(config, config.seed)
     buffer = dqn.build_replay(config, cache_boundaries=cache_boundaries)
     agent = dict(loss=loss, optimizer=torch.optim.Adam(loss.parameters(), lr=config.lr),
-                 target_updater=SoftUpdate(loss, tau=config.tau), buffer=buffer, batch=batch, copies=0)
+                 target_updater=SoftUpdate(loss, tau=config.tau), buffer=buffer, batch=batch, copies=0,
+                 ids_per_copy=int(batch[TRAJECTORY_KEY].max()) + 1)
     for _ in range(max(1, fill // batch.numel())):
         write(agent, batch.numel())
     return agent
@@ -57,8 +58,7 @@ def filled_agent(config: dqn.Config, batch, fill: int, cache_boundaries: bool):
 def write(agent: dict, steps: int) -> None:
     """Extend the agent's memory with the first ``steps`` steps of its batch, under new trajectory ids."""
     batch = agent["batch"][:steps].clone()
-    trajectories = agent["batch"][TRAJECTORY_KEY]
-    batch[TRAJECTORY_KEY] = trajectories[:steps] + agent["copies"] * (int(trajectories.max()) + 1)
+    batch[TRAJECTORY_KEY] += agent["copies"] * agent["ids_per_copy"]
     agent["copies"] += 1
     agent["buffer"].extend(batch)
 

@@ -69,10 +69,10 @@ def test_cached_episode_boundaries_give_the_samples_of_recomputed_ones(prioritiz
     update priorities in between, and the cached buffer must draw exactly what the uncached one draws."""
     buffers = [make_replay_buffer(300, 20, slice_len=4, prioritized=prioritized, cache_boundaries=cache,
                                   generator=torch.Generator().manual_seed(5)) for cache in (True, False)]
-    lengths = torch.Generator().manual_seed(6)
+    rng = torch.Generator().manual_seed(6)  # episode lengths and priorities
     first_episode = 0
     for write in range(8):
-        episode_lengths = torch.randint(5, 40, (3,), generator=lengths).tolist()
+        episode_lengths = torch.randint(5, 40, (3,), generator=rng).tolist()
         data = _episodes(episode_lengths)
         data["collector", "traj_ids"] += first_episode
         first_episode += len(episode_lengths)
@@ -82,7 +82,7 @@ def test_cached_episode_boundaries_give_the_samples_of_recomputed_ones(prioritiz
             samples = [sample_slices(buffer) for buffer in buffers]
             torch.testing.assert_close(samples[0]["index"], samples[1]["index"])
             if prioritized:
-                priority = torch.rand(samples[0].numel(), generator=lengths) + 0.01
+                priority = torch.rand(samples[0].numel(), generator=rng) + 0.01
                 for buffer, sample in zip(buffers, samples):
                     buffer.update_priority(sample["index"].reshape(-1), priority)
     assert buffers[0]._sampler.cache_values and not buffers[1]._sampler.cache_values
