@@ -12,6 +12,11 @@
   TensorDict modules.
 """
 
+# Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
+from components._import_guard import check_import_order
+
+check_import_order("components.envs")
+
 from components.envs.blackjack import Blackjack, blackjack_decode, blackjack_model, blackjack_state, stick_from_policy
 from components.envs.discretize import (
     FactorizedActionDiscretizer,

@@ -26,6 +26,11 @@ Modules:
 * :mod:`.checks` -- :func:`check_finite`, :class:`NonFiniteError`.
 """
 
+# Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
+from components._import_guard import check_import_order
+
+check_import_order("components.runtime")
+
 from .checks import NonFiniteError, check_finite
 from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, TabularTaskConfig, check_counts, parse_config
 from .plots import plot_curves, standard_error, use_agg_backend
