@@ -77,7 +77,7 @@ def test_rundir_writes_config_metrics_and_summary(tmp_path):
         summary = run.write_summary(env_steps=12, sweeps=3, values=torch.tensor([1.0, 2.0]))
 
     assert read_json(run.path / "config.json") == {
-        "task": "gridworld", "seed": 3, "out": str(tmp_path / "run"), "progress": True,
+        "task": "gridworld", "seed": 3, "out": str(tmp_path / "run"), "progress": True, "logger": ["csv"],
         "max_sweeps": 7, "gamma": 0.9,
     }
 

@@ -24,6 +24,8 @@ Modules:
 * :mod:`.plots` -- :func:`plot_curves` (mean ± standard error over runs), :func:`use_agg_backend`.
 * :mod:`.tables` -- :func:`format_table`.
 * :mod:`.checks` -- :func:`check_finite`, :class:`NonFiniteError`.
+* :mod:`.loggers` -- ``--logger tensorboard|wandb``: :class:`RunLogger` (TorchRL's loggers fed by the run),
+  :func:`check_loggers`.
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
@@ -33,6 +35,7 @@ check_import_order("components.runtime")
 
 from .checks import NonFiniteError, check_finite
 from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, TabularTaskConfig, check_counts, parse_config
+from .loggers import LOGGERS, RunLogger, check_loggers
 from .plots import plot_curves, standard_error, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, Timer, to_jsonable
 from .seeding import seed_everything
@@ -41,14 +44,17 @@ from .tables import format_table
 __all__ = [
     "BaseConfig",
     "FiniteTaskConfig",
+    "LOGGERS",
     "PlanningConfig",
     "TabularTaskConfig",
     "NonFiniteError",
+    "RunLogger",
     "RUNS_ROOT",
     "RunDir",
     "Timer",
     "check_counts",
     "check_finite",
+    "check_loggers",
     "format_table",
     "parse_config",
     "plot_curves",

@@ -26,6 +26,8 @@ import sys
 
 import tyro
 
+from .loggers import LoggerName, check_loggers
+
 __all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "parse_config"]
 
 
@@ -44,6 +46,9 @@ class BaseConfig:
 
     progress: bool = True
     """Show progress bars (on stderr)."""
+
+    logger: tuple[LoggerName, ...] = ("csv",)
+    """Where the metrics go besides metrics.csv (always written): csv (nothing else), tensorboard (<out>/tensorboard), wandb (<out>/wandb, offline unless WANDB_MODE is set); several at once: --logger tensorboard wandb. tensorboard and wandb need pip install -e ".[tracking]"."""
 
 
 @dataclasses.dataclass
@@ -171,7 +176,9 @@ def parse_config(
     try:
         # tyro itself catches ValueError from the dataclass constructor (__post_init__),
         # prints it in a box naming the config, and exits with code 2.
-        return tyro.cli(config_cls, args=list(argv), prog=prog, description=description)
+        config = tyro.cli(config_cls, args=list(argv), prog=prog, description=description)
+        check_loggers(getattr(config, "logger", ()))  # --logger: a missing tracking package stops here
+        return config
     except ValueError as error:
         # Safety net in case a tyro version lets the ValueError through.
         name = prog or "recipe"

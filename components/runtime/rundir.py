@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .loggers import check_loggers, open_run_logger
 from .plots import use_agg_backend
 
 __all__ = ["RunDir", "Timer", "to_jsonable", "RUNS_ROOT"]
@@ -178,6 +179,7 @@ class RunDir:
         self._metrics_writer = None
         self._metric_keys: list[str] = []
         self._progress_bars: list = []
+        self.logger = None  # the run's TensorBoard / W&B trackers (--logger), set by create()
 
     # --- creation -----------------------------------------------------------------------------
 
@@ -197,10 +199,12 @@ class RunDir:
             task = getattr(config, "task", "") or "run"
             seed = getattr(config, "seed", 0)
             out = RUNS_ROOT / _folder_name(recipe) / f"{_folder_name(task)}-seed{seed}"
+        check_loggers(getattr(config, "logger", ()))  # --logger: refuse a missing package before any folder exists
         path = _claim_folder(pathlib.Path(out))
         use_agg_backend()
         run = cls(path, recipe, config)
         run.save_json("config.json", config)
+        run.logger = open_run_logger(path, recipe, config)  # --logger: TensorBoard / W&B (None for csv)
         print(f"[{recipe}] writing to {path}", file=sys.stderr)
         return run
 
@@ -242,6 +246,8 @@ class RunDir:
             self._metrics_file.close()
             self._metrics_file = None
             self._metrics_writer = None
+        if self.logger is not None:  # --logger: flush and close TensorBoard / W&B
+            self.logger.close()
 
     # --- metrics ------------------------------------------------------------------------------
 
@@ -264,6 +270,8 @@ class RunDir:
             self._open_metrics(self._metric_keys + new_keys)
         self._metrics_writer.writerow(row)
         self._metrics_file.flush()
+        if self.logger is not None:  # --logger: the same row to TensorBoard / W&B
+            self.logger.log_row(row)
 
     def _open_metrics(self, keys: list[str]) -> None:
         """(Re)open metrics.csv for appending with columns ``keys``.

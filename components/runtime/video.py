@@ -4,7 +4,8 @@
 episode and every frame comes from :meth:`components.envs.DMControl.render` (MuJoCo with
 ``MUJOCO_GL=egl``, no screen needed). The GIF is written with Pillow (a dependency of matplotlib), so no
 video codec or download is needed; it is written to a temporary file first and then renamed, so an
-interrupted run never leaves a half-written video.
+interrupted run never leaves a half-written video. A GIF written into a run folder whose run has a
+tracker (``--logger tensorboard`` / ``wandb``, :mod:`components.runtime.loggers`) is sent to it too.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import pathlib
 import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .loggers import logger_for
 
 __all__ = ["record_episode", "renderable"]
 
@@ -31,7 +34,7 @@ def renderable(env) -> bool:
 
 
 def record_episode(env, policy, path, *, max_steps: int = 1000, every: int = 2, size=(240, 320),
-                   fps: int = 25) -> pathlib.Path:
+                   fps: int = 25, logger=None) -> pathlib.Path:
     """Play one episode of copy 0 of ``env`` with ``policy`` (deterministically) and save it as a GIF.
 
     Args:
@@ -44,6 +47,9 @@ def record_episode(env, policy, path, *, max_steps: int = 1000, every: int = 2, 
         every: keep every ``every``-th frame (2: 1000 steps give a 40 s clip at 25 fps).
         size: ``(height, width)`` of the frames.
         fps: frames per second of the GIF.
+        logger: a :class:`~components.runtime.loggers.RunLogger` to send the video to (under the file's
+            stem, e.g. ``greedy_policy``). Default: the open run logger whose run folder holds ``path``
+            (a run's own ``run.logger``), if any.
 
     Returns:
         the path written.
@@ -74,4 +80,7 @@ def record_episode(env, policy, path, *, max_steps: int = 1000, every: int = 2, 
     partial = path.with_name(path.name + ".partial")
     frames[0].save(partial, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     os.replace(partial, path)
+    logger = logger if logger is not None else logger_for(path)
+    if logger is not None:
+        logger.log_gif(path.stem, path, height=frames[0].height, width=frames[0].width)
     return path
