@@ -22,7 +22,7 @@ def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path):
     for lmbda in ("0", "0.9"):
         assert 1 <= summary[f"mean_steps_per_episode_lambda_{lmbda}"] <= 200
     assert (tmp_path / "steps_per_episode.png").stat().st_size > 1000 and (tmp_path / "returns.png").stat().st_size > 1000
-    weights = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["weights"]
+    weights = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["weights"]
     assert weights["λ = 0.9"].shape == (2, 8 * 9 * 9, 3)  # 8 tilings of (8 + 1)^2 tiles, 3 actions
     assert weights["λ = 0.9"].abs().sum() > 0
 
@@ -43,7 +43,7 @@ def test_linear_recipes_run_on_dm_control_and_gymnasium_tasks(tmp_path, task):
     assert summary["task"] == task and summary["agent_steps"] >= 2 * 30 - 2
     repeat = 4 if task == "cartpole-balance" else 1  # the dm-control preset repeats each action 4 times
     assert summary["action_repeat"] == repeat and summary["env_steps"] == repeat * summary["agent_steps"]
-    weights = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["weights"]["λ = 0.5"]
+    weights = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["weights"]["λ = 0.5"]
     n_actions = 3  # cartpole: one action dimension in 3 bins {−1, 0, +1}; MountainCar-v0: 3 actions
     assert weights.shape[0] == 2 and weights.shape[-1] == n_actions
 
@@ -90,7 +90,7 @@ def test_tile_coded_sarsa_lambda_on_mountain_car_reproduces_the_books_ordering(t
     assert one_step == pytest.approx(283.6, abs=6), one_step
     assert traces == pytest.approx(213.0, abs=13), traces
     assert traces < one_step - 50
-    lengths = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["lengths"]
+    lengths = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["lengths"]
     for curve in lengths.values():  # learning: the first episode takes far longer than the last ten
         assert curve[:, 0].mean() > 3 * curve[:, -10:].mean()
 

@@ -28,13 +28,13 @@ def test_recipe_smoke_writes_its_outputs(tmp_path):
         rows = list(csv.DictReader(f))
     assert [int(r["frames"]) for r in rows] == [96, 192, 288, 384, 480]
     assert (tmp_path / "rms_error.png").stat().st_size > 1000
-    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert checkpoint["data"].batch_size == torch.Size([3, 480])
 
 
 def test_the_data_is_the_behaviour_policys_and_q_pi_is_exact(tmp_path):
     run_recipe("off_policy_td", TINY + ["--behaviour-epsilon", "0.5", "--out", str(tmp_path)])
-    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     data, q_pi, target = checkpoint["data"], checkpoint["q_pi"], checkpoint["target_policy"]
     # μ = 0.5-greedy over 4 actions: log μ is log(0.625) for the greedy action, log(0.125) otherwise.
     log_mu = data["action_log_prob"].exp()
@@ -50,7 +50,7 @@ def test_with_a_deterministic_target_tree_backup_retrace_and_q_lambda_coincide(t
     # π deterministic: c = λπ(a|s) = λ min(1, π/μ) = λ 1[a = π(s)], so the three learn the same Q exactly.
     summary = run_recipe("off_policy_td", TINY + ["--target-epsilon", "0", "--corrections", "tree_backup", "retrace",
                                                   "q_lambda", "is", "--out", str(tmp_path)])
-    curves = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["rms_error_curves"]
+    curves = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["rms_error_curves"]
     assert torch.allclose(curves["tree_backup"], curves["retrace"], rtol=0, atol=1e-12)
     assert torch.allclose(curves["tree_backup"], curves["q_lambda"], rtol=0, atol=1e-12)
     assert not torch.allclose(curves["tree_backup"], curves["is"])
@@ -81,7 +81,7 @@ def test_traces_learn_faster_than_one_step_and_importance_sampling_is_the_noisie
     # The comparisons are paired (every correction learns from the same data), so they are tested on the
     # per-run differences, with tolerances of ~3 standard errors of those differences.
     summary = run_recipe("off_policy_td", ["--out", str(tmp_path), "--no-progress"])
-    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     curves, points = checkpoint["rms_error_curves"], checkpoint["points"]
     early = int((points == summary["early_frames"]).nonzero())
 
