@@ -7,7 +7,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from components.data import complete_returns_mask, make_replay_buffer, sample_slices
+from components.data import (REPLAY_FILES, complete_returns_mask, load_replay, make_replay_buffer, sample_batch,
+                             sample_slices, save_replay)
 
 
 def _episodes(lengths, obs_dim=3):
@@ -114,14 +115,100 @@ def test_memmap_storage_writes_files_and_a_saved_buffer_samples_the_same(tmp_pat
                                 generator=torch.Generator().manual_seed(0))
     buffer.extend(data)
     assert any((tmp_path / "scratch").rglob("*.memmap"))
-    buffer.dumps(tmp_path / "saved")
+    save_replay(buffer, tmp_path / "saved")
     restored = make_replay_buffer(500, 16, storage="memmap", scratch_dir=tmp_path / "scratch2",
-                                  generator=torch.Generator().manual_seed(0))
-    restored.loads(tmp_path / "saved")
+                                  generator=torch.Generator().manual_seed(99))
+    load_replay(restored, tmp_path / "saved")
     assert len(restored) == 100
     torch.testing.assert_close(restored[:100]["observation"], data["observation"])
-    first, again = buffer.sample(), restored.sample()
+    first, again = buffer.sample(), restored.sample()  # the generator's state came back too
     torch.testing.assert_close(first["observation"], again["observation"])
+
+
+def _same_draws(a, b, draws=5, slices=False):
+    for _ in range(draws):
+        x, y = (sample_slices(a), sample_slices(b)) if slices else (a.sample(), b.sample())
+        torch.testing.assert_close(x["index"], y["index"])
+        if "priority_weight" in x.keys():
+            torch.testing.assert_close(x["priority_weight"], y["priority_weight"])
+
+
+@pytest.mark.parametrize("slice_len, prioritized", [(None, False), (None, True), (4, False), (4, True)])
+def test_a_restored_buffer_continues_as_the_saved_one(tmp_path, slice_len, prioritized):
+    """Past its capacity (the writer has wrapped) and with priorities updated, a buffer saved and loaded
+    into a fresh one draws the same samples and overwrites the same slots as the original."""
+    def make():
+        return make_replay_buffer(150, 16, slice_len=slice_len, prioritized=prioritized,
+                                  generator=torch.Generator().manual_seed(1))
+    buffer = make()
+    data = _episodes([40, 50, 30, 60])  # 180 steps into 150 slots
+    buffer.extend(data)
+    if prioritized:
+        buffer.update_priority(torch.arange(150), torch.rand(150, generator=torch.Generator().manual_seed(2)) + 0.1)
+    save_replay(buffer, tmp_path / "saved")
+    restored = make()
+    load_replay(restored, tmp_path / "saved")
+    assert len(restored) == 150 and restored._writer._cursor == buffer._writer._cursor == 30
+    _same_draws(buffer, restored, slices=slice_len is not None)
+    more = _episodes([20])
+    more["collector", "traj_ids"] += 4
+    for b in (buffer, restored):
+        b.extend(more.clone())
+    torch.testing.assert_close(restored[:150]["observation"], buffer[:150]["observation"])
+    _same_draws(buffer, restored, slices=slice_len is not None)
+
+
+def test_a_saved_buffer_holds_only_what_is_stored(tmp_path):
+    """Item 12: 100 transitions in a buffer of a million are saved as 100, not as the whole capacity."""
+    buffer = make_replay_buffer(1_000_000, 16, prioritized=True)
+    buffer.extend(_episodes([100], obs_dim=20))
+    save_replay(buffer, tmp_path / "saved")
+    assert sorted(p.name for p in (tmp_path / "saved").iterdir()) == sorted(REPLAY_FILES)
+    size = sum(p.stat().st_size for p in (tmp_path / "saved").iterdir())
+    assert size < 100_000, size  # a million transitions of 20 floats would be over 80 MB
+    restored = make_replay_buffer(1_000_000, 16, prioritized=True)
+    load_replay(restored, tmp_path / "saved")
+    assert len(restored) == 100
+
+
+def test_loading_a_replay_runs_no_pickle(tmp_path):
+    """A planted pickle as transitions.pt is refused by torch.load(weights_only=True), and its code never runs."""
+    import pickle
+
+    buffer = make_replay_buffer(100, 4)
+    buffer.extend(_episodes([10]))
+    save_replay(buffer, tmp_path / "saved")
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    (tmp_path / "saved" / "transitions.pt").write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(pickle.UnpicklingError):
+        load_replay(make_replay_buffer(100, 4), tmp_path / "saved")
+    assert not marker.exists()
+
+
+def test_load_replay_refuses_a_buffer_of_another_kind(tmp_path):
+    buffer = make_replay_buffer(100, 4, prioritized=True)
+    buffer.extend(_episodes([10]))
+    save_replay(buffer, tmp_path / "saved")
+    with pytest.raises(ValueError, match="prioritized sampler"):
+        load_replay(make_replay_buffer(100, 4), tmp_path / "saved")
+    with pytest.raises(ValueError, match="capacity 100"):
+        load_replay(make_replay_buffer(200, 4, prioritized=True), tmp_path / "saved")
+
+
+@pytest.mark.parametrize("slice_len", [None, 4])
+def test_sampling_more_than_is_stored_is_refused(slice_len):
+    """Item 10: TorchRL would draw a batch of 32 from 5 stored transitions with replacement; the kit refuses."""
+    buffer = make_replay_buffer(100, 32, slice_len=slice_len)
+    buffer.extend(_episodes([5]))
+    with pytest.raises(ValueError, match=r"holds 5 transitions, fewer than batch_size \(32\)"):
+        sample_batch(buffer)
+    buffer.extend(_episodes([40]))
+    assert sample_batch(buffer).numel() == 32
 
 
 def test_complete_returns_mask():

@@ -22,9 +22,13 @@ parts for the three uses of the kit's deep agents:
 
 Storage is :class:`~torchrl.data.LazyTensorStorage` (RAM) or :class:`~torchrl.data.LazyMemmapStorage`
 (``storage="memmap"``: tensors in memory-mapped files under ``scratch_dir``, for buffers larger than
-RAM is comfortable with: a million dm-control transitions of walker are about 200 MB). Buffers are saved
-and restored with TorchRL's ``buffer.dumps(path)`` / ``buffer.loads(path)`` (contents, write cursor,
-sampler state and priorities), which a resumed run needs.
+RAM is comfortable with: a million dm-control transitions of walker are about 200 MB). A resumed run
+needs the buffer back (contents, write cursor, sampler state and priorities, generator): :func:`save_replay`
+and :func:`load_replay` write and read them as tensors and JSON only, never a pickle (TorchRL's
+``buffer.dumps`` / ``loads`` unpickle ``prefetch.pkl`` and write the whole capacity, filled or not).
+
+:func:`sample_batch` draws one training sample (transitions or slices) and refuses to draw a batch from
+fewer stored transitions than its size: TorchRL samples with replacement and would repeat them silently.
 
 What this module adds to TorchRL is the choice of parts and the checks: TorchRL's
 ``PrioritizedSliceSampler`` has no ``output_layout`` option, so :func:`sample_slices` reshapes its
@@ -33,14 +37,16 @@ flat output to ``[slices, L]`` itself.
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
+    PrioritizedSampler,
     PrioritizedSliceSampler,
     RandomSampler,
     SliceSampler,
@@ -50,7 +56,8 @@ from torchrl.data import (
 
 from components.checks import check_count
 
-__all__ = ["make_replay_buffer", "sample_slices", "complete_returns_mask", "save_replay", "STORAGES", "TRAJECTORY_KEY"]
+__all__ = ["make_replay_buffer", "sample_batch", "sample_slices", "complete_returns_mask", "save_replay", "load_replay",
+           "read_replay_meta", "REPLAY_FILES", "STORAGES", "TRAJECTORY_KEY"]
 
 STORAGES = ("memory", "memmap")
 TRAJECTORY_KEY: NestedKey = ("collector", "traj_ids")
@@ -129,12 +136,14 @@ def sample_slices(buffer: TensorDictReplayBuffer) -> TensorDictBase:
     """One sample of a slice buffer as ``[batch_size // L, L]`` (time last), whatever the sampler's layout.
 
     Raises:
-        ValueError: ``buffer`` was not made with ``slice_len`` by :func:`make_replay_buffer`.
+        ValueError: ``buffer`` was not made with ``slice_len`` by :func:`make_replay_buffer`, or it holds
+            fewer transitions than ``batch_size`` (see :func:`sample_batch`).
     """
     slice_len = getattr(buffer, "slice_len", None)
     if slice_len is None:
         raise ValueError("sample_slices needs a buffer made by make_replay_buffer(..., slice_len=L); "
                          "use buffer.sample() for transitions")
+    _check_enough_stored(buffer)
     sample = buffer.sample()
     return sample.reshape(-1, slice_len)
 
@@ -162,21 +171,131 @@ def complete_returns_mask(done: torch.Tensor, n: int) -> torch.Tensor:
     return (index + n <= length) | ends_later
 
 
-def save_replay(buffer: TensorDictReplayBuffer, folder: str | pathlib.Path) -> pathlib.Path:
-    """``buffer.dumps`` into ``folder`` so that a crash while saving keeps the previous copy.
+def sample_batch(buffer: TensorDictReplayBuffer) -> TensorDictBase:
+    """One training sample: ``[batch_size]`` transitions, or ``[batch_size // L, L]`` slices of a slice buffer.
 
-    TorchRL writes many files; they go to ``<folder>.tmp`` first, which then replaces ``folder``
-    (the old copy is removed only once the new one is complete). Restore with ``buffer.loads(folder)``.
+    TorchRL samples with replacement, so a buffer holding 5 transitions would return a batch of 32 made of
+    repeats of them without a word; the kit refuses instead (a batch of repeats is rarely what was meant,
+    and a recipe that samples that early has too small a warm-up).
+
+    Raises:
+        ValueError: the buffer holds fewer transitions than ``batch_size``.
     """
-    import shutil
+    _check_enough_stored(buffer)
+    if getattr(buffer, "slice_len", None) is None:
+        return buffer.sample()
+    return sample_slices(buffer)
 
+
+def _check_enough_stored(buffer) -> None:
+    stored, batch_size = len(buffer), buffer.batch_size
+    if stored < batch_size:
+        raise ValueError(f"the replay buffer holds {stored} transitions, fewer than batch_size ({batch_size}): "
+                         f"a sample would repeat them; collect at least batch_size steps before sampling")
+
+
+# --- saving and restoring --------------------------------------------------------------------------
+
+REPLAY_FILES = ("replay.json", "transitions.pt", "sampler.pt")
+"""The files :func:`save_replay` writes into its folder."""
+
+
+def _plain_tensors(data: TensorDictBase) -> dict:
+    """``data`` as nested dicts of ordinary tensors (memory-mapped leaves copied), which
+    ``torch.load(weights_only=True)`` reads back."""
+    return {key: (_plain_tensors(value) if isinstance(value, TensorDictBase)
+                  else value.as_subclass(torch.Tensor).clone())
+            for key, value in data.items()}
+
+
+def _sampler_kind(sampler) -> str:
+    for kind, cls in (("prioritized_slice", PrioritizedSliceSampler), ("slice", SliceSampler),
+                      ("prioritized", PrioritizedSampler), ("uniform", RandomSampler)):
+        if isinstance(sampler, cls):
+            return kind
+    raise TypeError(f"save_replay supports the samplers make_replay_buffer builds, not {type(sampler).__name__}")
+
+
+def save_replay(buffer: TensorDictReplayBuffer, folder: str | pathlib.Path) -> pathlib.Path:
+    """Write what ``buffer`` holds into ``folder`` (created; it must not exist yet) as plain data.
+
+    TorchRL's ``buffer.dumps`` pickles part of the state (``prefetch.pkl``) and writes the full capacity;
+    loading a pickle from a folder runs whatever code it names. This writes only data, and only the filled
+    part of the storage:
+
+    * ``transitions.pt`` -- the stored transitions ``0 .. len(buffer) - 1`` (nested dicts of tensors);
+    * ``sampler.pt`` -- the sampling generator's state and, prioritized, the priorities of the stored
+      items (the sum- and min-tree leaves) and the largest priority seen (what new items get);
+    * ``replay.json`` -- the number stored, the writer's cursor and count, the slot written last (slice
+      samplers cut episodes there once the writer has wrapped), the capacity and the sampler kind.
+
+    Slice samplers keep no state besides a cache of episode boundaries, recomputed after a restore
+    (TorchRL's ``SliceSampler.state_dict`` is empty too). Read back with :func:`load_replay`.
+    """
     folder = pathlib.Path(folder)
-    tmp, old = folder.with_name(folder.name + ".tmp"), folder.with_name(folder.name + ".old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    buffer.dumps(tmp)
-    if folder.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        folder.rename(old)
-    tmp.rename(folder)
-    shutil.rmtree(old, ignore_errors=True)
+    folder.mkdir(parents=True, exist_ok=False)
+    stored = len(buffer)
+    sampler, kind = buffer._sampler, _sampler_kind(buffer._sampler)
+    writer = buffer._writer.state_dict()
+    transitions = _plain_tensors(buffer._storage[:stored]) if stored else {}
+    torch.save(transitions, folder / "transitions.pt")
+    sampler_state = {"generator": None if buffer._rng is None else buffer._rng.get_state()}
+    if kind.startswith("prioritized"):
+        index = torch.arange(stored)
+        value, position = sampler._max_priority
+        sampler_state.update(sum_tree=torch.as_tensor(sampler._sum_tree[index]).clone(),
+                             min_tree=torch.as_tensor(sampler._min_tree[index]).clone(),
+                             max_priority=None if value is None else torch.as_tensor(value).clone(),
+                             max_priority_index=None if position is None else torch.as_tensor(position).clone())
+    torch.save(sampler_state, folder / "sampler.pt")
+    meta = {"stored": stored, "capacity": buffer._storage.max_size, "sampler": kind,
+            "cursor": int(writer["_cursor"]), "write_count": int(writer.get("_write_count", stored)),
+            "last_written": buffer._storage._last_cursor_index}
+    (folder / "replay.json").write_text(json.dumps(meta, indent=2) + "\n")
     return folder
+
+
+def read_replay_meta(folder: str | pathlib.Path) -> dict:
+    """The ``replay.json`` of a folder written by :func:`save_replay` (what it holds, without loading it)."""
+    return json.loads((pathlib.Path(folder) / "replay.json").read_text())
+
+
+def load_replay(buffer: TensorDictReplayBuffer, folder: str | pathlib.Path) -> None:
+    """Put what :func:`save_replay` wrote into ``folder`` back into an *empty* ``buffer`` built as the saved one.
+
+    Reads JSON and ``torch.load(weights_only=True)`` only: nothing in the folder can run code.
+
+    Raises:
+        ValueError: the buffer is not empty, or its capacity or sampler differ from the saved one's, or
+            the files do not agree (a count that is not the number of transitions stored).
+    """
+    folder = pathlib.Path(folder)
+    meta = read_replay_meta(folder)
+    kind = _sampler_kind(buffer._sampler)
+    if len(buffer):
+        raise ValueError(f"load_replay needs an empty buffer, this one holds {len(buffer)} transitions")
+    if meta["capacity"] != buffer._storage.max_size or meta["sampler"] != kind:
+        raise ValueError(f"{folder}: saved from a buffer of capacity {meta['capacity']} with a {meta['sampler']} "
+                         f"sampler; this one has capacity {buffer._storage.max_size} and a {kind} sampler")
+    stored = meta["stored"]
+    transitions = torch.load(folder / "transitions.pt", weights_only=True)
+    sampler_state = torch.load(folder / "sampler.pt", weights_only=True)
+    if stored:
+        data = TensorDict(transitions, batch_size=[stored])
+        buffer._storage.set(torch.arange(stored), data)
+    if len(buffer) != stored:
+        raise ValueError(f"{folder}: replay.json says {stored} transitions, transitions.pt holds {len(buffer)}")
+    buffer._writer.load_state_dict({"_cursor": meta["cursor"], "_write_count": meta["write_count"]})
+    # the slot written last: slice samplers end an episode there when the writer has wrapped
+    buffer._storage._set_last_cursor(meta["last_written"])
+    if sampler_state["generator"] is not None:
+        buffer._rng.set_state(sampler_state["generator"])
+    if kind.startswith("prioritized") and stored:
+        sampler = buffer._sampler
+        index = torch.arange(stored)
+        sampler._sum_tree[index] = sampler_state["sum_tree"]
+        sampler._min_tree[index] = sampler_state["min_tree"]
+        if sampler_state["max_priority"] is not None:
+            sampler._max_priority = (sampler_state["max_priority"], sampler_state["max_priority_index"])
+    if isinstance(buffer._sampler, SliceSampler) and getattr(buffer._sampler, "_cache", None) is not None:
+        buffer._sampler._cache.clear()  # episode boundaries: recomputed from the restored storage
