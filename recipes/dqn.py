@@ -16,10 +16,16 @@ control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off
 
 Steps are collected by TorchRL's ``Collector`` in batches of ``--frames-per-batch`` agent steps; every
 ``--eval-every`` env steps the greedy policy plays ``--eval-episodes`` episodes. A checkpoint (networks,
-optimizer, ε schedule, replay buffer, random generators) is written at the first episode end after
-every ``--checkpoint-every`` env steps, at the end, and on Ctrl-C; ``--resume <folder>`` continues a
-run from its checkpoint, and when that checkpoint was written at an episode end the continued run is
-the same as an uninterrupted one. A NaN or infinity in the loss or the TD errors stops the run with the
+optimizer, ε schedule, replay buffer, random generators; ``checkpoint/`` in the run folder, loaded as
+data only: components/runtime/checkpoint.py) is written at the first episode end after every
+``--checkpoint-every`` env steps, at the end, and on Ctrl-C. ``--resume <folder>`` continues a run from
+its checkpoint into a new folder that holds the whole run (metrics.csv starts with the saved run's rows
+up to the checkpoint); when that checkpoint was written at an episode end the continued run is the same
+as an uninterrupted one. Resume refuses flags that define another experiment (all but the budget and
+runtime flags: ``--frames``, ``--eval-every``, ``--eval-episodes``, ``--checkpoint-every``, ``--out``,
+``--progress``, ``--threads``, ``--video``, ``--ray-address``), and a ``--frames`` already reached says so
+and exits without training. Gradient steps start once ``--learning-starts`` agent steps and at least one
+batch (``--batch-size`` steps) are stored. A NaN or infinity in the loss or the TD errors stops the run with the
 step and the key (the last good checkpoint stays). Env steps are simulator control steps (an action
 repeated k times counts k)::
 
@@ -33,8 +39,10 @@ repeated k times counts k)::
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
+import itertools
 import pathlib
 
 import torch
@@ -42,7 +50,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 
-from components.data import complete_returns_mask, make_replay_buffer, sample_slices
+from components.data import complete_returns_mask, make_replay_buffer, sample_batch
 from components.envs import make_env, task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
@@ -52,7 +60,7 @@ from components.runtime import BaseConfig, RunDir, check_counts, check_finite, p
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
-from components.runtime.checkpoint import load_training, save_training
+from components.runtime.checkpoint import CheckpointError, check_same_experiment, load_training, open_checkpoint, save_training
 from components.runtime.video import record_episode
 
 
@@ -267,6 +275,11 @@ def build_replay(config: Config, scratch_dir: pathlib.Path | None = None, cache_
                               generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
 
 
+BUDGET_FLAGS = ("frames", "eval_every", "eval_episodes", "checkpoint_every", "ray_address")
+"""Config fields a resumed run may change (besides the runtime flags of every recipe): how long it runs, how
+often it evaluates and saves, where Ray runs. Every other field defines the experiment and must match."""
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
     config = parse_config(Config, argv)
@@ -280,6 +293,15 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _train(config: Config) -> dict:
+    checkpoint = None
+    if config.resume is not None:  # checked before a new run folder is made
+        checkpoint = open_checkpoint(config.resume)
+        check_same_experiment(config.resume, config, may_differ=BUDGET_FLAGS)
+        done = checkpoint.manifest["agent_steps"] * config.action_repeat
+        if done >= config.frames:
+            print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to do "
+                  f"(give a larger --frames to continue)")
+            return {"recipe": "dqn", "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
     with RunDir.create("dqn", config) as run:
         make_agent_env, env, network, policy, loss = build(config, config.seed)
         eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
@@ -291,10 +313,21 @@ def _train(config: Config) -> dict:
         buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
         collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                    seed=config.seed, workers=config.workers, ray_address=config.ray_address)
+        # losses: those of the gradient steps since the last logged episode (their mean goes into its row);
+        # metrics_rows: rows written to metrics.csv (a resumed run copies that many from the saved run)
         state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
-                     history=[], evals=[], eval_wall_s=[], wall_s_before=0.0)
-        if config.resume is not None:
-            state = resume(config.resume, loss, actor, optimizer, buffer, collector, run)
+                     history=[], evals=[], eval_wall_s=[], wall_s_before=0.0, losses=[], metrics_rows=0)
+        if checkpoint is not None:
+            state = resume(checkpoint, loss, actor, optimizer, buffer, collector, run)
+
+        def log(**row):
+            run.log(**row)
+            state["metrics_rows"] += 1
+
+        def progress() -> dict:  # kept in run.results, so that an interrupted or failed run's summary has it
+            return dict(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
+                        action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"])
+        run.results.update(progress())
 
         def wall_s() -> float:  # over the whole run, resumed parts included
             return state["wall_s_before"] + run.wall_time_s
@@ -310,12 +343,12 @@ def _train(config: Config) -> dict:
             greedy = evaluate_policy(eval_env, policy, max_steps=100_000).mean().item()
             state["evals"].append((env_steps, greedy))
             state["eval_wall_s"].append(round(wall_s(), 1))
-            run.log(env_steps=env_steps, eval_return=greedy)
+            log(env_steps=env_steps, eval_return=greedy)
             state["next_eval"] = env_steps + config.eval_every
 
         bar = run.progress(total=config.frames, desc="env steps", unit="step")
         bar.update(state["agent_steps"] * config.action_repeat)
-        losses = []
+        losses = state["losses"]
         try:
             if not state["evals"]:
                 evaluate()  # the untrained policy
@@ -329,14 +362,16 @@ def _train(config: Config) -> dict:
                 for ret in batch["next", "episode_reward"].reshape(-1)[done].tolist():
                     state["episodes"] += 1
                     state["history"].append((env_steps, ret))
-                    run.log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
-                            epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
+                    log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
+                        epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
                     losses.clear()
-                if state["agent_steps"] >= config.learning_starts:
+                run.results.update(progress())
+                if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
                     due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
                     for _ in range(due):
                         losses.append(update(config, loss, optimizer, target_updater, buffer, state["updates"]))
                         state["updates"] += 1
+                        run.results["updates"] = state["updates"]
                     if due > 0:
                         sync_weights(collector)  # workers act with the new weights
                 bar.update(batch.numel() * config.action_repeat)
@@ -370,19 +405,17 @@ def _train(config: Config) -> dict:
         final = state["evals"][-1][1] if state["evals"] else float("nan")
         print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
               f"({state['updates']} updates; outputs in {run.path})")
-        return run.write_summary(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
-                                 action_repeat=config.action_repeat,
-                                 episodes=state["episodes"], updates=state["updates"], greedy_return=final,
+        return run.write_summary(**progress(), greedy_return=final,
                                  evaluations=[list(e) for e in state["evals"]], evaluation_wall_s=state["eval_wall_s"],
                                  final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
 
 
 def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
     """One gradient step on a sampled mini-batch; returns the loss."""
+    sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
     if config.slice_len is None:
-        sample = buffer.sample().unsqueeze(-1)  # [B, 1]: transitions as one-step trajectories
+        sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
     else:
-        sample = sample_slices(buffer)          # [B / L, L]
         if config.correction is None and config.n_steps > 1:
             sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
     out = loss(sample)
@@ -397,14 +430,18 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
     return out["loss"].item()
 
 
-def resume(folder: pathlib.Path, loss, actor, optimizer, buffer, collector, run) -> dict:
-    """Load the checkpoint of ``folder`` into the run's parts; returns the loop's state."""
-    state = load_training(folder, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
+def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:
+    """Load ``checkpoint`` (from :func:`~components.runtime.checkpoint.open_checkpoint`) into the run's parts and
+    copy the saved run's metrics.csv rows up to it into the new folder; returns the loop's state."""
+    state = load_training(checkpoint, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
     state["wall_s_before"] = state["wall_s"]
-    for env_steps, ret in state["history"]:  # the new folder holds the whole run
-        run.log(env_steps=env_steps, train_return=ret)
-    for env_steps, ret in state["evals"]:
-        run.log(env_steps=env_steps, eval_return=ret)
+    with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
+        rows = list(itertools.islice(csv.DictReader(file), state["metrics_rows"]))
+    if len(rows) < state["metrics_rows"]:
+        raise CheckpointError(f"--resume {checkpoint.path.parent}: metrics.csv has {len(rows)} rows, the checkpoint "
+                              f"was saved after {state['metrics_rows']}; the run's history is incomplete")
+    for row in rows:  # the new folder holds the whole run, in the order it was logged
+        run.log(**row)
     return state
 
 

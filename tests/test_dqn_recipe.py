@@ -10,6 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from components.data import REPLAY_FILES
 from components.runtime import NonFiniteError
 from recipes import dqn
 
@@ -34,9 +35,10 @@ def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
     assert summary["status"] == "finished" and summary["env_steps"] == 1000 and summary["agent_steps"] == 250
     assert summary["episodes"] == 1 and summary["updates"] == int(250 * 0.25)
     assert [e[0] for e in summary["evaluations"]] == [0, 1000]
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "returns.png"):
-        assert (tmp_path / "run" / name).exists(), name
-    assert (tmp_path / "run" / "replay").is_dir()
+    for name in ("config.json", "metrics.csv", "summary.json", "returns.png", "checkpoint/manifest.json",
+                 "checkpoint/state.pt", *(f"checkpoint/replay/{part}" for part in REPLAY_FILES)):
+        assert (tmp_path / "run" / name).is_file(), name
+    assert not (tmp_path / "run" / "checkpoint.tmp").exists() and not (tmp_path / "run" / "checkpoint.old").exists()
 
 
 def test_video_of_the_greedy_policy(tmp_path, capsys):
@@ -49,24 +51,46 @@ def test_video_of_the_greedy_policy(tmp_path, capsys):
         assert image.n_frames > 10 and image.size == (320, 240)
 
 
-@pytest.mark.parametrize("flags", [[], ["--no-prioritized"]])
+def _state(folder):
+    """The state.pt of a run folder's checkpoint, loaded as data only."""
+    return torch.load(folder / "checkpoint" / "state.pt", weights_only=True)
+
+
+@pytest.mark.parametrize("flags", [[], ["--no-prioritized"], ["--storage", "memmap"]])
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, flags):
     """Stopped after two episodes and resumed for a third, the run ends with the very weights of one run
     of three episodes (the env's reset generators, the actor's and the buffer's generators, the global
-    ones, the optimizer and the schedule all continue where they were)."""
+    ones, the optimizer and the schedule all continue where they were), and its metrics.csv is the
+    uninterrupted run's, row for row (the rows up to the checkpoint in their order, the losses of the
+    gradient steps since the last episode carried over)."""
     whole = _run(tmp_path, "whole", "--frames", "3000", *flags)
-    _run(tmp_path, "first", "--frames", "2000", *flags)
+    _run(tmp_path, "first", "--frames", "2000", "--checkpoint-every", "1000", *flags)
     resumed = _run(tmp_path, "second", "--frames", "3000", "--resume", str(tmp_path / "first"), *flags)
     for key in ("env_steps", "updates", "episodes", "greedy_return", "final_train_return", "evaluations"):
         assert resumed[key] == whole[key], key
-    a = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)
-    b = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
+    a, b = _state(tmp_path / "whole"), _state(tmp_path / "second")
     for name, value in a["loss"].items():
         torch.testing.assert_close(b["loss"][name], value, rtol=0, atol=0, msg=name)
-    # the resumed folder holds the whole run's episodes
-    with open(tmp_path / "second" / "metrics.csv") as file:
-        rows = [r for r in csv.DictReader(file) if r["train_return"]]
-    assert [float(r["train_return"]) for r in rows] == pytest.approx([h[1] for h in a["state"]["history"]])
+    assert (tmp_path / "second" / "metrics.csv").read_text() == (tmp_path / "whole" / "metrics.csv").read_text()
+
+
+def test_a_checkpoint_keeps_the_losses_since_the_last_logged_episode(tmp_path, monkeypatch):
+    """Interrupted mid-episode, the checkpoint keeps the losses of the gradient steps since the last logged
+    episode, which the next episode's row averages (the old code lost them; a resumed run's first loss
+    then differed). The 25 updates due at the 100th agent step all come before the first episode ends."""
+    calls = {"n": 0}
+    real_update = dqn.update
+
+    def interrupted_update(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(dqn, "update", interrupted_update)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, "run", "--frames", "2000")
+    assert len(_state(tmp_path / "run")["state"]["losses"]) == 19
 
 
 def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path, monkeypatch):
@@ -82,9 +106,13 @@ def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path, monkeypatch):
     monkeypatch.setattr(dqn, "update", interrupted_update)
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, "run", "--frames", "2000")
-    checkpoint = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    checkpoint = _state(tmp_path / "run")
     assert checkpoint["reason"] == "interrupted" and checkpoint["state"]["updates"] == 9
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "interrupted"
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    # the progress actually made (item 6), not 0 (no episode has ended yet)
+    assert summary["updates"] == 9 and summary["agent_steps"] == checkpoint["state"]["agent_steps"] > 0
+    assert summary["env_steps"] == 4 * summary["agent_steps"] and summary["episodes"] == 0
     monkeypatch.setattr(dqn, "update", real_update)
     resumed = _run(tmp_path, "again", "--frames", "1000", "--resume", str(tmp_path / "run"))
     assert resumed["status"] == "finished" and resumed["updates"] >= 9
@@ -104,7 +132,10 @@ def test_a_nan_stops_the_run_with_the_step_and_the_key(tmp_path, monkeypatch):
     with pytest.raises(NonFiniteError, match="'loss' at step 4") as error:
         _run(tmp_path, "run", "--frames", "1000")
     assert error.value.step == 4 and error.value.key == "loss"
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "failed"
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    # the progress made before the failure: 4 good updates, the steps collected up to the failing batch
+    assert summary["updates"] == 4 and summary["agent_steps"] == 100 and summary["env_steps"] == 400
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -121,9 +152,62 @@ def test_bad_flags_are_named(tmp_path, capsys, flags, message):
     assert message in " ".join(capsys.readouterr().err.replace("│", " ").split())
 
 
-def test_resume_from_a_folder_without_a_checkpoint_says_so(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no checkpoint.pt"):
-        _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path))
+def test_resume_from_a_folder_without_a_checkpoint_says_so_before_making_a_folder(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no checkpoint/ there"):
+        _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path / "empty"))
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path / "nonexistent"))
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A TINY run of 1000 env steps (one episode), to resume from."""
+    folder = tmp_path_factory.mktemp("dqn") / "first"
+    dqn.main([*TINY, "--out", str(folder), "--frames", "1000"])
+    return folder
+
+
+@pytest.mark.parametrize("flags, differences", [
+    (["--task", "cartpole-swingup"], ["--task was 'cartpole-balance', now 'cartpole-swingup'"]),
+    (["--hidden", "32", "--n-steps", "2"], ["--hidden was [16], now [32]", "--n-steps was 3, now 2",
+                                            "--slice-len was 5, now 3"]),
+    (["--no-prioritized", "--gamma", "0.9"], ["--gamma was 0.99, now 0.9", "--prioritized was True, now False"]),
+])
+def test_resume_refuses_another_experiment_listing_the_differences(tmp_path, finished_run, flags, differences):
+    from components.runtime.checkpoint import ExperimentMismatchError
+
+    with pytest.raises(ExperimentMismatchError) as error:
+        _run(tmp_path, "run", "--frames", "2000", "--resume", str(finished_run), *flags)
+    message = str(error.value)
+    assert "\n" not in message and str(finished_run) in message
+    for difference in differences:
+        assert difference in message
+    assert message.count(" was ") == len(differences)  # nothing else is listed
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_may_change_the_budget_flags(tmp_path, finished_run):
+    summary = _run(tmp_path, "run", "--frames", "2000", "--resume", str(finished_run), "--eval-every", "500",
+                   "--checkpoint-every", "700", "--threads", "1")
+    assert summary["status"] == "finished" and summary["env_steps"] == 2000
+
+
+def test_resume_with_a_budget_already_reached_says_so_and_trains_nothing(tmp_path, finished_run, capsys):
+    summary = _run(tmp_path, "run", "--frames", "800", "--resume", str(finished_run))
+    assert summary["status"] == "budget_reached" and summary["env_steps"] == 1000
+    assert "--frames 800: already reached" in capsys.readouterr().out
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_checkpoint_loads_as_data_only(finished_run):
+    """Everything in state.pt (weights, optimizer, actor, collector, random generators as tensors, the env's
+    reset generators) loads with weights_only=True."""
+    checkpoint = _state(finished_run)
+    assert {"loss", "actor", "optimizer", "collector", "random", "env_reset_states", "state"} <= set(checkpoint)
+    assert checkpoint["random"]["numpy"]["keys"].dtype == torch.int64
+    assert checkpoint["random"]["torch"].dtype == torch.uint8
 
 
 def _needs(kind):
