@@ -21,8 +21,8 @@ A save writes ``checkpoint.tmp/`` completely (the manifest last), renames ``chec
 ``checkpoint.old/``, renames ``checkpoint.tmp/`` to ``checkpoint/`` and only then removes
 ``checkpoint.old/``. Each rename is atomic, so at every moment one complete, consistent pair of state and
 replay exists: the replay can never be newer than the state. On load, the manifest is checked against
-the files (every file listed, none missing, none added, each of its size; the transitions and steps
-it names are those of the state and replay). If ``checkpoint/`` is missing or fails the check and
+the files (every file listed, none missing, none added, each of its size; every ``.pt`` file readable
+with ``weights_only=True``; the transitions and steps it names are those of the state and replay). If ``checkpoint/`` is missing or fails the check and
 ``checkpoint.old/`` passes it (a crash during a save), that one is used with a warning; otherwise a
 :class:`CheckpointError` says what is wrong, where, and what to do.
 
@@ -208,6 +208,24 @@ class Checkpoint:
         return self.payload["state"]
 
 
+def _leaves(data):
+    if isinstance(data, dict):
+        for value in data.values():
+            yield from _leaves(value)
+    else:
+        yield data
+
+
+def _read(file: pathlib.Path, read):
+    """``read(file)``, any error (a torch.load that refuses a pickle, bad JSON) as one CheckpointError line."""
+    try:
+        return read(file)
+    except Exception as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        raise CheckpointError(f"{file} cannot be read as plain data ({type(error).__name__}: {first_line[:200]}); "
+                              f"nothing in it was run") from None
+
+
 def _verify(path: pathlib.Path) -> Checkpoint:
     """Check one checkpoint folder against its manifest and load its state; raise CheckpointError if it fails."""
     manifest_path = path / MANIFEST
@@ -230,13 +248,18 @@ def _verify(path: pathlib.Path) -> Checkpoint:
         if present[name] != files[name]:
             raise CheckpointError(f"{path / name} has {present[name]} bytes, {MANIFEST} says {files[name]} "
                                   f"(truncated or overwritten)")
-    try:
-        payload = torch.load(path / STATE_FILE, weights_only=True)
-        replay = read_replay_meta(path / "replay")
-    except Exception as error:  # a torch.load or JSON error: one line, naming the file
-        raise CheckpointError(f"{path}: cannot read {STATE_FILE} or replay/replay.json as plain data "
-                              f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}); "
-                              f"nothing in it was run") from None
+    payload = _read(path / STATE_FILE, lambda file: torch.load(file, weights_only=True))
+    replay = _read(path / "replay" / "replay.json", lambda file: read_replay_meta(file.parent))
+    if not isinstance(replay, dict):
+        raise CheckpointError(f"{path / 'replay' / 'replay.json'} does not describe a replay buffer")
+    for name in files:  # the replay's tensor files: readable as data (memory-mapped, so not read twice)
+        if name.endswith(".pt") and name != STATE_FILE:
+            data = _read(path / name, lambda file: torch.load(file, weights_only=True, mmap=True))
+            if name.endswith("transitions.pt") and any(
+                    not isinstance(leaf, torch.Tensor) or leaf.ndim == 0 or len(leaf) != replay.get("stored")
+                    for leaf in _leaves(data)):
+                raise CheckpointError(f"{path / name} does not hold the {replay.get('stored')} transitions "
+                                      f"replay.json names")
     if not isinstance(payload, dict) or "state" not in payload:
         raise CheckpointError(f"{path / STATE_FILE} is not a training checkpoint")
     state = payload["state"]
@@ -268,7 +291,7 @@ def open_checkpoint(folder, flag: str = "--resume") -> Checkpoint:
                                   f"pickle, which is not loaded (unpickling can run code); start a new run")
         raise FileNotFoundError(f"{flag} {folder}: no {CHECKPOINT_DIR}/ there (a run writes one at its checkpoints, "
                                 f"at its end and on Ctrl-C)")
-    errors = []
+    errors = [] if final.exists() else [f"{final} is missing: a save was interrupted"]
     for candidate in (final, old):
         if not candidate.exists():
             continue
