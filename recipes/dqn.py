@@ -435,8 +435,12 @@ def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:
     copy the saved run's metrics.csv rows up to it into the new folder; returns the loop's state."""
     state = load_training(checkpoint, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
     state["wall_s_before"] = state["wall_s"]
-    with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
-        rows = list(itertools.islice(csv.DictReader(file), state["metrics_rows"]))
+    try:
+        with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
+            rows = list(itertools.islice(csv.DictReader(file), state["metrics_rows"]))
+    except OSError as error:
+        raise CheckpointError(f"--resume {checkpoint.path.parent}: cannot read its metrics.csv ({error.strerror}); "
+                              f"the resumed run would lack the history") from None
     if len(rows) < state["metrics_rows"]:
         raise CheckpointError(f"--resume {checkpoint.path.parent}: metrics.csv has {len(rows)} rows, the checkpoint "
                               f"was saved after {state['metrics_rows']}; the run's history is incomplete")

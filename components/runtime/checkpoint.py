@@ -59,7 +59,7 @@ from components.runtime.collection import sync_weights
 from components.runtime.rundir import to_jsonable
 from components.runtime.seeding import global_random_states, restore_global_random_states
 
-__all__ = ["save_training", "open_checkpoint", "load_training", "check_same_experiment", "experiment_differences",
+__all__ = ["save_training", "open_checkpoint", "Checkpoint", "load_training", "check_same_experiment", "experiment_differences",
            "saved_config", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
            "ExperimentMismatchError", "CHECKPOINT_DIR", "FORMAT_VERSION", "RUNTIME_FLAGS"]
 
