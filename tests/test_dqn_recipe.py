@@ -3,7 +3,6 @@ Ctrl-C saves, NaN stops with the step and the key, bad flags."""
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
