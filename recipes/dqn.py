@@ -445,8 +445,19 @@ def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:
         raise CheckpointError(f"--resume {checkpoint.path.parent}: metrics.csv has {len(rows)} rows, the checkpoint "
                               f"was saved after {state['metrics_rows']}; the run's history is incomplete")
     for row in rows:  # the new folder holds the whole run, in the order it was logged
-        run.log(**row)
+        run.log(**{key: _number(text) for key, text in row.items() if text != ""})
     return state
+
+
+def _number(text: str):
+    """A metrics.csv cell as the number it was logged as (the csv module wrote ``str(value)``, which this
+    reads back exactly), so that a copied row is written as it was and reaches --logger as a number."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 if __name__ == "__main__":
