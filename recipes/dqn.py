@@ -73,8 +73,9 @@ class Config(BaseConfig):
     action_bins: int = 3
     """Bins per action dimension, the bounds included (3: bang-off-bang {−1, 0, +1})."""
 
-    action_repeat: int = 2
-    """dm-control: control steps per agent step (DecQN uses 2 from states)."""
+    action_repeat: int | None = None
+    """Control steps per agent step (the action is repeated, the rewards summed). Default: 2 on dm-control
+    tasks (DecQN's choice from states), 1 on gymnasium tasks (which take no other value)."""
 
     hidden: tuple[int, ...] = (256, 256)
     """Widths of the MLP's hidden layers."""
@@ -182,10 +183,15 @@ class Config(BaseConfig):
     """dm-control: film one greedy episode at the end (greedy_policy.gif)."""
 
     def __post_init__(self):
+        from components.checks import check_count, check_non_negative, check_positive, check_unit_interval
+
+        super().__post_init__()
         kind = task_kind(self.task)
         if kind not in ("dm_control", "gym"):
             raise ValueError(f"--task {self.task!r}: dqn runs on dm-control and gymnasium tasks; on finite MDPs "
                              f"use q_learning (a table is the network's tabular special case)")
+        if self.action_repeat is None:
+            self.action_repeat = 2 if kind == "dm_control" else 1
         check_counts(("--frames", self.frames), ("--action-bins", self.action_bins), ("--action-repeat", self.action_repeat),
                      ("--n-steps", self.n_steps), ("--buffer-size", self.buffer_size), ("--batch-size", self.batch_size),
                      ("--frames-per-batch", self.frames_per_batch), ("--eval-every", self.eval_every),
@@ -207,15 +213,21 @@ class Config(BaseConfig):
             raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
         if self.action_repeat != 1 and kind != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
-        for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(self, name)}")
-        if not (self.lr > 0 and self.updates_per_step > 0 and self.max_grad_norm > 0):
-            raise ValueError("--lr, --updates-per-step and --max-grad-norm must be > 0")
+        for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau", "priority_beta"):
+            check_unit_interval(getattr(self, name), f"--{name.replace('_', '-')}")
+        check_non_negative(self.priority_alpha, "--priority-alpha")
+        check_positive(self.lr, "--lr")
+        check_positive(self.updates_per_step, "--updates-per-step")
+        check_positive(self.max_grad_norm, "--max-grad-norm", allow_inf=True)  # inf: no clipping
+        for width in self.hidden:
+            check_count(width, "--hidden (each width)")
         if self.slice_len is None:
             self.slice_len = 8 if self.correction else (2 * self.n_steps - 1 if self.n_steps > 1 else None)
         if self.slice_len is not None and self.batch_size % self.slice_len:
             self.batch_size -= self.batch_size % self.slice_len  # whole slices
+        check_counts(("--batch-size (whole slices of --slice-len)", self.batch_size))
+        if self.buffer_size < self.batch_size:
+            raise ValueError(f"--buffer-size must be at least --batch-size ({self.batch_size}), got {self.buffer_size}")
         if self.video and kind != "dm_control":
             raise ValueError(f"--video needs a dm-control task; {self.task!r} does not render")
 

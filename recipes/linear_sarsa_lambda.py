@@ -155,6 +155,9 @@ class Config(BaseConfig):
     """dm-control tasks: after training, film one episode of run 0's greedy policy (last λ) as greedy_policy.gif."""
 
     def __post_init__(self):
+        from components.checks import check_finite_number, check_positive
+
+        super().__post_init__()
         if task_kind(self.task) == "finite":  # (an unknown task fails in task_kind, naming the known ones)
             raise ValueError(f"--task {self.task!r} is a finite MDP; the linear recipes tile continuous "
                              "observations (mountain-car, gymnasium or dm-control tasks). On finite MDPs use "
@@ -181,6 +184,9 @@ class Config(BaseConfig):
             raise ValueError(f"--tile-groups must be one of {', '.join(TILE_GROUPS)}, got {self.tile_groups!r}")
         if (self.observation_low is None) != (self.observation_high is None):
             raise ValueError("--observation-low and --observation-high go together: give both or neither")
+        for flag, values in (("--observation-low", self.observation_low), ("--observation-high", self.observation_high)):
+            for value in values or ():
+                check_finite_number(value, flag)
         if self.observation_low is not None and (
                 len(self.observation_low) != len(self.observation_high)
                 or any(not lo < hi for lo, hi in zip(self.observation_low, self.observation_high))):
@@ -193,10 +199,8 @@ class Config(BaseConfig):
                              "--trace accumulating")
         if self.trace_storage not in ("sparse", "dense"):
             raise ValueError(f"--trace-storage must be sparse or dense, got {self.trace_storage!r}")
-        if not math.isfinite(self.init):
-            raise ValueError(f"--init must be a finite number, got {self.init}")
-        if self.alpha <= 0:
-            raise ValueError(f"--alpha must be > 0, got {self.alpha}")
+        check_finite_number(self.init, "--init")
+        check_positive(self.alpha, "--alpha")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"--epsilon must lie in [0, 1], got {self.epsilon}")
         if not 0.0 <= self.gamma <= 1.0:

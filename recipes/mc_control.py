@@ -110,19 +110,18 @@ class Config(FiniteTaskConfig):
     """Points on the learning curves."""
 
     def __post_init__(self):
+        from components.checks import check_interval, check_non_negative, check_positive
+
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--envs-per-run", self.envs_per_run),
                      ("--evaluations", self.evaluations), ("--max-steps", self.max_steps))
         if self.first_visit and self.every_visit:
             raise ValueError("--first-visit and --every-visit exclude each other: give one of them")
-        if self.epsilon_scale <= 0:
-            raise ValueError(f"--epsilon-scale must be > 0, got {self.epsilon_scale}")
-        if self.n0 <= 0:
-            raise ValueError(f"--n0 must be > 0, got {self.n0}")
-        if self.alpha is not None and not 0 < self.alpha <= 1:
-            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
-        if self.near_tie < 0:
-            raise ValueError(f"--near-tie must be >= 0, got {self.near_tie}")
+        check_positive(self.epsilon_scale, "--epsilon-scale")
+        check_positive(self.n0, "--n0")
+        if self.alpha is not None:
+            check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
+        check_non_negative(self.near_tie, "--near-tie")
 
 
 def main(argv: list[str] | None = None) -> dict:

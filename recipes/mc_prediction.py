@@ -57,10 +57,13 @@ class Config(FiniteTaskConfig):
     """An episode still running after this many steps is cut; its steps have no return and are not used."""
 
     def __post_init__(self):
+        from components.checks import check_finite_number, check_interval
+
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--max-steps", self.max_steps))
-        if self.alpha is not None and not 0 < self.alpha <= 1:
-            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
+        if self.alpha is not None:
+            check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
+        check_finite_number(self.init, "--init")
         if TASKS[self.task].max_steps is not None:
             raise ValueError(f"--task {self.task} ends its episodes by a time limit, not in a terminal state: "
                              "Monte-Carlo prediction needs episodes that terminate")

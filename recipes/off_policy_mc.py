@@ -105,12 +105,16 @@ class Config(FiniteTaskConfig):
     """Prediction: points of the error curve per factor of 10 in episodes (the updates between are batched, exactly)."""
 
     def __post_init__(self):
+        from components.checks import check_finite_number, check_non_negative
+
         super().__post_init__()
         check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--control-runs", self.control_runs),
                      ("--control-episodes", self.control_episodes), ("--envs-per-run", self.envs_per_run),
                      ("--points-per-decade", self.points_per_decade), ("--max-steps", self.max_steps))
         if not 0.0 < self.behaviour_epsilon <= 1.0:
             raise ValueError(f"--behaviour-epsilon must lie in (0, 1] (μ must cover π), got {self.behaviour_epsilon}")
+        check_finite_number(self.init, "--init")
+        check_non_negative(self.near_tie, "--near-tie")
         if self.control_weighting not in IS_WEIGHTINGS:
             raise ValueError(f"--control-weighting must be one of {', '.join(IS_WEIGHTINGS)}, "
                              f"got {self.control_weighting!r}")

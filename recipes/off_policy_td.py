@@ -76,15 +76,15 @@ class Config(FiniteTaskConfig):
     """Points on the learning curves."""
 
     def __post_init__(self):
+        from components.checks import check_interval, check_unit_interval
+
         super().__post_init__()
         check_counts(("--frames", self.frames), ("--runs", self.runs), ("--segment", self.segment),
                      ("--evaluations", self.evaluations))
         for flag, value in (("--lmbda", self.lmbda), ("--behaviour-epsilon", self.behaviour_epsilon),
                             ("--target-epsilon", self.target_epsilon)):
-            if not 0 <= value <= 1:
-                raise ValueError(f"{flag} must lie in [0, 1], got {value}")
-        if not 0 < self.alpha <= 1:
-            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
+            check_unit_interval(value, flag)
+        check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
         unknown = [c for c in self.corrections if c not in CORRECTIONS]
         if unknown or not self.corrections:
             raise ValueError(f"--corrections must be some of {', '.join(CORRECTIONS)}, got {list(self.corrections)}")

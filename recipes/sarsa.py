@@ -77,6 +77,8 @@ class Config(TabularTaskConfig):
     compiled step on bare tensors (finite MDPs, one-step targets; compiling takes about a minute)."""
 
     def __post_init__(self):
+        from components.checks import check_finite_number, check_interval, check_unit_interval
+
         super().__post_init__()
         if self.target not in TD_CONTROL_TARGETS:
             raise ValueError(f"--target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {self.target!r}")
@@ -85,10 +87,9 @@ class Config(TabularTaskConfig):
         if self.engine == "fused" and (task_kind(self.task) != "finite" or self.n_steps != 1):
             raise ValueError(f"--engine fused runs one-step targets on finite MDPs; got --task {self.task} "
                              f"--n-steps {self.n_steps} (use --engine composed)")
-        if not 0.0 < self.alpha <= 1.0:
-            raise ValueError(f"--alpha must lie in (0, 1], got {self.alpha}")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"--epsilon must lie in [0, 1], got {self.epsilon}")
+        check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
+        check_unit_interval(self.epsilon, "--epsilon")
+        check_finite_number(self.init, "--init")
         check_counts(("--n-steps", self.n_steps), ("--episodes", self.episodes), ("--runs", self.runs),
                      ("--max-steps", self.max_steps))
 

@@ -86,6 +86,8 @@ class Config(FiniteTaskConfig):
     """lambda: the values of λ."""
 
     def __post_init__(self):
+        from components.checks import check_finite_number
+
         task, episodes, runs, init = DEFAULTS[self.experiment]
         self.task = self.task or task
         self.episodes = episodes if self.episodes is None else self.episodes
@@ -101,6 +103,7 @@ class Config(FiniteTaskConfig):
             raise ValueError(f"--ns must be integers >= 1 and --lambdas in [0, 1], got {self.ns} and {self.lambdas}")
         if TASKS[self.task].max_steps is not None:
             raise ValueError(f"--task {self.task} ends its episodes by a time limit: the true values need terminating episodes")
+        check_finite_number(self.init, "--init")
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -253,7 +253,7 @@ class FiniteMDP(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").reshape(self.batch_size).long()
+        action = self._check_action(tensordict.get("action"))
         state = self._state
         if self._next_state_table is not None:
             next_state = self._next_state_table[state, action]
@@ -279,11 +279,30 @@ class FiniteMDP(EnvBase):
             batch_size=self.batch_size,
         )
 
+    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
+        """``action`` as int64 of shape ``batch_size``, after checking it holds action indices in [0, A).
+
+        One reduction (``aminmax``) per step, not a Python loop over the batch.
+        """
+        if action.dtype not in _INDEX_DTYPES:
+            raise ValueError(f"'action' must hold integer action indices in [0, {self.n_actions - 1}], got dtype "
+                             f"{action.dtype}")
+        if action.numel():
+            low, high = torch.aminmax(action)
+            low, high = low.item(), high.item()
+            if low < 0 or high >= self.n_actions:
+                raise ValueError(f"'action' must hold action indices in [0, {self.n_actions - 1}], got values from "
+                                 f"{low} to {high}")
+        return action.reshape(self.batch_size).long()
+
     def __repr__(self) -> str:
         return (
             f"FiniteMDP(name={self.name!r}, n_states={self.n_states}, n_actions={self.n_actions}, "
             f"gamma={self.gamma}, batch_size={tuple(self.batch_size)}, max_steps={self.max_steps})"
         )
+
+
+_INDEX_DTYPES = frozenset({torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8})
 
 
 def _deterministic_outcome(cdf: torch.Tensor) -> torch.Tensor | None:

@@ -25,10 +25,12 @@ vectorised :class:`~components.envs.FiniteMDP`.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Mapping, Sequence
 
 import torch
 
+from components.checks import check_finite_number
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.model import FiniteModel
 
@@ -235,13 +237,27 @@ def build_grid_model(
         ``(model, layout)``: the checked :class:`FiniteModel` and the :class:`GridLayout` for drawing.
 
     Raises:
-        ValueError: for ragged rows, unknown characters, no free cell, ``noise`` outside [0, 1], an
-            unknown ``moves`` set, or a ``wind`` list whose length is not the map width.
+        ValueError: for ``rows`` given as one string, ragged rows, unknown characters, a
+            ``terminal_rewards`` key that is not one character or is one of ``.#SC``, non-finite
+            rewards, no free cell, ``noise`` outside [0, 1], an unknown ``moves`` set, or a ``wind``
+            list whose length is not the map width or whose strengths are not integers.
     """
+    if isinstance(rows, str):  # tuple("S..G") would be a map one column wide
+        raise ValueError(f"rows must be a sequence of strings, one per row of the map (e.g. text.splitlines()), "
+                         f"got one string {rows!r}")
     rows = tuple(rows)
+    if not all(isinstance(row, str) for row in rows):
+        raise ValueError(f"rows must be a sequence of strings, one per row of the map, got {rows!r}")
     terminal_rewards = dict(terminal_rewards or {})
     if not rows or any(len(r) != len(rows[0]) for r in rows) or not rows[0]:
         raise ValueError(f"rows must be non-empty strings of equal length, got lengths {[len(r) for r in rows]}")
+    for key, reward in terminal_rewards.items():
+        if not isinstance(key, str) or len(key) != 1 or key in ".#SC":
+            raise ValueError(f"terminal_rewards keys must be single map characters other than '.', '#', 'S' and "
+                             f"'C' (which mean free, wall, start and cliff), got {key!r}")
+        check_finite_number(reward, f"terminal_rewards[{key!r}]")
+    check_finite_number(living_reward, "living_reward")
+    check_finite_number(cliff_reward, "cliff_reward")
     allowed = set(".#SC") | set(terminal_rewards)
     unknown = {ch for r in rows for ch in r} - allowed
     if unknown:
@@ -257,6 +273,9 @@ def build_grid_model(
     wind = tuple(wind) if wind is not None else (0,) * width
     if len(wind) != width:
         raise ValueError(f"wind must give one strength per column ({width}), got {len(wind)}")
+    if any(isinstance(w, bool) or not isinstance(w, numbers.Integral) for w in wind):
+        raise ValueError(f"wind must hold integer strengths (cells pushed up per step), got {list(wind)}")
+    wind = tuple(int(w) for w in wind)
 
     cells = [(r, c) for r in range(height) for c in range(width) if rows[r][c] not in "#C"]
     if not cells:
@@ -342,6 +361,8 @@ def build_grid_model(
         if exit_action:
             for cell in terminal_cells:
                 initial[index[cell]] = 0.0
+    if initial.sum() > 0:  # several start cells (or none: every free cell) share the start
+        initial = initial / initial.sum()
     state_names = [f"({r},{c})" if cell is not None else "exited"
                    for cell in state_cells for r, c in [cell or (0, 0)]]
     action_names = [name for name, _ in move_list]

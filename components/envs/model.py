@@ -73,12 +73,14 @@ class FiniteModel:
             R: ``[*B, S, A, S]`` rewards ``r(s, a, s')`` or ``[*B, S, A]`` rewards ``r(s, a)``
                 (broadcast over ``s'``).
             terminal: ``[*B, S]`` (or ``[S]``, shared by the batch) boolean mask; default: no terminal state.
-            initial: ``[*B, S]`` (or ``[S]``) start distribution; default: uniform over non-terminal states.
+            initial: ``[*B, S]`` (or ``[S]``) start distribution, summing to 1; default: uniform over
+                non-terminal states.
             gamma: discount factor in [0, 1].
 
         Raises:
-            ValueError: naming the offending argument, for wrong shapes, negative or non-normalised
-                probabilities, non-finite rewards, a start distribution on terminal states, or γ
+            ValueError: naming the offending argument, for wrong shapes (also no state or no action),
+                negative, non-finite or non-normalised probabilities (rows of ``P`` and ``initial`` must
+                sum to 1 within 1e-5), non-finite rewards, a start distribution on terminal states, or γ
                 outside [0, 1].
         """
         P = torch.as_tensor(P)
@@ -87,6 +89,9 @@ class FiniteModel:
         if P.ndim < 3:
             raise ValueError(f"P must have shape [*batch, S, A, S], got shape {tuple(P.shape)}")
         n_states, n_actions = P.shape[-3], P.shape[-2]
+        if n_states < 1 or n_actions < 1:
+            raise ValueError(f"P must have at least one state and one action (shape [*batch, S, A, S] with "
+                             f"S, A >= 1), got shape {tuple(P.shape)}")
         if P.shape[-1] != n_states:
             raise ValueError(
                 f"P must have shape [*batch, S, A, S] with the same S first and last, "
@@ -141,6 +146,7 @@ class FiniteModel:
             initial = (~terminal).to(P.dtype)
             if (initial.sum(-1) == 0).any():
                 raise ValueError("every state is terminal: there is nowhere to start an episode")
+            initial = initial / initial.sum(-1, keepdim=True)
         initial = torch.as_tensor(initial, dtype=P.dtype, device=P.device)
         if initial.shape == (n_states,):  # one start distribution for the whole batch
             initial = initial.expand(*batch, n_states)
@@ -148,11 +154,18 @@ class FiniteModel:
             raise ValueError(
                 f"initial must have shape {tuple(batch + (n_states,))}, got {tuple(initial.shape)}"
             )
-        if (initial < 0).any() or (initial.sum(-1) <= 0).any():
-            raise ValueError("initial must be a non-negative distribution with positive mass")
+        if not torch.isfinite(initial).all():
+            raise ValueError("initial contains NaN or infinite probabilities")
+        if (initial < 0).any():
+            raise ValueError("initial must be a distribution over the states: it has negative probabilities")
         if (initial[terminal] > 0).any():
             raise ValueError("initial puts probability on a terminal state; episodes must start elsewhere")
-        initial = initial / initial.sum(-1, keepdim=True)
+        initial_sums = initial.sum(-1, keepdim=True)
+        bad_sums = (initial_sums - 1).abs() > _ATOL
+        if bad_sums.any():
+            raise ValueError(f"initial must sum to 1 (a distribution over the states, within {_ATOL:g}), "
+                             f"got a sum of {initial_sums[bad_sums][0].item():.6g}")
+        initial = initial / initial_sums  # exactly 1 after the check's slack
 
         gamma = check_discount(gamma)
         if state_names is not None and len(state_names) != n_states:

@@ -40,6 +40,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from components.checks import check_count
+from components.modules._initial import filled
 
 __all__ = ["LinearQ", "LinearV"]
 
@@ -58,13 +59,7 @@ class _LinearHead(TensorDictModuleBase):
         init = torch.as_tensor(init, dtype=dtype or torch.get_default_dtype())
         if not init.dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating dtype, got {init.dtype}")
-        try:
-            weight = init.expand(shape).clone()
-        except RuntimeError:
-            raise ValueError(f"init must be a number or a tensor broadcastable to the weights' shape "
-                             f"{list(shape)}, got shape {list(init.shape)}") from None
-        if not torch.isfinite(weight).all():
-            raise ValueError("init must be finite")
+        weight = filled(init, shape, "the weights", "[*batch_shape, n_features, n_actions or 1]")
         self.register_buffer("_init", weight.clone(), persistent=False)
         self.weight = nn.Parameter(weight)
 

@@ -40,6 +40,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from components.checks import check_count
+from components.modules._initial import filled
 
 __all__ = ["QTable", "VTable"]
 
@@ -82,15 +83,8 @@ class _LookupTable(TensorDictModuleBase):
             dtype = init.dtype if init.is_floating_point() and not number_init else torch.get_default_dtype()
         if not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating dtype, got {dtype}")
-        try:
-            init = init.to(dtype).expand(shape).clone()
-        except RuntimeError:
-            raise ValueError(
-                f"init must be a number or a tensor broadcastable to the table's shape {list(shape)} "
-                f"([*batch_shape, n_states{', n_actions' if row_shape else ''}]), got shape {list(init.shape)}"
-            ) from None
-        if not torch.isfinite(init).all():
-            raise ValueError("init must be finite (no NaN or infinity)")
+        init = filled(init.to(dtype), shape, "the Q-table" if row_shape else "the V-table",
+                      f"[*batch_shape, n_states{', n_actions' if row_shape else ''}]")
         # Kept (not saved in state_dict) so that reset_parameters() can start a fresh experiment.
         self.register_buffer("_init", init, persistent=False)
         self.table = nn.Parameter(init.clone())

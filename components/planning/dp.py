@@ -33,6 +33,7 @@ TorchRL has no dynamic-programming planners, hence this module.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -183,7 +184,13 @@ def greedy_policy_from_q(Q: torch.Tensor, atol: float = 0.0) -> torch.Tensor:
 
     Returns:
         action indices of shape ``[*B, S]``, dtype long.
+
+    Raises:
+        ValueError: if ``Q`` holds NaN (no action is greedy there: the argmax would be an index that does
+            not exist).
     """
+    if torch.isnan(Q).any():
+        raise ValueError("Q contains NaN: a state whose action values are NaN has no greedy action")
     mask = greedy_action_mask(Q, atol)
     n_actions = mask.shape[-1]
     action_index = torch.arange(n_actions, device=mask.device)
@@ -302,6 +309,8 @@ def value_iteration(
         if deltas[-1] < tol:
             converged = True
             break
+        if not math.isfinite(deltas[-1]):
+            break  # overflowed: _result says so
     return _result(model, V, Q, len(deltas), converged, deltas, tol)
 
 
@@ -340,6 +349,8 @@ def q_value_iteration(
         Q = Q_next
         if deltas[-1] < tol:
             converged = True
+            break
+        if not math.isfinite(deltas[-1]):
             break
     return _result(model, Q.amax(-1), Q, len(deltas), converged, deltas, tol)
 
@@ -405,6 +416,8 @@ def policy_iteration(
         deltas.append((V_next - V).abs().max().item())
         V = V_next
         Q = _lookahead(P, r, terminal, V, gamma)
+        if not math.isfinite(deltas[-1]):
+            break
         current_action_value = Q.gather(-1, policy.unsqueeze(-1)).squeeze(-1)
         improvable = Q.amax(-1) > current_action_value + tol
         if not improvable.any():
@@ -438,6 +451,8 @@ def _evaluate(P, r, terminal, probabilities, gamma, V, tol, max_sweeps):
         V = V_next
         if deltas[-1] < tol:
             return V, len(deltas), True, deltas
+        if not math.isfinite(deltas[-1]):
+            break
     return V, len(deltas), False, deltas
 
 
@@ -448,9 +463,16 @@ def _float64_parts(model: FiniteModel):
 
 def _result(model, V, Q, sweeps, converged, deltas, tol) -> PlanningResult:
     dtype = model.P.dtype
+    values, q_values = V.to(dtype), Q.to(dtype)
+    if not torch.isfinite(q_values).all():
+        largest = model.expected_reward.abs().max().item()
+        raise ValueError(
+            f"the values overflowed: after {sweeps} sweeps some values are infinite or NaN in {dtype} (largest "
+            f"|r(s, a)| = {largest:.3g}); rescale the rewards, use gamma < 1, or give the model in float64"
+        )
     return PlanningResult(
-        values=V.to(dtype),
-        q_values=Q.to(dtype),
+        values=values,
+        q_values=q_values,
         policy=greedy_policy_from_q(Q, atol=tol),
         sweeps=sweeps,
         converged=converged,

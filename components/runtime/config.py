@@ -10,12 +10,18 @@ with a docstring under each field::
         \"\"\"Stop after this many sweeps over the states.\"\"\"
 
         def __post_init__(self):
+            super().__post_init__()  # the shared fields' checks (--seed, ...)
             if self.max_sweeps < 1:
                 raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
 
 :func:`parse_config` turns it into a command line with ``tyro``: ``max_sweeps`` becomes
 ``--max-sweeps`` (``--max_sweeps`` is accepted too), and the field docstrings become the
 ``--help`` text.
+
+Every ``__post_init__`` calls ``super().__post_init__()`` first, so the shared fields are checked once, in
+:meth:`BaseConfig.__post_init__`. Values are checked with the components' own checks
+(:mod:`components.checks`, e.g. ``check_positive(self.lr, "--lr")``), so a bad value is refused at parse
+time, before the run folder exists, with the message the component would give.
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ import pathlib
 import sys
 
 import tyro
+
+from components.checks import check_positive, check_seed
 
 __all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "parse_config"]
 
@@ -37,13 +45,16 @@ class BaseConfig:
     """Which task (environment) to run on. Each recipe sets its own default."""
 
     seed: int = 0
-    """Random seed. The same seed on the same machine gives the same numbers."""
+    """Random seed in [0, 2**63 - 1]. The same seed on the same machine gives the same numbers."""
 
     out: pathlib.Path | None = None
     """Output folder. Default: runs/<recipe>/<task>-seed<seed>. A used folder is never overwritten: the run goes to <folder>-1, <folder>-2, ... instead."""
 
     progress: bool = True
     """Show progress bars (on stderr)."""
+
+    def __post_init__(self):
+        check_seed(self.seed, "--seed")
 
 
 @dataclasses.dataclass
@@ -59,6 +70,7 @@ class FiniteTaskConfig(BaseConfig):
     def __post_init__(self):
         from components.envs import TASKS, check_discount
 
+        super().__post_init__()
         if self.task not in TASKS:
             raise ValueError(f"--task {self.task!r} is not a finite-MDP task (this recipe needs the task's exact model); "
                              f"choose one of {', '.join(TASKS)}")
@@ -86,6 +98,7 @@ class TabularTaskConfig(FiniteTaskConfig):
     def __post_init__(self):
         from components.envs import check_discount, task_kind
 
+        BaseConfig.__post_init__(self)  # not FiniteTaskConfig's: these tasks need not be finite MDPs
         try:
             kind = task_kind(self.task)
         except ValueError as error:
@@ -112,8 +125,7 @@ class PlanningConfig(FiniteTaskConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.tol <= 0:
-            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        check_positive(self.tol, "--tol")
 
 
 def check_counts(*flags: tuple[str, int | None], minimum: int = 1) -> None:
