@@ -129,8 +129,8 @@ def check_allocation(shape, itemsize: int, name: str, hint: str = "") -> None:
     needed = math.prod(int(n) for n in shape) * itemsize
     limit = _machine_memory()
     if limit is not None and needed > limit:
-        raise ValueError(f"{name} of shape {list(shape)} needs {_gigabytes(needed)} of memory, more than this "
-                         f"machine's {_gigabytes(limit)}" + (f": {hint}" if hint else ""))
+        raise ValueError(f"{name}: shape {list(shape)} needs {_gigabytes(needed)} of memory, more than this "
+                         f"machine's {_gigabytes(limit)}" + (f"; {hint}" if hint else ""))
 
 
 def _gigabytes(n_bytes: int) -> str:

@@ -111,10 +111,12 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_interval, check_non_negative, check_positive
+        from components.runtime.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--envs-per-run", self.envs_per_run),
                      ("--evaluations", self.evaluations), ("--max-steps", self.max_steps))
+        check_tables_fit("--runs", self.runs, self.task, "S, A")
         if self.first_visit and self.every_visit:
             raise ValueError("--first-visit and --every-visit exclude each other: give one of them")
         check_positive(self.epsilon_scale, "--epsilon-scale")

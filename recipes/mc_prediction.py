@@ -58,12 +58,14 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_interval
+        from components.runtime.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--max-steps", self.max_steps))
         if self.alpha is not None:
             check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
         check_finite_number(self.init, "--init")
+        check_tables_fit("--runs", self.runs, self.task, "S")
         if TASKS[self.task].max_steps is not None:
             raise ValueError(f"--task {self.task} ends its episodes by a time limit, not in a terminal state: "
                              "Monte-Carlo prediction needs episodes that terminate")

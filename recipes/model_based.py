@@ -47,9 +47,12 @@ class Config(FiniteTaskConfig):
     (possible early on) is scored by its value over this many steps."""
 
     def __post_init__(self):
+        from components.runtime.config import check_tables_fit
+
         super().__post_init__()
         check_counts(("--frames", self.frames), ("--runs", self.runs), ("--evaluations", self.evaluations),
                      ("--chunk", self.chunk), ("--eval-sweeps", self.eval_sweeps))
+        check_tables_fit("--runs", self.runs, self.task, "S, A, S")  # the counts of the estimated model
 
 
 def evaluation_points(frames: int, chunk: int, count: int) -> list[int]:

@@ -106,6 +106,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_non_negative
+        from components.runtime.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--control-runs", self.control_runs),
@@ -115,6 +116,8 @@ class Config(FiniteTaskConfig):
             raise ValueError(f"--behaviour-epsilon must lie in (0, 1] (μ must cover π), got {self.behaviour_epsilon}")
         check_finite_number(self.init, "--init")
         check_non_negative(self.near_tie, "--near-tie")
+        check_tables_fit("--runs", self.runs, "blackjack", "S")  # the prediction part runs on blackjack
+        check_tables_fit("--control-runs", self.control_runs, self.task, "S, A")
         if self.control_weighting not in IS_WEIGHTINGS:
             raise ValueError(f"--control-weighting must be one of {', '.join(IS_WEIGHTINGS)}, "
                              f"got {self.control_weighting!r}")

@@ -77,6 +77,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_interval, check_unit_interval
+        from components.runtime.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--frames", self.frames), ("--runs", self.runs), ("--segment", self.segment),
@@ -85,6 +86,7 @@ class Config(FiniteTaskConfig):
                             ("--target-epsilon", self.target_epsilon)):
             check_unit_interval(value, flag)
         check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
+        check_tables_fit("--runs", self.runs, self.task, "S, A")
         unknown = [c for c in self.corrections if c not in CORRECTIONS]
         if unknown or not self.corrections:
             raise ValueError(f"--corrections must be some of {', '.join(CORRECTIONS)}, got {list(self.corrections)}")

@@ -78,6 +78,7 @@ class Config(TabularTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_interval, check_unit_interval
+        from components.runtime.config import check_tables_fit
 
         super().__post_init__()
         if self.target not in TD_CONTROL_TARGETS:
@@ -92,6 +93,7 @@ class Config(TabularTaskConfig):
         check_finite_number(self.init, "--init")
         check_counts(("--n-steps", self.n_steps), ("--episodes", self.episodes), ("--runs", self.runs),
                      ("--max-steps", self.max_steps))
+        check_tables_fit("--runs", self.runs, self.task, "S, A")
 
 
 def train(config: Config, *, sparse_grad: bool = True):

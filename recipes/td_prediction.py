@@ -87,6 +87,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number
+        from components.runtime.config import check_tables_fit
 
         task, episodes, runs, init = DEFAULTS[self.experiment]
         self.task = self.task or task
@@ -104,6 +105,7 @@ class Config(FiniteTaskConfig):
         if TASKS[self.task].max_steps is not None:
             raise ValueError(f"--task {self.task} ends its episodes by a time limit: the true values need terminating episodes")
         check_finite_number(self.init, "--init")
+        check_tables_fit("--runs", self.runs, self.task, "S")
 
 
 def main(argv: list[str] | None = None) -> dict:

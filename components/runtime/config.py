@@ -34,7 +34,7 @@ import tyro
 
 from components.checks import check_positive, check_seed
 
-__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "parse_config"]
+__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "check_tables_fit", "parse_config"]
 
 
 @dataclasses.dataclass
@@ -137,6 +137,26 @@ def check_counts(*flags: tuple[str, int | None], minimum: int = 1) -> None:
     for flag, value in flags:
         if value is not None and value < minimum:
             raise ValueError(f"{flag} must be at least {minimum}, got {value}")
+
+
+def check_tables_fit(flag: str, runs: int, task: str, per_run: str = "S, A") -> None:
+    """Refuse, at parse time, a number of independent runs whose tables do not fit in this machine's memory.
+
+    ``per_run`` is what one run keeps, in the task's sizes: ``"S"`` (a V-table), ``"S, A"`` (a Q-table) or
+    ``"S, A, S"`` (a model's counts). The limit is the machine's physical memory
+    (:func:`components.checks.check_allocation`); tables are counted as float32 (4 bytes an entry), a lower
+    bound of what the run needs. Finite-MDP tasks only: the size of a discretized task is known once it is
+    built (the tables' own check then refuses it).
+    """
+    from components.checks import check_allocation
+    from components.envs import TASKS
+
+    if task not in TASKS or runs is None:
+        return
+    env = TASKS[task].build()
+    sizes = {"S": env.n_states, "A": env.n_actions}
+    shape = [runs, *(sizes[name.strip()] for name in per_run.split(","))]
+    check_allocation(shape, 4, f"{flag} {runs} (tables [runs, {per_run}])", hint=f"use a smaller {flag}")
 
 
 def _default_prog(config_cls: type) -> str | None:
