@@ -230,6 +230,9 @@ class Config(BaseConfig):
             raise ValueError(f"--buffer-size must be at least --batch-size ({self.batch_size}), got {self.buffer_size}")
         if self.video and kind != "dm_control":
             raise ValueError(f"--video needs a dm-control task; {self.task!r} does not render")
+        if self.resume is not None and not self.resume.is_dir():
+            raise ValueError(f"--resume {str(self.resume)!r} is not a folder: give the folder of an earlier run "
+                             "(it holds checkpoint.pt)")
 
 
 def make_training_env(task: str, action_repeat: int, head: str, action_bins: int, seed: int):

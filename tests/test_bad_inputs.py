@@ -51,6 +51,7 @@ BAD_FLAGS = [
     ("dqn", ["--lr", "inf"], "--lr"),
     ("dqn", ["--hidden", "0"], "--hidden"),
     ("dqn", ["--task", "CartPole-v1", "--action-repeat", "2"], "--action-repeat"),
+    ("dqn", ["--resume", "/nonexistent"], "--resume"),
 ]
 
 
