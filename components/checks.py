@@ -62,10 +62,10 @@ def check_positive(value, name: str, *, allow_inf: bool = False) -> float:
     """``value`` as a float > 0 (tolerances, step sizes, scales); finite unless ``allow_inf``
     (``max_grad_norm=inf``: no clipping)."""
     number = _as_float(value, name, "a number > 0")
-    if not number > 0:  # also rejects NaN
+    if math.isnan(number) or (math.isinf(number) and not allow_inf):
+        raise ValueError(f"{name} must be a {'' if allow_inf else 'finite '}number > 0, got {number}")
+    if not number > 0:
         raise ValueError(f"{name} must be > 0, got {number}")
-    if not allow_inf and math.isinf(number):
-        raise ValueError(f"{name} must be a finite number > 0, got {number}")
     return number
 
 
@@ -104,9 +104,13 @@ def check_count(value, name: str, minimum: int = 1) -> int:
 
 def check_seed(value, name: str = "seed") -> int:
     """``value`` as an int after checking that it is an integer in ``[0, SEED_MAX]`` (see :data:`SEED_MAX`)."""
-    seed = check_count(value, name, minimum=0)
-    if seed > SEED_MAX:
-        raise ValueError(f"{name} must be an integer in [0, 2**63 - 1], got {value!r}")
+    allowed = f"{name} must be an integer in [0, 2**63 - 1], got {value!r}"
+    try:
+        seed = operator.index(value)
+    except TypeError:
+        raise ValueError(allowed) from None
+    if isinstance(value, bool) or not 0 <= seed <= SEED_MAX:
+        raise ValueError(allowed)
     return seed
 
 

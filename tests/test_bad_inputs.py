@@ -107,8 +107,12 @@ def test_dqn_action_repeat_default_depends_on_the_task():
 def test_the_shared_checks_refuse_nan_and_infinity():
     with pytest.raises(ValueError, match=r"alpha must lie in \(0, 1\], got nan"):
         check_interval(float("nan"), "alpha", 0, 1, open_low=True)
-    with pytest.raises(ValueError, match="lr must be > 0, got nan"):
+    with pytest.raises(ValueError, match="lr must be a finite number > 0, got nan"):
         check_positive(float("nan"), "lr")
+    with pytest.raises(ValueError, match="lr must be > 0, got -1.0"):
+        check_positive(-1, "lr")
+    with pytest.raises(ValueError, match="max_grad_norm must be a number > 0, got nan"):
+        check_positive(float("nan"), "max_grad_norm", allow_inf=True)
     with pytest.raises(ValueError, match="lr must be a finite number > 0, got inf"):
         check_positive(float("inf"), "lr")
     assert check_positive(float("inf"), "max_grad_norm", allow_inf=True) == math.inf
