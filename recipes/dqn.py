@@ -183,7 +183,7 @@ class Config(BaseConfig):
     """dm-control: film one greedy episode at the end (greedy_policy.gif)."""
 
     def __post_init__(self):
-        from components.checks import check_count, check_non_negative, check_positive, check_unit_interval
+        from components.checks import check_count, check_positive, check_unit_interval
 
         super().__post_init__()
         kind = task_kind(self.task)
@@ -213,9 +213,8 @@ class Config(BaseConfig):
             raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
         if self.action_repeat != 1 and kind != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
-        for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau", "priority_beta"):
-            check_unit_interval(getattr(self, name), f"--{name.replace('_', '-')}")
-        check_non_negative(self.priority_alpha, "--priority-alpha")
+        for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau", "priority_alpha", "priority_beta"):
+            check_unit_interval(getattr(self, name), f"--{name.replace('_', '-')}")  # (the replay's own range)
         check_positive(self.lr, "--lr")
         check_positive(self.updates_per_step, "--updates-per-step")
         check_positive(self.max_grad_norm, "--max-grad-norm", allow_inf=True)  # inf: no clipping

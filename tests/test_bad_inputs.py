@@ -46,6 +46,7 @@ BAD_FLAGS = [
     ("model_based", ["--runs", TOO_MANY_RUNS], "--runs"),
     ("dqn", ["--priority-beta", "5"], "--priority-beta"),
     ("dqn", ["--priority-alpha", "nan"], "--priority-alpha"),
+    ("dqn", ["--priority-alpha", "1.5"], "--priority-alpha"),
     ("dqn", ["--buffer-size", "10"], "--buffer-size"),
     ("dqn", ["--updates-per-step", "inf"], "--updates-per-step"),
     ("dqn", ["--lr", "inf"], "--lr"),
