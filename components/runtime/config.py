@@ -32,7 +32,7 @@ import sys
 
 import tyro
 
-from components.checks import check_positive, check_seed
+from components.checks import check_allocation, check_positive, check_seed
 
 __all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "check_tables_fit", "parse_config"]
 
@@ -139,7 +139,7 @@ def check_counts(*flags: tuple[str, int | None], minimum: int = 1) -> None:
             raise ValueError(f"{flag} must be at least {minimum}, got {value}")
 
 
-def check_tables_fit(flag: str, runs: int, task: str, per_run: str = "S, A") -> None:
+def check_tables_fit(flag: str, runs: int | None, task: str, per_run: str = "S, A") -> None:
     """Refuse, at parse time, a number of independent runs whose tables do not fit in this machine's memory.
 
     ``per_run`` is what one run keeps, in the task's sizes: ``"S"`` (a V-table), ``"S, A"`` (a Q-table) or
@@ -148,7 +148,6 @@ def check_tables_fit(flag: str, runs: int, task: str, per_run: str = "S, A") -> 
     bound of what the run needs. Finite-MDP tasks only: the size of a discretized task is known once it is
     built (the tables' own check then refuses it).
     """
-    from components.checks import check_allocation
     from components.envs import TASKS
 
     if task not in TASKS or runs is None:
