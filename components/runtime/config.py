@@ -10,12 +10,18 @@ with a docstring under each field::
         \"\"\"Stop after this many sweeps over the states.\"\"\"
 
         def __post_init__(self):
+            super().__post_init__()  # the shared fields' checks (--seed, ...)
             if self.max_sweeps < 1:
                 raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
 
 :func:`parse_config` turns it into a command line with ``tyro``: ``max_sweeps`` becomes
 ``--max-sweeps`` (``--max_sweeps`` is accepted too), and the field docstrings become the
 ``--help`` text.
+
+Every ``__post_init__`` calls ``super().__post_init__()`` first, so the shared fields are checked once, in
+:meth:`BaseConfig.__post_init__`. Values are checked with the components' own checks
+(:mod:`components.checks`, e.g. ``check_positive(self.lr, "--lr")``), so a bad value is refused at parse
+time, before the run folder exists, with the message the component would give.
 """
 
 from __future__ import annotations
@@ -26,9 +32,11 @@ import sys
 
 import tyro
 
+from components.checks import check_allocation, check_positive, check_seed
+
 from .loggers import LoggerName, check_loggers
 
-__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "parse_config"]
+__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "check_tables_fit", "parse_config"]
 
 
 @dataclasses.dataclass
@@ -39,7 +47,7 @@ class BaseConfig:
     """Which task (environment) to run on. Each recipe sets its own default."""
 
     seed: int = 0
-    """Random seed. The same seed on the same machine gives the same numbers."""
+    """Random seed in [0, 2**63 - 1]. The same seed on the same machine gives the same numbers."""
 
     out: pathlib.Path | None = None
     """Output folder. Default: runs/<recipe>/<task>-seed<seed>. A used folder is never overwritten: the run goes to <folder>-1, <folder>-2, ... instead."""
@@ -49,6 +57,9 @@ class BaseConfig:
 
     logger: tuple[LoggerName, ...] = ("csv",)
     """Where the metrics go besides metrics.csv (always written): csv (nothing else), tensorboard (<out>/tensorboard), wandb (<out>/wandb, offline unless WANDB_MODE is set); several at once: --logger tensorboard wandb. tensorboard and wandb need pip install -e ".[tracking]"."""
+
+    def __post_init__(self):
+        check_seed(self.seed, "--seed")
 
 
 @dataclasses.dataclass
@@ -64,6 +75,7 @@ class FiniteTaskConfig(BaseConfig):
     def __post_init__(self):
         from components.envs import TASKS, check_discount
 
+        super().__post_init__()
         if self.task not in TASKS:
             raise ValueError(f"--task {self.task!r} is not a finite-MDP task (this recipe needs the task's exact model); "
                              f"choose one of {', '.join(TASKS)}")
@@ -91,6 +103,7 @@ class TabularTaskConfig(FiniteTaskConfig):
     def __post_init__(self):
         from components.envs import check_discount, task_kind
 
+        BaseConfig.__post_init__(self)  # not FiniteTaskConfig's: these tasks need not be finite MDPs
         try:
             kind = task_kind(self.task)
         except ValueError as error:
@@ -117,8 +130,7 @@ class PlanningConfig(FiniteTaskConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.tol <= 0:
-            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        check_positive(self.tol, "--tol")
 
 
 def check_counts(*flags: tuple[str, int | None], minimum: int = 1) -> None:
@@ -130,6 +142,25 @@ def check_counts(*flags: tuple[str, int | None], minimum: int = 1) -> None:
     for flag, value in flags:
         if value is not None and value < minimum:
             raise ValueError(f"{flag} must be at least {minimum}, got {value}")
+
+
+def check_tables_fit(flag: str, runs: int | None, task: str, per_run: str = "S, A") -> None:
+    """Refuse, at parse time, a number of independent runs whose tables do not fit in this machine's memory.
+
+    ``per_run`` is what one run keeps, in the task's sizes: ``"S"`` (a V-table), ``"S, A"`` (a Q-table) or
+    ``"S, A, S"`` (a model's counts). The limit is the machine's physical memory
+    (:func:`components.checks.check_allocation`); tables are counted as float32 (4 bytes an entry), a lower
+    bound of what the run needs. Finite-MDP tasks only: the size of a discretized task is known once it is
+    built (the tables' own check then refuses it).
+    """
+    from components.envs import TASKS
+
+    if task not in TASKS or runs is None:
+        return
+    env = TASKS[task].build()
+    sizes = {"S": env.n_states, "A": env.n_actions}
+    shape = [runs, *(sizes[name.strip()] for name in per_run.split(","))]
+    check_allocation(shape, 4, f"{flag} {runs} (tables [runs, {per_run}])", hint=f"use a smaller {flag}")
 
 
 def _default_prog(config_cls: type) -> str | None:
