@@ -185,7 +185,7 @@ class Config(BaseConfig):
     gradient step (batch 255, 256 x 256 MLP) took 10.7 ms on 1 thread and 49 ms on 2."""
 
     resume: pathlib.Path | None = None
-    """Continue the run in this folder from its checkpoint.pt (the budget is --frames in total)."""
+    """Continue the run in this folder from its checkpoint/ (the budget is --frames in total; flags that define the experiment must be the same)."""
 
     video: bool = False
     """dm-control: film one greedy episode at the end (greedy_policy.gif)."""
@@ -239,7 +239,7 @@ class Config(BaseConfig):
             raise ValueError(f"--video needs a dm-control task; {self.task!r} does not render")
         if self.resume is not None and not self.resume.is_dir():
             raise ValueError(f"--resume {str(self.resume)!r} is not a folder: give the folder of an earlier run "
-                             "(it holds checkpoint.pt)")
+                             "(it holds checkpoint/)")
 
 
 def make_training_env(task: str, action_repeat: int, head: str, action_bins: int, seed: int):

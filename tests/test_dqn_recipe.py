@@ -155,8 +155,9 @@ def test_resume_from_a_folder_without_a_checkpoint_says_so_before_making_a_folde
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no checkpoint/ there"):
         _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path / "empty"))
-    with pytest.raises(FileNotFoundError, match="no such folder"):
+    with pytest.raises(SystemExit) as exit_info:  # not a folder at all: refused with the other flags
         _run(tmp_path, "run", "--frames", "1000", "--resume", str(tmp_path / "nonexistent"))
+    assert exit_info.value.code == 2
     assert not (tmp_path / "run").exists()
 
 
