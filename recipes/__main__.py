@@ -5,7 +5,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import traceback
 
 from recipes import UnknownRecipeError, available_recipes, run_recipe
 
@@ -16,7 +18,17 @@ usage: python -m recipes list                 list the recipes
 
 Every recipe takes --task, --seed, --out and --progress/--no-progress, and writes
 config.json, metrics.csv, summary.json and its plots into its output folder
-(default: runs/<recipe>/<task>-seed<seed>)."""
+(default: runs/<recipe>/<task>-seed<seed>).
+
+An error during a run prints one line (what, where, what to do) and exits with 1;
+--debug (anywhere after the recipe's name) or RLKIT_DEBUG=1 shows the traceback.
+Ctrl-C exits with 130, SIGTERM with 143; both keep the work done so far."""
+
+DEBUG_FLAG = "--debug"
+DEBUG_ENV = "RLKIT_DEBUG"
+
+EXIT_ERROR, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 130, 143
+"""Exit codes: an error in the run; Ctrl-C (128 + SIGINT); SIGTERM (128 + SIGTERM), as shells report them."""
 
 
 def recipes_table() -> str:
@@ -42,11 +54,38 @@ def _exit_code(exit: SystemExit) -> int:
     return 1
 
 
+def _runs_created() -> list:
+    """The run folders created in this process so far (none if the run-folder module is not loaded yet,
+    which keeps ``list`` free of the torch import)."""
+    rundir = sys.modules.get("components.runtime.rundir")
+    return list(rundir.RUNS_CREATED) if rundir is not None else []
+
+
+def _error_line(name: str, error: Exception, run_path, debug: bool = False) -> str:
+    """One line for a run-time error: ``python -m recipes <name>: error: <what> (<where>); <what to do>``.
+
+    A ``ValueError`` (bad input, :class:`~components.runtime.NonFiniteError`, a bad ``--out``) is shown
+    by its message, any other error with its type name first.
+    """
+    from components.runtime.checks import NonFiniteError  # loaded already: the recipe got this far
+
+    what = str(error) or type(error).__name__
+    if not isinstance(error, ValueError):
+        what = f"{type(error).__name__}: {what}"
+    where = f" (run folder {run_path})" if run_path is not None else ""
+    todo = "; try a smaller step size or check the inputs" if isinstance(error, NonFiniteError) else ""
+    hint = "" if debug else f" ({DEBUG_FLAG} shows the traceback)"
+    line = f"python -m recipes {name}: error: {what}{where}{todo}{hint}"
+    return " ".join(line.split())  # one line, whatever the message held
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the recipe command line on ``argv`` (default ``sys.argv[1:]``); return the exit code.
 
-    Exit codes: 0 success (also after ``--help``), 2 unknown recipe or bad flags,
-    130 stopped with Ctrl-C (the run's summary.json then says ``"interrupted"``).
+    Exit codes: 0 success (also after ``--help``), 1 an error during the run (one line on stderr;
+    ``--debug`` or ``RLKIT_DEBUG=1`` re-raises it with its traceback), 2 unknown recipe or bad flags,
+    130 stopped with Ctrl-C, 143 stopped with SIGTERM (the run's summary.json then says
+    ``"interrupted"`` / ``"terminated"``).
     """
     if argv is None:
         argv = sys.argv[1:]
@@ -63,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         print(recipes_table())
         return 0
 
-    name, recipe_argv = argv[0], argv[1:]
+    name, recipe_argv = argv[0], [arg for arg in argv[1:] if arg != DEBUG_FLAG]
+    debug = DEBUG_FLAG in argv[1:] or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    runs_before = len(_runs_created())
     try:
         run_recipe(name, recipe_argv)
     except UnknownRecipeError as error:
@@ -72,9 +113,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except SystemExit as exit:  # from the recipe's flag parser: --help (0) or a bad flag (2)
         return _exit_code(exit)
-    except KeyboardInterrupt:
-        print("\ninterrupted (Ctrl-C); the run's summary.json says so", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        from components.runtime.rundir import RunTerminated  # imported: only a started recipe gets here
+
+        new_runs = _runs_created()[runs_before:]
+        terminated = isinstance(stop, RunTerminated)
+        what = "terminated (SIGTERM)" if terminated else "interrupted (Ctrl-C)"
+        if new_runs:
+            where = f"; the work so far and summary.json (status {'terminated' if terminated else 'interrupted'}) are in {new_runs[-1]}"
+        else:
+            where = "; no run folder was created yet"
+        print(f"\npython -m recipes {name}: {what}{where}", file=sys.stderr)
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+    except Exception as error:  # noqa: BLE001 -- the command line turns any run-time error into one line
+        if debug:
+            traceback.print_exc()
+        new_runs = _runs_created()[runs_before:]
+        print(_error_line(name, error, new_runs[-1] if new_runs else None, debug), file=sys.stderr)
+        return EXIT_ERROR
     return 0
 
 

@@ -24,7 +24,7 @@ More text that `list` must not show.
 
 import dataclasses
 
-from components.runtime import BaseConfig, RunDir, parse_config
+from components.runtime import BaseConfig, RunDir, check_finite, parse_config
 
 
 @dataclasses.dataclass
@@ -36,6 +36,8 @@ class Config(BaseConfig):
     """How many fake sweeps to run."""
     interrupt: bool = False
     """Pretend the user pressed Ctrl-C after the first sweep."""
+    fail: str = ""
+    """Fail after the first sweep: nonfinite (a NaN loss) or missing (a file that is not there)."""
 
     def __post_init__(self):
         if self.max_sweeps < 1:
@@ -49,6 +51,10 @@ def main(argv=None):
             run.log(sweep=sweep)
             if config.interrupt:
                 raise KeyboardInterrupt
+            if config.fail == "nonfinite":
+                check_finite(sweep, loss=float("nan"))
+            if config.fail == "missing":
+                raise FileNotFoundError("--resume runs/nowhere: no such folder; give a run folder with a checkpoint")
         return run.write_summary(sweeps=config.max_sweeps)
 '''
 
@@ -155,6 +161,69 @@ def test_ctrl_c_exits_130_and_the_summary_says_interrupted(fake_recipes):
     assert (out_dir / "metrics.csv").read_text().splitlines() == ["sweep", "0"]
 
 
+def test_ctrl_c_before_the_folder_exists_mentions_no_summary(fake_recipes, capsys, monkeypatch):
+    """Nothing was written yet: the message must not point at a summary.json that does not exist."""
+    import recipes.__main__ as cli
+
+    def stopped_early(name, argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_recipe", stopped_early)
+    assert main(["fake_recipe"]) == 130
+    err = capsys.readouterr().err
+    assert "summary.json" not in err and "no run folder was created yet" in err
+
+
+def test_ctrl_c_after_the_folder_exists_says_where_the_files_are(fake_recipes, capsys):
+    out_dir = fake_recipes / "stopped"
+    assert main(["fake_recipe", "--interrupt", "--out", str(out_dir)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "interrupted (Ctrl-C)" in err and str(out_dir) in err
+
+
+def _error_lines(err: str) -> list[str]:
+    """stderr without the "[recipe] writing to" line and warnings."""
+    return [line for line in err.splitlines()
+            if line.strip() and not line.startswith("[") and "Warning" not in line]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--fail", "nonfinite"], "non-finite value in 'loss' at step 0"),
+    (["--fail", "missing"], "--resume runs/nowhere: no such folder"),
+    (["--out", ""], "--out must name a folder"),
+    (["--out", "/proc/rlkit-test/x"], "cannot create --out /proc/rlkit-test/x"),
+])
+def test_runtime_errors_print_one_line_and_exit_1(fake_recipes, capsys, flags, message):
+    assert main(["fake_recipe", "--no-progress", *flags]) == 1
+    lines = _error_lines(capsys.readouterr().err)
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("python -m recipes fake_recipe: error: ") and message in lines[0]
+    assert "--debug shows the traceback" in lines[0]
+
+
+def test_runtime_error_under_a_regular_file_and_the_run_folder_named(fake_recipes, capsys):
+    (fake_recipes / "a-file").write_text("not a folder")
+    assert main(["fake_recipe", "--out", str(fake_recipes / "a-file" / "run")]) == 1
+    assert _error_lines(capsys.readouterr().err) == [
+        f"python -m recipes fake_recipe: error: cannot create --out {fake_recipes / 'a-file' / 'run'} (File exists: "
+        f"{fake_recipes / 'a-file'}); give --out a folder you can write to (--debug shows the traceback)"]
+    out_dir = fake_recipes / "nan-run"
+    assert main(["fake_recipe", "--fail", "nonfinite", "--out", str(out_dir)]) == 1
+    line, = _error_lines(capsys.readouterr().err)
+    assert f"(run folder {out_dir})" in line and "smaller step size" in line
+    assert json.loads((out_dir / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize("how", ["flag", "env"])
+def test_debug_shows_the_traceback(fake_recipes, capsys, monkeypatch, how):
+    if how == "env":
+        monkeypatch.setenv("RLKIT_DEBUG", "1")
+    flags = ["--debug"] if how == "flag" else []
+    assert main(["fake_recipe", *flags, "--fail", "missing", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and "FileNotFoundError" in err
+
+
 # --- the real command, in a subprocess ---------------------------------------------------------
 
 
@@ -180,3 +249,14 @@ def test_python_m_recipes_unknown_name(tmp_path):
     assert result.returncode == 2
     assert "definitely_not_a_recipe" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_python_m_recipes_runtime_error_is_one_line(tmp_path):
+    """A real recipe with an --out that cannot be created: one line, exit 1, no traceback."""
+    result = run_cli("value_iteration", "--out", "/proc/rlkit-test/x", "--no-progress", cwd=tmp_path)
+    assert result.returncode == 1
+    lines = _error_lines(result.stderr)
+    assert len(lines) == 1 and "cannot create --out /proc/rlkit-test/x" in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    debug = run_cli("value_iteration", "--out", "/proc/rlkit-test/x", "--debug", cwd=tmp_path)
+    assert debug.returncode == 1 and "Traceback" in debug.stderr

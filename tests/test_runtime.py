@@ -9,6 +9,7 @@ import json
 import pathlib
 import random
 import sys
+import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -163,6 +164,152 @@ def test_explicit_out_is_never_overwritten_but_an_empty_folder_is_used(tmp_path)
     with RunDir.create("fake", SweepConfig(out=empty)) as again:
         pass
     assert again.path == tmp_path / "empty-1"
+
+
+def _claim_in_process(out, barrier, queue):
+    """One racing process: wait for the others, then create a RunDir for ``out``; report its folder."""
+    barrier.wait()
+    with RunDir.create("race", SweepConfig(out=out, progress=False)) as run:
+        queue.put(str(run.path))
+
+
+@pytest.mark.parametrize("existing", [False, True], ids=["new-folder", "existing-empty-out"])
+def test_runs_started_together_never_share_a_folder(tmp_path, existing):
+    """Six processes claim the same --out at the same moment, five times: six distinct folders each time.
+    (The old claim took an existing empty folder as free, so a process could take one just made by another.)"""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    n = 6
+    for trial in range(5):
+        out = tmp_path / f"trial{trial}"
+        if existing:
+            out.mkdir()
+        barrier, queue = context.Barrier(n), context.Queue()
+        processes = [context.Process(target=_claim_in_process, args=(out, barrier, queue)) for _ in range(n)]
+        for process in processes:
+            process.start()
+        folders = [queue.get(timeout=60) for _ in range(n)]
+        for process in processes:
+            process.join(timeout=60)
+            assert process.exitcode == 0
+        assert len(set(folders)) == n, sorted(folders)
+        for folder in folders:
+            assert read_json(pathlib.Path(folder) / "summary.json")["status"] == "finished"
+
+
+def test_an_existing_empty_default_folder_is_not_reused(tmp_path, monkeypatch):
+    """Only an explicit --out may be an existing empty folder; a derived one that exists belongs to someone."""
+    monkeypatch.chdir(tmp_path)
+    pathlib.Path("runs/fake/gridworld-seed0").mkdir(parents=True)
+    with RunDir.create("fake", SweepConfig()) as run:
+        pass
+    assert run.path == pathlib.Path("runs/fake/gridworld-seed0-1")
+
+
+def test_config_and_summary_have_the_mode_of_ordinary_files(tmp_path):
+    """mkstemp creates 0600 files; the atomic writer must give what open() gives (0o666 minus the umask)."""
+    import os
+    import stat
+
+    old_umask = os.umask(0o022)
+    try:
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            run.log(step=0)
+            run.save_text("notes.txt", "hello")
+            run.write_summary()
+        for name in ("config.json", "summary.json", "notes.txt", "metrics.csv"):
+            assert stat.S_IMODE((run.path / name).stat().st_mode) == 0o644, name
+        os.umask(0o077)
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "private")) as private:
+            pass
+        assert stat.S_IMODE((private.path / "summary.json").stat().st_mode) == 0o600
+    finally:
+        os.umask(old_umask)
+
+
+def test_json_files_never_hold_nan_or_infinity(tmp_path):
+    """Bare NaN is not JSON: non-finite floats are written as null, in results, tensors and NumPy values."""
+    with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+        run.write_summary(final_return=float("nan"), best=float("inf"), worst=-float("inf"),
+                          curve=torch.tensor([1.0, float("nan")]), value=np.float32("inf"), nested={"x": [float("nan")]})
+    text = (run.path / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))
+    assert summary["final_return"] is None and summary["best"] is None and summary["worst"] is None
+    assert summary["curve"] == [1.0, None] and summary["value"] is None and summary["nested"] == {"x": [None]}
+    assert to_jsonable({"a": float("nan")}) == {"a": None}
+
+
+@pytest.mark.parametrize("out, message", [
+    ("", "--out must name a folder"),
+    ("/proc/rlkit-test/run", "cannot create --out /proc/rlkit-test/run"),
+    ("FILE/run", "cannot create --out"),
+])
+def test_an_unusable_out_raises_one_clear_error_naming_it(tmp_path, out, message):
+    from components.runtime.rundir import RunFolderError
+
+    (tmp_path / "FILE").write_text("a regular file")
+    out = pathlib.Path(str(out).replace("FILE", str(tmp_path / "FILE"))) if out else pathlib.Path(out)
+    with pytest.raises(RunFolderError, match=message):
+        RunDir.create("fake", SweepConfig(out=out))
+
+
+def test_sigterm_stops_the_run_like_ctrl_c_and_the_summary_says_terminated(tmp_path):
+    """SIGTERM raises RunTerminated (a KeyboardInterrupt, so Ctrl-C's save paths run); the old handler comes back."""
+    import os
+    import signal
+
+    from components.runtime.rundir import RunTerminated
+
+    before = signal.getsignal(signal.SIGTERM)
+    saved = []
+    with pytest.raises(RunTerminated):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            try:
+                run.record_progress(env_steps=120, episodes=3)
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)  # the signal arrives before this ends
+            except KeyboardInterrupt:
+                saved.append("checkpoint")
+                os.kill(os.getpid(), signal.SIGTERM)  # a second SIGTERM while saving is ignored
+                time.sleep(0.1)
+                saved.append("done")
+                raise
+    assert saved == ["checkpoint", "done"]
+    summary = read_json(run.path / "summary.json")
+    assert summary["status"] == "terminated"
+    assert (summary["env_steps"], summary["episodes"]) == (120, 3)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_keep_saves_partial_work_at_intervals_and_on_an_early_stop(tmp_path, monkeypatch):
+    """The kept function runs when its interval has passed (from record_progress) and once on a stop."""
+    calls = []
+    with pytest.raises(KeyboardInterrupt):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            clock = [0.0]
+            monkeypatch.setattr(run.timer, "elapsed", lambda: clock[0])
+            run.keep(lambda: calls.append(clock[0]) or {"saved_at": clock[0]}, every_s=10)
+            run.keep(lambda: calls.append("only on stop"))
+            for t in (1.0, 5.0, 11.0, 15.0, 22.0):
+                clock[0] = t
+                run.record_progress(episodes=int(t))
+            raise KeyboardInterrupt
+    assert calls == [11.0, 22.0, 22.0, "only on stop"]
+    summary = read_json(run.path / "summary.json")
+    assert summary["saved_at"] == 22.0 and summary["episodes"] == 22 and summary["status"] == "interrupted"
+    with pytest.raises(ValueError, match="every_s"):
+        run.keep(lambda: None, every_s=0)
+
+
+def test_a_failing_partial_save_does_not_hide_the_runs_own_error(tmp_path, capsys):
+    with pytest.raises(RuntimeError, match="boom"):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            run.keep(lambda: 1 / 0)
+            raise RuntimeError("boom")
+    assert "could not save the partial results: ZeroDivisionError" in capsys.readouterr().err
+    assert read_json(run.path / "summary.json")["status"] == "failed"
 
 
 def test_keyboard_interrupt_leaves_an_interrupted_summary_and_the_rows_so_far(tmp_path):
