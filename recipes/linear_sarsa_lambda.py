@@ -41,7 +41,7 @@ from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, T
 from components.runtime import BaseConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
 from components.runtime.evaluation import evaluate_policy
-from components.runtime.online import run_online_control
+from components.runtime.online import OnlineProgress, run_online_control
 from components.runtime.tables import format_table
 from components.runtime.video import record_episode
 
@@ -208,8 +208,9 @@ class Config(BaseConfig):
             raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
 
 
-def train(config: Config, lmbda: float, progress=None):
-    """One batch of ``config.runs`` agents with trace decay ``lmbda``; returns ``(stats, head, env, policy)``."""
+def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress | None = None):
+    """One batch of ``config.runs`` agents with trace decay ``lmbda``; returns ``(stats, head, env, policy)``.
+    A ``tracker`` follows the training in the run folder (progress, checkpoints of the weights)."""
     repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
     env = make_env(config.task, batch_size=[config.runs], seed=config.seed, max_steps=config.max_steps, **repeat)
     env, n_actions = with_discrete_actions(env, config.action_bins)
@@ -232,10 +233,13 @@ def train(config: Config, lmbda: float, progress=None):
                                     rows_key=head.feature_key)
     else:
         traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size)
+    if tracker is not None:
+        tracker.watch(head=head)
     stats = run_online_control(
         env, network, actor, loss, None, episodes=config.episodes, progress=progress, choose_next_first=True,
         after_update=lambda batch, output: control_trace_step(traces, network, batch, output,
-                                                              watkins=config.target == "q_learning"))
+                                                              watkins=config.target == "q_learning"),
+        on_episode_end=tracker)
     return stats, head, env, TensorDictSequential(network, actor)
 
 
@@ -248,7 +252,13 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
         lengths, returns, results, weights, greedy, env_steps = {}, {}, {}, {}, {}, 0
         for lmbda in config.lmbdas:
             bar = run.progress(total=config.episodes, desc=f"λ = {lmbda:g} episodes", unit="ep")
-            stats, head, env, policy = train(config, lmbda, bar)
+            # Progress and each λ's weights and episode statistics as the runs go: a stopped run keeps them.
+            tracker = OnlineProgress(run, env_steps_per_step=config.runs * config.action_repeat, curve=False,
+                                     env_steps_before=env_steps * config.action_repeat,
+                                     episodes_before=len(lengths) * config.episodes * config.runs,
+                                     checkpoint=f"checkpoint_lambda_{lmbda:g}.pt")
+            stats, head, env, policy = train(config, lmbda, bar, tracker)
+            tracker.save()
             bar.close()
             label = f"λ = {lmbda:g}"
             lengths[label] = stats.lengths[:, :config.episodes].double()

@@ -50,6 +50,7 @@ from components.runtime import (
     seed_everything,
     standard_error,
 )
+from components.runtime.online import CHECKPOINT_EVERY_S
 from components.runtime.reporting import OptimalPolicyCheck, report_solution
 
 # What the buffer keeps of every transition: what the loss reads, and the behaviour log-probability.
@@ -175,7 +176,23 @@ def main(argv: list[str] | None = None) -> dict:
         td["observation"] = base.state
         return torch.randint(A, (n, E), generator=generator)
 
+    logged = 0  # points of the curves written to metrics.csv so far
+
+    def log_points(upto: int):
+        """Metrics: one row per point of the curves (means over runs), for the points before ``upto``."""
+        nonlocal logged
+        returns = (return_sum / return_count.clamp_min(1)).float()
+        for j in range(logged, upto):
+            run.log(episodes=points[j].item(), policy_agreement=curve_all[:, j].mean().item(),
+                    policy_agreement_clear=curve_clear[:, j].mean().item(), mean_return=returns[:, j].mean().item(),
+                    mean_return_se=standard_error(returns[:, j]))
+        logged = max(logged, upto)
+
+    def save_tables():
+        run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})
+
     with RunDir.create("mc_control", config) as run:
+        run.keep(save_tables, every_s=CHECKPOINT_EVERY_S)  # and when the run is stopped early
         bar = run.progress(total=budget, desc="episodes per run", unit="ep")
         td = env.reset()
         starting = torch.ones(n, E, dtype=torch.bool)
@@ -217,18 +234,17 @@ def main(argv: list[str] | None = None) -> dict:
                     values = q.table.detach()[rows]
                     curve_all[rows, cols], curve_clear[rows, cols] = agreement(values, live_states), agreement(values, clear_states)
                     next_point += hit.long()
+                # A point's row is final once every run has passed it (the last one takes the episodes after it).
+                log_points(min(int(next_point.min()), len(points) - 1))
+                run.record_progress(env_steps=steps * n * E, episodes=int(finished.sum()), updates=updates)
                 bar.update(int(finished.min()) - bar.n)
             episode_return = torch.where(done, 0.0, episode_return)
             starting = done
             td = next_td
         bar.close()
 
-        # Metrics: one row per point of the curves (means over runs).
+        log_points(len(points))
         returns = (return_sum / return_count.clamp_min(1)).float()
-        for j, episode in enumerate(points.tolist()):
-            run.log(episodes=episode, policy_agreement=curve_all[:, j].mean().item(),
-                    policy_agreement_clear=curve_clear[:, j].mean().item(), mean_return=returns[:, j].mean().item(),
-                    mean_return_se=standard_error(returns[:, j]))
         fig = plot_curves(points, {"all decision states": curve_all,
                                    f"clear-cut states (Q* gap ≥ {config.near_tie:g})": curve_clear},
                           "episodes per run", "greedy action optimal (fraction of states)",
@@ -251,7 +267,7 @@ def main(argv: list[str] | None = None) -> dict:
                         title=f"Monte-Carlo control, run 0, {budget} episodes: {config.task}")
         run.save_figure(single.render(values=check.optimal.values, policy=check.optimal.policy,
                                       title=f"optimal (value iteration): {config.task}"), "optimal_policy.png")
-        run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})
+        save_tables()
 
         def mean_se(x):
             return x.mean().item(), standard_error(x)

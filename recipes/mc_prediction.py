@@ -132,6 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
             optimizer.step()  # V(S_t) ← V(S_t) + w (G_t − V(S_t)) at every used step
             check_finite(episode, loss=out["loss_mc"], values=V.table)
             env_steps += int(batch["collector", "mask"].sum())
+            run.record_progress(env_steps=env_steps, episodes=episode * config.runs)
             errors[:, episode - 1] = rms_error(V.values, true_values, live)
             mean, se = errors[:, episode - 1].mean().item(), standard_error(errors[:, episode - 1])
             run.log(episode=episode, rms_error=mean, rms_error_se=se, returns_used=int(out["num_returns"]))

@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
             estimate.update(batch)
             steps += config.chunk
             episodes += int(batch["next", "done"].sum())
+            run.record_progress(env_steps=steps * config.runs, episodes=episodes)
             bar.update(config.chunk)
             if steps not in points:
                 continue

@@ -52,6 +52,7 @@ from components.runtime import (
     seed_everything,
     standard_error,
 )
+from components.runtime.online import CHECKPOINT_EVERY_S
 from components.runtime.reporting import OptimalPolicyCheck, report_solution
 from components.runtime.threads import single_thread
 from components.data.episodes import collect_episodes
@@ -136,7 +137,7 @@ def log_spaced(n: int, per_decade: int) -> list[int]:
     return sorted({round(10 ** (i / per_decade)) for i in range(int(count))} | {1, n})
 
 
-def prediction(config: Config, run: RunDir, generator: torch.Generator) -> tuple[dict, dict]:
+def prediction(config: Config, run: RunDir, generator: torch.Generator, kept: dict) -> dict:
     """Example 5.4: ordinary vs weighted IS for one blackjack state, MSE over runs (Figure 5.3)."""
     base = make_env("blackjack")
     S, A, n, budget = base.n_states, base.n_actions, config.runs, config.episodes
@@ -147,6 +148,7 @@ def prediction(config: Config, run: RunDir, generator: torch.Generator) -> tuple
     env = FiniteMDP(model, batch_size=[n, chunk], seed=config.seed)
     behaviour = TensorDictSequential(QTable(S, A, [n]), EpsilonGreedyActor(A, 1.0, [n], generator=generator))
     tables = {w: VTable(S, [n], dtype=torch.float64) for w in IS_WEIGHTINGS}
+    kept["prediction"] = tables
     losses = {w: OffPolicyMCLoss(tables[w], gamma=1.0, target_policy=torch.eye(A)[target], weighting=w)
               for w in IS_WEIGHTINGS}
     optimizers = {w: torch.optim.SGD(tables[w].parameters(), lr=1.0) for w in IS_WEIGHTINGS}
@@ -165,6 +167,7 @@ def prediction(config: Config, run: RunDir, generator: torch.Generator) -> tuple
             sgd_step(losses[w], optimizers[w], part, stop)
         bar.update(stop - seen)
         seen = stop
+        run.record_progress(env_steps=steps, episodes=seen * n)
         if stop in points:
             j = points.index(stop)
             for w in IS_WEIGHTINGS:
@@ -194,10 +197,10 @@ def prediction(config: Config, run: RunDir, generator: torch.Generator) -> tuple
         results[f"mse_{w}_at"] = {k: errors[w][:, points.index(k)].mean().item() for k in shown}
         print(f"{w:>8} IS: MSE " + ", ".join(f"{v:.4f} after {k}" for k, v in results[f"mse_{w}_at"].items())
               + f"; mean estimate {results[f'final_mean_estimate_{w}']:.4f} (true {true_value:.5f})")
-    return results, {w: tables[w].state_dict() for w in IS_WEIGHTINGS}
+    return results
 
 
-def control(config: Config, run: RunDir, generator: torch.Generator) -> tuple[dict, dict]:
+def control(config: Config, run: RunDir, generator: torch.Generator, kept: dict) -> dict:
     """The §5.7 box: off-policy MC control with a greedy target; agreement with the optimal policy."""
     n, E, budget = config.control_runs, min(config.envs_per_run, config.control_episodes), config.control_episodes
     env = make_env(config.task, batch_size=[n, E], seed=config.seed + 1, max_steps=config.max_steps)
@@ -212,6 +215,8 @@ def control(config: Config, run: RunDir, generator: torch.Generator) -> tuple[di
     behaviour = TensorDictSequential(q, EpsilonGreedyActor(A, config.behaviour_epsilon, [n], generator=generator))
     loss_module = OffPolicyMCLoss(q, gamma=gamma, target_policy="greedy", weighting=config.control_weighting)
     optimizer = torch.optim.SGD(q.parameters(), lr=1.0)
+    kept["control"] = {"q": q, "loss": loss_module}
+    before = {key: run.results.get(key, 0) for key in ("env_steps", "episodes")}  # the prediction part's
     batches = math.ceil(budget / E)
     curve = {"all": torch.zeros(n, batches, dtype=torch.float64), "clear": torch.zeros(n, batches, dtype=torch.float64)}
     x, steps, updates = [], 0, 0
@@ -224,6 +229,7 @@ def control(config: Config, run: RunDir, generator: torch.Generator) -> tuple[di
         updates += sgd_step(loss_module, optimizer, episodes, i)
         x.append(i * E + keep)
         curve["all"][:, i], curve["clear"][:, i] = agreement(q.values, live_states), agreement(q.values, clear_states)
+        run.record_progress(env_steps=before["env_steps"] + steps, episodes=before["episodes"] + n * x[-1])
         bar.update(keep)
     bar.close()
     for i, episodes in enumerate(x):
@@ -255,7 +261,7 @@ def control(config: Config, run: RunDir, generator: torch.Generator) -> tuple[di
                    greedy_policy_value=greedy_value.mean().item(), greedy_policy_value_se=standard_error(greedy_value),
                    optimal_value=optimal_value, decision_states=len(live_states), clear_states=len(clear_states),
                    near_tie=config.near_tie)
-    return results, {"q": q.state_dict(), "loss": loss_module.state_dict()}
+    return results
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -263,13 +269,18 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_config(Config, argv)
     generator = seed_everything(config.seed)
     with RunDir.create("off_policy_mc", config) as run, single_thread():  # small tensors: one thread is faster
-        summary, checkpoint = {}, {}
+        kept = {}  # {part: {name: module}}: the tables a checkpoint holds, at intervals and if the run stops early
+
+        def save_tables():
+            run.save_checkpoint({part: {name: module.state_dict() for name, module in modules.items()}
+                                 for part, modules in kept.items()})
+
+        run.keep(save_tables, every_s=CHECKPOINT_EVERY_S)
+        summary = {}
         if config.task == "blackjack":
-            results, checkpoint["prediction"] = prediction(config, run, generator)
-            summary.update(results)
-        results, checkpoint["control"] = control(config, run, generator)
-        summary.update(results)
-        run.save_checkpoint(checkpoint)
+            summary.update(prediction(config, run, generator, kept))
+        summary.update(control(config, run, generator, kept))
+        save_tables()
         episodes = (summary.get("prediction_runs", 0) * summary.get("prediction_episodes", 0)
                     + config.control_runs * config.control_episodes)
         return run.write_summary(env_steps=summary.get("prediction_env_steps", 0) + summary["control_env_steps"],

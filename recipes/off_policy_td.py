@@ -108,9 +108,10 @@ def behaviour_data(config, env, q_star: torch.Tensor, generator: torch.Generator
         return env.rollout(config.frames, behaviour, break_when_any_done=False)
 
 
-def learn(config, correction: str, data, target_policy, q_pi, live, gamma, points):
+def learn(config, correction: str, data, target_policy, q_pi, live, gamma, points, kept=None):
     """Q-tables of all runs learned with one correction from ``data``; returns the RMS-error curve
-    ``[runs, len(points)]`` (NaN from where a run diverged) and the final tables."""
+    ``[runs, len(points)]`` (NaN from where a run diverged) and the final tables. ``kept`` (a dict) receives
+    ``{correction: curve}`` while the curve is filled, for a run that is stopped early."""
     n, S, A = config.runs, q_pi.shape[0], q_pi.shape[1]
     q = QTable(S, A, batch_shape=[n], dtype=torch.float64)
     kind, lmbda = ("tree_backup", 0.0) if correction == "one-step" else (correction, config.lmbda)
@@ -119,6 +120,8 @@ def learn(config, correction: str, data, target_policy, q_pi, live, gamma, point
     curve = torch.full((n, len(points)), float("nan"), dtype=torch.float64)
     diverged = torch.zeros(n, dtype=torch.bool)
     next_point = 0
+    if kept is not None:
+        kept[correction] = curve
     for start in range(0, config.frames, config.segment):
         segment = data[:, start:start + config.segment].clone()
         segment["update_mask"] = (~diverged).unsqueeze(-1).expand(segment.batch_size)
@@ -159,10 +162,18 @@ def main(argv: list[str] | None = None) -> dict:
     with RunDir.create("off_policy_td", config) as run:
         data = behaviour_data(config, env, q_star.float(), generator)
         episodes = int(data["next", "done"].sum())
-        curves, diverged_runs = {}, {}
+        run.record_progress(env_steps=config.frames * config.runs, episodes=episodes)
+        curves, diverged_runs, kept = {}, {}, {}
+
+        def save_partial():  # a run stopped early keeps the curves so far (NaN where not reached)
+            run.save_checkpoint({"q_pi": q_pi, "target_policy": target_table, "points": points,
+                                 "rms_error_curves": {**kept, **curves}})
+
+        run.keep(save_partial)
         bar = run.progress(total=len(config.corrections), desc="corrections", unit="correction")
         for correction in config.corrections:
-            curves[correction], _, diverged = learn(config, correction, data, target_policy, q_pi, live, gamma, points)
+            curves[correction], _, diverged = learn(config, correction, data, target_policy, q_pi, live, gamma, points,
+                                                    kept)
             diverged_runs[correction] = int(diverged.sum())
             bar.update(1)
         bar.close()

@@ -32,7 +32,8 @@ from components.runtime import RunDir, TabularTaskConfig, check_counts, parse_co
 from components.runtime.approximation import make_tabular_env
 from components.runtime.evaluation import evaluate_policy
 from components.runtime.fused_control import FusedTabularControl
-from components.runtime.online import run_online_control
+from components.runtime.episodes import EpisodeCurveLog
+from components.runtime.online import OnlineProgress, run_online_control
 from components.runtime.video import record_episode
 from components.runtime.reporting import report_solution
 
@@ -113,16 +114,20 @@ def train(config: Config, *, sparse_grad: bool = True):
     return env, q_table, actor, loss, optimizer
 
 
-def learn(config: Config, progress=None):
+def learn(config: Config, progress=None, tracker: OnlineProgress | None = None):
     """Train with ``config.engine``; returns ``(stats, q_table, env, actor)``.
 
     The fused engine's tables come back as a :class:`~components.modules.QTable` (and the env and actor that
-    :func:`train` builds), so that what follows the training is the same for both engines.
+    :func:`train` builds), so that what follows the training is the same for both engines. A ``tracker``
+    follows the composed engine's training in the run folder (curve, progress, Q-table checkpoints).
     """
     env, q_table, actor, loss, optimizer = train(config)
     if config.engine == "composed":
+        if tracker is not None:
+            tracker.watch(q=q_table)
         stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes,
-                                   n_steps=config.n_steps, progress=progress, max_steps=config.max_steps)
+                                   n_steps=config.n_steps, progress=progress, max_steps=config.max_steps,
+                                   on_episode_end=tracker)
         return stats, q_table, env, actor
     engine = FusedTabularControl(make_env(config.task), runs=config.runs, target=config.target, alpha=config.alpha,
                                  epsilon=config.epsilon, gamma=config.gamma, init=config.init, seed=config.seed)
@@ -137,27 +142,29 @@ def run(config: Config, recipe: str) -> dict:
     seed_everything(config.seed)
     with RunDir.create(recipe, config) as run_dir:
         bar = run_dir.progress(total=config.episodes, desc=f"{config.target} episodes", unit="ep")
-        stats, q_table, env, actor = learn(config, bar)
+        # Curve rows, progress and Q-table checkpoints as the runs go: a stopped run keeps them.
+        tracker = OnlineProgress(run_dir, env_steps_per_step=config.runs * config.action_repeat)
+        stats, q_table, env, actor = learn(config, bar, tracker)
+        tracker(stats)  # (the fused engine reports only at its end)
+        tracker.watch(q=q_table).save()
         label = config.target if config.n_steps == 1 else f"{config.n_steps}-step {config.target}"
-        summary = report_control(run_dir, config, stats, q_table, label, env=env, actor=actor)
+        summary = report_control(run_dir, config, stats, q_table, label, env=env, actor=actor, curve=tracker.curve)
         if config.video:
             print(f"video: {record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / 'greedy_policy.gif')}")
         summary.update(target=config.target, n_steps=config.n_steps)
         return run_dir.write_summary(**summary)
 
 
-def report_control(run_dir, config, stats, q_table, label: str, *, env=None, actor=None) -> dict:
-    """What every tabular control recipe shows at the end: one metrics row per episode index, the
-    return curve and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers
-    (returned, not yet written). On a continuous task (which has a time limit) with ``env`` and
-    ``actor`` given, also the greedy policy's return, one episode per run."""
+def report_control(run_dir, config, stats, q_table, label: str, *, env=None, actor=None, curve=None) -> dict:
+    """What every tabular control recipe shows at the end: one metrics row per episode index (those the
+    :class:`~components.runtime.episodes.EpisodeCurveLog` ``curve`` has not written yet), the return curve
+    and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers (returned, not yet
+    written). On a continuous task (which has a time limit) with ``env`` and ``actor`` given, also the
+    greedy policy's return, one episode per run."""
+    (curve or EpisodeCurveLog(run_dir.log)).update(stats)
     returns = stats.completed_returns()
     lengths = stats.lengths[:, : returns.shape[1]]
     steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
-    return_se = standard_error(returns)
-    for k in range(returns.shape[1]):
-        run_dir.log(episode=k + 1, mean_return=returns[:, k].mean().item(), return_se=float(return_se[k]),
-                    mean_length=lengths[:, k].double().mean().item(), mean_time_steps=steps_so_far[:, k].mean().item())
     run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
                                     f"{label} on {config.task}: α={config.alpha}, ε={config.epsilon}"), "returns")
     run_dir.save_figure(episodes_vs_steps(steps_so_far, label, config.task), "episodes_vs_steps")
@@ -194,11 +201,16 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
     (the book's Figure 6.4 comparison on cliff walking)."""
     seed_everything(config.seed)
     with RunDir.create(recipe, config) as run_dir:
-        curves, results = {}, {}
+        curves, results, before = {}, {}, {"env_steps": 0, "episodes": 0}
         for target in targets:
             variant = dataclasses.replace(config, target=target)
             bar = run_dir.progress(total=config.episodes, desc=f"{target} episodes", unit="ep")
-            stats, q_table, env, actor = learn(variant, bar)
+            tracker = OnlineProgress(run_dir, env_steps_per_step=config.runs, curve=False, checkpoint=f"checkpoint_{target}.pt",
+                                     env_steps_before=before["env_steps"], episodes_before=before["episodes"])
+            stats, q_table, env, actor = learn(variant, bar, tracker)
+            tracker(stats)
+            tracker.watch(q=q_table).save()
+            before = tracker.progress()
             returns = stats.completed_returns()
             curves[target] = returns
             if config.video:

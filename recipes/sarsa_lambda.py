@@ -22,7 +22,7 @@ from tensordict.nn import TensorDictSequential
 
 from components.objectives.traces import EligibilityTraceUpdater, control_trace_step
 from components.runtime import RunDir, parse_config, seed_everything
-from components.runtime.online import run_online_control
+from components.runtime.online import OnlineProgress, run_online_control
 from components.runtime.video import record_episode
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import report_control, train
@@ -73,10 +73,14 @@ def main(argv: list[str] | None = None) -> dict:
     name = "Watkins's Q(λ)" if watkins else "SARSA(λ)"
     with RunDir.create("sarsa_lambda", config) as run_dir:
         bar = run_dir.progress(total=config.episodes, desc=f"{name} episodes", unit="ep")
+        # Curve rows, progress and Q-table checkpoints as the runs go: a stopped run keeps them.
+        tracker = OnlineProgress(run_dir, env_steps_per_step=config.runs * config.action_repeat).watch(q=q_table)
         stats = run_online_control(env, q_table, actor, loss, None, episodes=config.episodes, progress=bar,
-                                   max_steps=config.max_steps, after_update=apply_traces, choose_next_first=True)
+                                   max_steps=config.max_steps, after_update=apply_traces, choose_next_first=True,
+                                   on_episode_end=tracker)
+        tracker.save()
         summary = report_control(run_dir, config, stats, q_table, f"{name}, λ={config.lmbda}, {config.trace}",
-                                 env=env, actor=actor)
+                                 env=env, actor=actor, curve=tracker.curve)
         if config.video:
             print(f"video: {record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / 'greedy_policy.gif')}")
         summary.update(target=config.target, lmbda=config.lmbda, trace=config.trace)

@@ -142,6 +142,7 @@ def td_vs_mc(config, run, env, policy, gamma, S, errors_of) -> dict:
         td_err[..., episode], mc_err[..., episode] = errors_of(V_td.table), errors_of(V_mc.table)
         run.log(episode=episode, **{f"td_{a:g}": e.mean().item() for a, e in zip(config.td_alphas, td_err[..., episode])},
                 **{f"mc_{a:g}": e.mean().item() for a, e in zip(config.mc_alphas, mc_err[..., episode])})
+        run.record_progress(env_steps=env_steps, episodes=episode * config.runs)
         bar.update()
     bar.close()
     methods = {"td": (config.td_alphas, td_err), "mc": (config.mc_alphas, mc_err)}
@@ -191,6 +192,7 @@ def record_episode_ends(errors, errors_of, table, trajectory, episode, t):
 
 def nstep(config, run, env, policy, gamma, S, errors_of) -> dict:
     trajectory, episode = collect_trajectory(env, policy, config)
+    run.record_progress(env_steps=int((episode < config.episodes).sum()), episodes=config.episodes * config.runs)
     ns, alphas = list(config.ns), torch.tensor(config.alphas)
     # Online n-step TD = TD(0)-like updates on the n-step transitions S_τ → S_{τ+n}, in the order of τ.
     steps = n_step_transitions(trajectory, ns, gamma)  # [n, runs, T]
@@ -213,6 +215,7 @@ def nstep(config, run, env, policy, gamma, S, errors_of) -> dict:
 
 def lambdas(config, run, env, policy, gamma, S, errors_of) -> dict:
     trajectory, episode = collect_trajectory(env, policy, config)
+    run.record_progress(env_steps=int((episode < config.episodes).sum()), episodes=config.episodes * config.runs)
     lams, alphas = torch.tensor(config.lambdas), torch.tensor(config.alphas)
     shape = (len(lams), len(alphas), config.runs)  # [λ, α, runs]
     data = trajectory.expand(*shape[:2], *trajectory.shape)

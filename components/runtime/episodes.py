@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["EpisodeStats"]
+from components.runtime.plots import standard_error
+
+__all__ = ["EpisodeCurveLog", "EpisodeStats"]
 
 
 class EpisodeStats:
@@ -83,3 +85,39 @@ class EpisodeStats:
         self.returns, self.lengths, self.finished = state["returns"], state["lengths"], state["finished"]
         self.steps = state["steps"]
         self._current_return, self._current_length = state["current_return"], state["current_length"]
+
+
+class EpisodeCurveLog:
+    """Writes the learning curve of an :class:`EpisodeStats` to metrics.csv while the runs go.
+
+    Each call of :meth:`update` logs one row per episode index k that every run has now finished
+    (and that was not logged yet): ``episode`` (k), ``mean_return``, ``return_se`` (standard error over
+    runs), ``mean_length`` and ``mean_time_steps`` (the time step at which the k-th episode ended, Figure
+    6.3's x axis), means over runs. Calling it at every episode end writes the same rows as calling it
+    once at the end, but a run stopped early keeps the curve so far.
+
+    Args:
+        log: where a row goes, e.g. :meth:`RunDir.log`.
+    """
+
+    def __init__(self, log):
+        self.log = log
+        self.logged = 0  # episode indices written so far
+        self._time_steps = None  # [n_runs] time step at which the last logged episode ended
+
+    def update(self, stats: EpisodeStats) -> int:
+        """Log the rows of the episode indices every run has finished since the last call; return how many."""
+        k = int(stats.finished.min().clamp_max(stats.max_episodes))
+        if k <= self.logged:
+            return 0
+        returns, lengths = stats.returns[:, self.logged:k], stats.lengths[:, self.logged:k]
+        if self._time_steps is None:
+            self._time_steps = torch.zeros(stats.n_runs, dtype=torch.long)
+        time_steps = self._time_steps.unsqueeze(1) + lengths.cumsum(1)
+        return_se = standard_error(returns)
+        for j in range(k - self.logged):
+            self.log(episode=self.logged + j + 1, mean_return=returns[:, j].mean().item(),
+                     return_se=float(return_se[j]), mean_length=lengths[:, j].double().mean().item(),
+                     mean_time_steps=time_steps[:, j].double().mean().item())
+        new_rows, self._time_steps, self.logged = k - self.logged, time_steps[:, -1], k
+        return new_rows

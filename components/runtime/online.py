@@ -16,6 +16,10 @@ their n-step return is complete.
 
 Each run stops learning when it has finished its ``episodes``; the batch steps on until every run is
 done (the extra steps of early finishers change nothing and are not recorded).
+
+:class:`OnlineProgress` keeps the run folder up to date while the loop runs (pass it as
+``on_episode_end``): the learning curve goes to metrics.csv as episodes complete, the progress to the
+summary, and the tables to a checkpoint at intervals and when the run is stopped early.
 """
 
 from __future__ import annotations
@@ -26,10 +30,72 @@ from tensordict.nn import TensorDictSequential
 
 from components.data.window import NStepWindow
 from components.runtime.checks import check_finite
-from components.runtime.episodes import EpisodeStats
+from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
 from components.runtime.threads import single_thread
 
-__all__ = ["run_online_control", "reset_finished"]
+__all__ = ["OnlineProgress", "run_online_control", "reset_finished"]
+
+CHECKPOINT_EVERY_S = 60.0
+"""Seconds between the checkpoints :class:`OnlineProgress` writes while a run trains (tables are small)."""
+
+
+class OnlineProgress:
+    """Follows :func:`run_online_control` in a :class:`~components.runtime.RunDir`, so that a stopped run keeps its work.
+
+    Pass it as ``on_episode_end``; it is then called after every step in which an episode ended, and
+
+    * writes the learning curve as it goes (an :class:`~components.runtime.episodes.EpisodeCurveLog`:
+      one metrics.csv row per episode index, once every run has finished it; ``curve=False`` skips it),
+    * records ``env_steps`` and ``episodes`` so far with :meth:`RunDir.record_progress`,
+    * once :meth:`watch` has named the modules to keep, saves them (their ``state_dict``) and the episode
+      statistics to ``checkpoint`` every ``every_s`` seconds and when the run stops early (Ctrl-C,
+      SIGTERM, an error). Call :meth:`save` at the end for the final checkpoint.
+
+    Args:
+        run_dir: the run's folder.
+        env_steps_per_step: env steps one batched step counts (runs x action repeat).
+        curve: whether to log the learning curve rows.
+        env_steps_before, episodes_before: progress of earlier parts of the same run (added).
+        checkpoint: file name of the checkpoint in the run folder.
+        every_s: seconds between checkpoints.
+    """
+
+    def __init__(self, run_dir, *, env_steps_per_step: int = 1, curve: bool = True, env_steps_before: int = 0,
+                 episodes_before: int = 0, checkpoint: str = "checkpoint.pt", every_s: float = CHECKPOINT_EVERY_S):
+        self.run_dir = run_dir
+        self.env_steps_per_step = int(env_steps_per_step)
+        self.curve = EpisodeCurveLog(run_dir.log) if curve else None
+        self.env_steps_before, self.episodes_before = int(env_steps_before), int(episodes_before)
+        self.checkpoint, self.every_s = checkpoint, every_s
+        self.stats: EpisodeStats | None = None
+        self.modules: dict = {}
+
+    def watch(self, **modules) -> "OnlineProgress":
+        """Name the modules a checkpoint holds (``q=q_table``); from now on they are kept. Returns self."""
+        if not self.modules:
+            self.run_dir.keep(self.save, every_s=self.every_s)
+        self.modules.update(modules)
+        return self
+
+    def __call__(self, stats: EpisodeStats) -> None:
+        self.stats = stats
+        if self.curve is not None:
+            self.curve.update(stats)
+        self.run_dir.record_progress(**self.progress())
+
+    def progress(self) -> dict:
+        """``env_steps`` and ``episodes`` so far, earlier parts included."""
+        steps, episodes = (self.stats.steps, self.stats.total_episodes) if self.stats is not None else (0, 0)
+        return {"env_steps": self.env_steps_before + steps * self.env_steps_per_step,
+                "episodes": self.episodes_before + episodes}
+
+    def save(self) -> dict:
+        """Write the checkpoint now (the watched modules and the episode statistics); returns the progress."""
+        state = {name: module.state_dict() for name, module in self.modules.items()}
+        if self.stats is not None:
+            state["episode_stats"] = self.stats.state_dict()
+        self.run_dir.save_checkpoint(state, self.checkpoint)
+        return self.progress()
 
 
 def reset_finished(env, root, done: torch.Tensor):
@@ -49,7 +115,7 @@ def reset_finished(env, root, done: torch.Tensor):
 
 def run_online_control(env, value_network, actor, loss_module, optimizer, *, episodes: int, n_steps: int = 1,
                        progress=None, max_steps: int | None = None, after_update=None,
-                       choose_next_first: bool | None = None) -> EpisodeStats:
+                       choose_next_first: bool | None = None, on_episode_end=None) -> EpisodeStats:
     """Run online TD control until every run has finished ``episodes`` episodes.
 
     Args:
@@ -69,6 +135,8 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
             apply eligibility traces instead of the plain gradient step.
         choose_next_first: choose ``A'`` before the update (default: ``loss_module.needs_next_action``,
             i.e. for SARSA). Watkins's Q(λ) also needs it first, to know whether ``A'`` is greedy.
+        on_episode_end: optional ``on_episode_end(stats)`` called after every step in which an episode
+            ended, e.g. an :class:`OnlineProgress` that writes the curve and checkpoints as the run goes.
 
     Returns:
         the :class:`~components.runtime.episodes.EpisodeStats` of all runs.
@@ -81,12 +149,12 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
 
     with single_thread():
         _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, choose_first, progress,
-              max_steps, after_update)
+              max_steps, after_update, on_episode_end)
     return stats
 
 
 def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, choose_first, progress,
-          max_steps, after_update) -> None:
+          max_steps, after_update, on_episode_end) -> None:
     n_runs = env.batch_size[0]
     td = env.reset()
     with torch.no_grad():
@@ -121,6 +189,8 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
         stats.update(next_td.get("reward"), done)
         actor.step()
         actor.episode_done(done)
+        if on_episode_end is not None and done.any():
+            on_episode_end(stats)
 
         # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
         root = next_td.exclude("reward").clone()
