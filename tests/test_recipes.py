@@ -129,3 +129,46 @@ def test_td_control_flags_are_checked(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         run_recipe("sarsa_lambda", ["--engine", "fused", "--out", str(tmp_path / "x")])
     assert exit_info.value.code == 2 and "--engine must be composed" in capsys.readouterr().err
+
+
+# --- runs that stop early report the progress they made and keep their work ------------------------
+
+
+def _fail(*args, **kwargs):
+    raise RuntimeError("failed after training")
+
+
+@pytest.mark.parametrize("recipe, module, flags, episodes", [
+    ("sarsa", "recipes.sarsa", ["--episodes", "6", "--runs", "2"], 12),
+    ("sarsa_lambda", "recipes.sarsa_lambda", ["--episodes", "6", "--runs", "2"], 12),
+    ("mc_control", "recipes.mc_control", ["--episodes", "200", "--runs", "2", "--envs-per-run", "50",
+                                          "--evaluations", "4"], 400),
+])
+def test_a_run_that_fails_after_training_reports_its_progress_and_keeps_its_tables(
+        recipe, module, flags, episodes, tmp_path, monkeypatch):
+    """The summary of a failed run says how far it got (it said env_steps 0, episodes 0), the curve rows
+    are in metrics.csv and the tables in the checkpoint."""
+    import importlib
+
+    import torch
+
+    loaded = importlib.import_module(module)
+    monkeypatch.setattr(loaded, "report_control" if recipe != "mc_control" else "report_solution", _fail)
+    with pytest.raises(RuntimeError, match="failed after training"):
+        run_recipe(recipe, [*flags, "--out", str(tmp_path / "run"), "--no-progress"])
+    summary, _, rows = read_outputs(tmp_path / "run")
+    assert summary["status"] == "failed" and summary["episodes"] == episodes and summary["env_steps"] > 0
+    assert len(rows) >= 4
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["q"]["table"].shape[0] == 2
+
+
+def test_a_prediction_run_that_fails_reports_its_progress(tmp_path, monkeypatch):
+    import recipes.mc_prediction as mc_prediction
+
+    monkeypatch.setattr(mc_prediction, "plot_curves", _fail)
+    with pytest.raises(RuntimeError):
+        run_recipe("mc_prediction", ["--episodes", "5", "--runs", "3", "--out", str(tmp_path / "run"), "--no-progress"])
+    summary, _, rows = read_outputs(tmp_path / "run")
+    assert summary["status"] == "failed" and summary["episodes"] == 15 and summary["env_steps"] >= 15
+    assert len(rows) == 5

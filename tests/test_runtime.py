@@ -553,6 +553,30 @@ def test_episode_stats_records_each_runs_episodes_in_order():
     assert stats.completed_returns().shape == (2, 2)
 
 
+def test_episode_curve_log_written_as_it_goes_equals_the_curve_written_at_the_end():
+    """Rows appear as soon as every run has finished an episode index; the rows are those of one call at the end."""
+    from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
+
+    generator = torch.Generator().manual_seed(0)
+    stats = EpisodeStats(3, 8)
+    as_they_go, rows_after_each_step = [], []
+    curve = EpisodeCurveLog(lambda **row: as_they_go.append(row))
+    for _ in range(60):
+        stats.update(torch.rand(3, generator=generator), torch.rand(3, generator=generator) < 0.3)
+        curve.update(stats)
+        rows_after_each_step.append(len(as_they_go))
+        assert len(as_they_go) == int(stats.finished.min().clamp_max(8))
+    at_the_end = []
+    EpisodeCurveLog(lambda **row: at_the_end.append(row)).update(stats)
+    assert [row["episode"] for row in as_they_go] == list(range(1, 9))
+    assert rows_after_each_step[0] < 8  # written along the way, not all at once at the end
+    for mine, theirs in zip(as_they_go, at_the_end, strict=True):
+        assert mine.keys() == theirs.keys()
+        assert all(mine[key] == pytest.approx(theirs[key], rel=1e-12) for key in mine)
+    steps = stats.lengths.cumsum(1).double().mean(0)
+    assert [row["mean_time_steps"] for row in as_they_go] == pytest.approx(steps.tolist())
+
+
 def test_standard_error_matches_the_plot_band_definition():
     from components.runtime import standard_error
 
