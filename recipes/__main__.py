@@ -67,13 +67,13 @@ def _error_line(name: str, error: Exception, run_path, debug: bool = False) -> s
     A ``ValueError`` (bad input, :class:`~components.runtime.NonFiniteError`, a bad ``--out``) is shown
     by its message, any other error with its type name first.
     """
-    from components.runtime.checks import NonFiniteError  # loaded already: the recipe got this far
-
+    checks = sys.modules.get("components.runtime.checks")  # loaded if the recipe got as far as training
+    non_finite = checks is not None and isinstance(error, checks.NonFiniteError)
     what = str(error) or type(error).__name__
     if not isinstance(error, ValueError):
         what = f"{type(error).__name__}: {what}"
     where = f" (run folder {run_path})" if run_path is not None else ""
-    todo = "; try a smaller step size or check the inputs" if isinstance(error, NonFiniteError) else ""
+    todo = "; try a smaller step size or check the inputs" if non_finite else ""
     hint = "" if debug else f" ({DEBUG_FLAG} shows the traceback)"
     line = f"python -m recipes {name}: error: {what}{where}{todo}{hint}"
     return " ".join(line.split())  # one line, whatever the message held
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the recipe command line on ``argv`` (default ``sys.argv[1:]``); return the exit code.
 
     Exit codes: 0 success (also after ``--help``), 1 an error during the run (one line on stderr;
-    ``--debug`` or ``RLKIT_DEBUG=1`` re-raises it with its traceback), 2 unknown recipe or bad flags,
+    ``--debug`` or ``RLKIT_DEBUG=1`` prints its traceback first), 2 unknown recipe or bad flags,
     130 stopped with Ctrl-C, 143 stopped with SIGTERM (the run's summary.json then says
     ``"interrupted"`` / ``"terminated"``).
     """
@@ -114,10 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit:  # from the recipe's flag parser: --help (0) or a bad flag (2)
         return _exit_code(exit)
     except KeyboardInterrupt as stop:
-        from components.runtime.rundir import RunTerminated  # imported: only a started recipe gets here
-
+        rundir = sys.modules.get("components.runtime.rundir")  # (not imported yet: stopped while loading)
+        terminated = rundir is not None and isinstance(stop, rundir.RunTerminated)
         new_runs = _runs_created()[runs_before:]
-        terminated = isinstance(stop, RunTerminated)
         what = "terminated (SIGTERM)" if terminated else "interrupted (Ctrl-C)"
         if new_runs:
             where = f"; the work so far and summary.json (status {'terminated' if terminated else 'interrupted'}) are in {new_runs[-1]}"

@@ -155,11 +155,24 @@ def _json_text(obj) -> str:
     return json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n"
 
 
+def _umask() -> int:
+    """The process's umask: read from /proc on Linux; elsewhere set and put back (which a thread creating a
+    file at that very moment could notice, hence /proc first)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
+
+
 def _new_file_mode() -> int:
     """The permissions ``open()`` gives a new file: ``0o666`` minus the process's umask."""
-    umask = os.umask(0)  # the only portable way to read the umask is to set it (and put it back)
-    os.umask(umask)
-    return 0o666 & ~umask
+    return 0o666 & ~_umask()
 
 
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
