@@ -181,12 +181,14 @@ def main(argv: list[str] | None = None) -> dict:
     def log_points(upto: int):
         """Metrics: one row per point of the curves (means over runs), for the points before ``upto``."""
         nonlocal logged
+        if upto <= logged:
+            return
         returns = (return_sum / return_count.clamp_min(1)).float()
         for j in range(logged, upto):
             run.log(episodes=points[j].item(), policy_agreement=curve_all[:, j].mean().item(),
                     policy_agreement_clear=curve_clear[:, j].mean().item(), mean_return=returns[:, j].mean().item(),
                     mean_return_se=standard_error(returns[:, j]))
-        logged = max(logged, upto)
+        logged = upto
 
     def save_tables():
         run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})

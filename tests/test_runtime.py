@@ -303,6 +303,17 @@ def test_keep_saves_partial_work_at_intervals_and_on_an_early_stop(tmp_path, mon
         run.keep(lambda: None, every_s=0)
 
 
+def test_a_nan_stop_keeps_the_last_good_checkpoint(tmp_path):
+    """After a NonFiniteError the kept functions are not called: they would save tables holding the NaN."""
+    calls = []
+    with pytest.raises(NonFiniteError):
+        with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:
+            run.keep(lambda: calls.append("saved"))
+            check_finite(3, loss=float("nan"))
+    assert calls == []
+    assert read_json(run.path / "summary.json")["status"] == "failed"
+
+
 def test_a_failing_partial_save_does_not_hide_the_runs_own_error(tmp_path, capsys):
     with pytest.raises(RuntimeError, match="boom"):
         with RunDir.create("fake", SweepConfig(out=tmp_path / "run")) as run:

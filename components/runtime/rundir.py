@@ -62,6 +62,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .checks import NonFiniteError
 from .plots import use_agg_backend
 
 __all__ = ["RunDir", "RunFolderError", "RunTerminated", "Timer", "to_jsonable", "RUNS_ROOT"]
@@ -265,8 +266,9 @@ class RunDir:
         path: the folder.
         recipe: the recipe name.
         config: the config the run was created with.
-        results: a dict the recipe may fill as it goes (``run.results["best_return"] = ...``).
-            If the run crashes or is interrupted, these are what ``summary.json`` reports.
+        results: a dict the recipe may fill as it goes (``run.results["best_return"] = ...``, or
+            :meth:`record_progress`). If the run crashes or is interrupted, these are what
+            ``summary.json`` reports.
         timer: wall clock started by :meth:`create`.
     """
 
@@ -350,8 +352,9 @@ class RunDir:
         * ``KeyboardInterrupt`` (Ctrl-C): status ``"interrupted"``,
         * any other exception: status ``"failed"``.
 
-        After an exception, the functions given to :meth:`keep` save the partial work first, and
-        ``error`` holds ``"TypeName: message"``.
+        After an exception, the functions given to :meth:`keep` save the partial work first (except
+        after a :class:`~components.runtime.NonFiniteError`: what they would save holds the NaN, and the
+        last good checkpoint must stay), and ``error`` holds ``"TypeName: message"``.
         """
         try:
             if exc_type is None:
@@ -366,7 +369,8 @@ class RunDir:
                 else:
                     status = "failed"
                 error = f"{exc_type.__name__}: {exc}" if str(exc) else exc_type.__name__
-                self._save_kept(final=True)
+                if not issubclass(exc_type, NonFiniteError):  # NaN tables must not replace the last good checkpoint
+                    self._save_kept(final=True)
                 try:
                     self._write_summary_file(status, self.results, error=error)
                 except Exception as summary_error:  # never hide the original exception
@@ -447,7 +451,8 @@ class RunDir:
         ``save()`` writes what the run has so far (metrics rows, a table, a checkpoint); it may return
         a dict of results to merge into :attr:`results`. It is called
 
-        * once when the run ends with an exception (Ctrl-C, SIGTERM, an error), before summary.json,
+        * once when the run ends with an exception (Ctrl-C, SIGTERM, an error other than
+          :class:`~components.runtime.NonFiniteError`), before summary.json,
         * from :meth:`record_progress` when ``every_s`` seconds have passed since its last call
           (``None``: only on an early stop).
 
