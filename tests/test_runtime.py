@@ -239,6 +239,7 @@ def test_json_files_never_hold_nan_or_infinity(tmp_path):
     assert summary["final_return"] is None and summary["best"] is None and summary["worst"] is None
     assert summary["curve"] == [1.0, None] and summary["value"] is None and summary["nested"] == {"x": [None]}
     assert to_jsonable({"a": float("nan")}) == {"a": None}
+    assert type(to_jsonable(np.float64(1.5))) is float
 
 
 @pytest.mark.parametrize("out, message", [
@@ -260,8 +261,12 @@ def test_sigterm_stops_the_run_like_ctrl_c_and_the_summary_says_terminated(tmp_p
     import os
     import signal
 
+    import threading
+
     from components.runtime.rundir import RunTerminated
 
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be installed in the main thread")  # (the signal would kill pytest)
     before = signal.getsignal(signal.SIGTERM)
     saved = []
     with pytest.raises(RunTerminated):

@@ -111,8 +111,8 @@ def to_jsonable(obj):
     Raises:
         TypeError: for a type it does not know, naming the type.
     """
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
+    if isinstance(obj, float):  # (np.float64 too: it subclasses float)
+        return float(obj) if math.isfinite(obj) else None
     if obj is None or isinstance(obj, (bool, int, str)):
         return obj
     if isinstance(obj, torch.Tensor):
