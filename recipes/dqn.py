@@ -56,7 +56,7 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
-from components.runtime import BaseConfig, RunDir, check_counts, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime import BaseConfig, RunDir, RunTerminated, check_counts, check_finite, parse_config, plot_curves, seed_everything
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
@@ -398,9 +398,10 @@ def _train(config: Config) -> dict:
                     save("periodic")
                     state["next_checkpoint"] += config.checkpoint_every
             save("finished")
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (RunTerminated)
             save("interrupted")
-            print(f"\ninterrupted: checkpoint saved in {run.path}; continue with --resume {run.path}")
+            how = "terminated (SIGTERM)" if isinstance(stop, RunTerminated) else "interrupted"
+            print(f"\n{how}: checkpoint saved in {run.path}; continue with --resume {run.path}")
             raise
         finally:
             collector.shutdown()

@@ -30,7 +30,6 @@ dm-control action repeat 4, optimistic Q and tilings over single dimensions and 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import torch
 from tensordict.nn import TensorDictSequential

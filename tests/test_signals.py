@@ -67,11 +67,6 @@ def stop(process: subprocess.Popen, signum) -> tuple[int, str]:
     return process.returncode, err
 
 
-def has_checkpoint(folder: pathlib.Path) -> bool:
-    """Today's checkpoint.pt, or a checkpoint folder (a layout the checkpoint rewrite may bring)."""
-    return (folder / "checkpoint.pt").exists() or (folder / "checkpoint").is_dir()
-
-
 def last_line(err: str) -> str:
     return [line for line in err.splitlines() if line.strip()][-1]
 
@@ -90,8 +85,9 @@ def test_a_tabular_run_stopped_by_a_signal_keeps_its_curve_table_and_progress(tm
     assert summary["env_steps"] > 0 and summary["episodes"] >= 6  # the progress made, not 0
     rows = metrics_rows(out)
     assert len(rows) >= 3 and [int(row["episode"]) for row in rows] == list(range(1, len(rows) + 1))
-    assert has_checkpoint(out)  # the Q-tables as they were when the signal came
     import torch
+
+    # the Q-tables as they were when the signal came
 
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["q"]["table"].shape[0] == 2
@@ -109,4 +105,8 @@ def test_a_dqn_run_stopped_by_a_signal_saves_a_checkpoint_and_a_summary(tmp_path
     assert str(out) in last_line(err)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == STATUS[signum]
-    assert has_checkpoint(out)
+    assert summary["env_steps"] > 0 and summary["episodes"] >= 1  # the progress made, not 0
+    from components.runtime.checkpoint import open_checkpoint
+
+    checkpoint = open_checkpoint(out)  # complete and verified
+    assert checkpoint.manifest["reason"] == "interrupted" and checkpoint.manifest["agent_steps"] > 0

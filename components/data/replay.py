@@ -54,7 +54,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-from components.checks import check_count
+from components.checks import check_count, check_unit_interval
 
 __all__ = ["make_replay_buffer", "sample_batch", "sample_slices", "complete_returns_mask", "save_replay", "load_replay",
            "read_replay_meta", "REPLAY_FILES", "STORAGES", "TRAJECTORY_KEY"]
@@ -103,9 +103,7 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
         if batch_size % slice_len:
             raise ValueError(f"batch_size ({batch_size}) must be a multiple of slice_len ({slice_len}): a sample "
                              f"holds batch_size // slice_len whole slices")
-    for name, value in (("alpha", alpha), ("beta", beta)):
-        if not 0.0 <= float(value) <= 1.0:
-            raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
+    alpha, beta = check_unit_interval(alpha, "alpha"), check_unit_interval(beta, "beta")
     if storage not in STORAGES:
         raise ValueError(f"storage must be one of {', '.join(map(repr, STORAGES))}, got {storage!r}")
     if storage == "memory":

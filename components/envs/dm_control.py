@@ -71,9 +71,10 @@ step down (cheetah: 28 µs in a tight loop, 40-50 µs between TensorDict operati
 per-step API cannot reach the raw loop on the cheap tasks; batch collection should use ``rollout``
 or a batch of copies (``batch_size=[8]`` pays the per-step TensorDict work once for 8 env steps).
 
-Import order: import torch/tensordict (this package does) *before* dm_control. dm_control with
-``MUJOCO_GL=egl`` loads Mesa's LLVM; importing triton (which tensordict does through
-``torch._dynamo``) after that segfaults.
+Import order: import the kit (or tensordict / torchrl; torch alone is not enough) *before* dm_control.
+dm_control with ``MUJOCO_GL=egl`` loads Mesa's LLVM; importing triton (which tensordict does) after that
+segfaults, so ``components.envs`` refuses to load in that order with an ``ImportError`` that says so
+(``components/_import_guard.py``).
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ from .checks import NonFiniteError, check_finite
 from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, TabularTaskConfig, check_counts, parse_config
 from .loggers import LOGGERS, RunLogger, check_loggers
 from .plots import plot_curves, standard_error, use_agg_backend
-from .rundir import RUNS_ROOT, RunDir, Timer, to_jsonable
+from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
 from .seeding import seed_everything
 from .tables import format_table
 
@@ -51,6 +51,8 @@ __all__ = [
     "RunLogger",
     "RUNS_ROOT",
     "RunDir",
+    "RunFolderError",
+    "RunTerminated",
     "Timer",
     "check_counts",
     "check_finite",

@@ -7,6 +7,8 @@ import random
 import numpy as np
 import torch
 
+from components.checks import check_seed
+
 __all__ = ["seed_everything", "global_random_states", "restore_global_random_states"]
 
 
@@ -14,8 +16,9 @@ def seed_everything(seed: int) -> torch.Generator:
     """Seed Python's ``random``, NumPy's global generator and torch's global generator.
 
     Args:
-        seed: any Python int. NumPy only accepts ``0 <= seed < 2**32``, so it gets
-            ``seed % 2**32``.
+        seed: an int in ``[0, 2**63 - 1]`` (:func:`components.checks.check_seed`, the range every
+            recipe's ``--seed`` takes). NumPy's global generator only accepts ``0 <= seed < 2**32``,
+            so it gets ``seed % 2**32``.
 
     Returns:
         A fresh ``torch.Generator`` seeded with ``seed``. Pass it to the parts that draw random
@@ -24,6 +27,7 @@ def seed_everything(seed: int) -> torch.Generator:
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed must be an int, got {type(seed).__name__}: {seed!r}")
+    check_seed(seed, "seed")
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
