@@ -140,3 +140,52 @@ def test_math_renders_in_a_browser_without_network(math_site, tmp_path):
     _chromium(page, tmp_path, f"--screenshot={shot}", "--window-size=1000,700")
     assert shot.exists() and shot.stat().st_size > 5_000
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# Measures, once the page has loaded, whether each table's scrolling wrapper (furo puts every table
+# in one, and a table wider than the text column scrolls sideways inside it, its right columns
+# hidden) has to scroll, and how far the table reaches to the right of the window; the result is
+# written into the DOM so that ``--dump-dom`` carries it out.
+_MEASURE_TABLES = """
+<script>
+window.addEventListener("load", () => {
+  const article = document.querySelector("article") || document.body;
+  const rows = [...article.querySelectorAll("table")].map((table) => {
+    const box = table.parentElement;
+    return {right: table.getBoundingClientRect().right, window: document.documentElement.clientWidth,
+            scroll: box.scrollWidth, client: box.clientWidth, wrapper: box.className};
+  });
+  document.body.setAttribute("data-tables", JSON.stringify(rows));
+});
+</script>
+"""
+
+
+@pytest.mark.skipif(importlib.util.find_spec("furo") is None, reason="needs the furo theme (docs extra)")
+def test_landing_page_table_fits_a_1400_pixel_window(tmp_path):
+    """docs/index.rst built alone with the docs' theme: no table scrolls sideways at 1400 px.
+
+    Only the landing page is built (in seconds), so its references to other pages stay unresolved;
+    they render as the same code literals or words, which is what decides the width.
+    """
+    import json
+
+    conf = "html_theme = 'furo'\nextensions = ['sphinx.ext.mathjax']\nproject = 'fit-check'\n"
+    out = tmp_path / "html"
+    index = (DOCS_DIR / "index.rst").read_text(encoding="utf-8")
+    _build(tmp_path / "src", out, conf, {"index": index}, warnings_are_errors=False)
+    page = out / "index.html"
+    text = page.read_text(encoding="utf-8")
+    assert "<table" in text
+    measured = out / "index_measured.html"
+    measured.write_text(text.replace("</body>", _MEASURE_TABLES + "</body>"), encoding="utf-8")
+
+    dom = _chromium(measured, tmp_path, "--window-size=1400,1000", "--dump-dom")
+    found = re.search(r'data-tables="([^"]*)"', dom)
+    assert found, "the measuring script did not run"
+    tables = json.loads(html.unescape(found.group(1)))
+    assert tables, "no table measured"
+    for table in tables:
+        assert "table-wrapper" in table["wrapper"], table  # furo's wrapper: what the check is about
+        assert table["scroll"] <= table["client"] + 1, f"table scrolls sideways: {table}"
+        assert table["right"] <= table["window"], f"table reaches past the window: {table}"
