@@ -3,7 +3,8 @@
 A tiny Sphinx project is built in a temporary folder with the kit's own math settings (the ones
 ``docs/conf.py`` uses, from ``docs/_math_config.py``), then opened in headless Chromium with every
 host name unresolvable, so that a page that needed a CDN would show raw LaTeX. Skipped where
-Chromium (Debian's ``chromium``) or Sphinx is not installed; .ci/run installs both.
+Chromium (Debian's ``chromium``) or Sphinx is not installed (all but the first test); .ci/run
+installs both.
 """
 
 from __future__ import annotations
@@ -21,10 +22,18 @@ import pytest
 DOCS_DIR = Path(__file__).resolve().parent.parent / "docs"
 CHROMIUM = shutil.which("chromium")
 
-pytestmark = [
+_BROWSER_MARKS = (
     pytest.mark.skipif(CHROMIUM is None, reason="needs headless Chromium (apt-get install chromium)"),
     pytest.mark.skipif(importlib.util.find_spec("sphinx") is None, reason="needs the docs extra (Sphinx)"),
-]
+)
+
+
+def _needs_browser(test):
+    """Skip ``test`` where headless Chromium or Sphinx is missing."""
+    for mark in _BROWSER_MARKS:
+        test = mark(test)
+    return test
+
 
 PAGE = r"""
 Math page
@@ -109,6 +118,7 @@ def test_math_settings_are_the_ones_conf_py_uses():
     assert "sphinx.ext.mathjax" in _math_config().MATH_EXTENSIONS
 
 
+@_needs_browser
 def test_built_page_loads_mathjax_from_the_site_itself(math_site):
     page = (math_site / "index.html").read_text(encoding="utf-8")
     scripts = re.findall(r"<script\b[^>]*\bsrc=\"([^\"]+)\"", page)
@@ -125,6 +135,7 @@ def test_built_page_loads_mathjax_from_the_site_itself(math_site):
     assert r"\(\hat T(s, a, s')\)" in html.unescape(page)
 
 
+@_needs_browser
 def test_math_renders_in_a_browser_without_network(math_site, tmp_path):
     page = math_site / "index.html"
     dom = _chromium(page, tmp_path, "--dump-dom")
@@ -161,6 +172,7 @@ window.addEventListener("load", () => {
 """
 
 
+@_needs_browser
 @pytest.mark.skipif(importlib.util.find_spec("furo") is None, reason="needs the furo theme (docs extra)")
 def test_landing_page_table_fits_a_1400_pixel_window(tmp_path):
     """docs/index.rst built alone with the docs' theme: no table scrolls sideways at 1400 px.
