@@ -1,0 +1,81 @@
+"""The README's "Compose an agent" snippet runs, learns, and is the code the docs' landing page shows."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+INDEX = ROOT / "docs" / "index.rst"
+MARKER = "# Q-learning on cliff walking, composed from the kit's parts"  # the snippet's first line
+
+
+def compose_snippet(text: str) -> str:
+    """The python code block under the README's "## Compose an agent" heading (up to the next heading)."""
+    match = re.search(r"^## Compose an agent\n(.*?)(?=^## )", text, flags=re.S | re.M)
+    assert match, 'README.md has no "## Compose an agent" section'
+    block = re.search(r"^```python\n(.*?)^```$", match.group(1), flags=re.S | re.M)
+    assert block, 'the "Compose an agent" section has no ```python block'
+    return block.group(1)
+
+
+def literalinclude_of_readme(index: str, readme: str) -> str:
+    """What docs/index.rst's ``literalinclude`` of ../README.md shows, filtered as Sphinx does: from the
+    first line holding ``start-at`` up to the first line after it holding ``end-before``."""
+    match = re.search(r"^\.\. literalinclude:: \.\./README\.md\n((?:[ \t]+:.*\n)+)", index, flags=re.M)
+    assert match, "docs/index.rst does not literalinclude ../README.md"
+    options = dict(re.findall(r"^[ \t]+:([\w-]+):[ \t]*(.*)$", match.group(1), flags=re.M))
+    lines = readme.splitlines(keepends=True)
+    start = next(i for i, line in enumerate(lines) if options["start-at"] in line)
+    lines = lines[start:]
+    end = next(i for i, line in enumerate(lines) if options["end-before"] in line)
+    return "".join(lines[:end])
+
+
+def test_landing_page_shows_the_readme_snippet():
+    readme = README.read_text(encoding="utf-8")
+    index = INDEX.read_text(encoding="utf-8")
+    assert "Compose an agent" in index
+    assert compose_snippet(readme).startswith(MARKER)
+    assert literalinclude_of_readme(index, readme) == compose_snippet(readme)
+
+
+def test_readme_links_the_design_page_not_a_missing_file():
+    readme = README.read_text(encoding="utf-8")
+    assert "DESIGN.md" not in readme
+    assert "docs/design.rst" in readme and (ROOT / "docs" / "design.rst").is_file()
+    assert "   design\n" in INDEX.read_text(encoding="utf-8")  # in the toctree
+
+
+@pytest.mark.slow
+def test_compose_an_agent_snippet_learns_the_optimal_path(tmp_path, monkeypatch, capsys):
+    """Runs the snippet as written; its greedy policies must reach the goal by the shortest path.
+
+    The optimum is computed from the task's model by value iteration (-13 on cliff walking: 13 steps
+    of -1); every other policy scores below it, and one that never reaches the goal scores far below.
+    """
+    from components.envs import make_env
+    from components.planning import value_iteration
+
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": "__readme__"}
+    exec(compile(compose_snippet(README.read_text(encoding="utf-8")), "README.md:compose-an-agent", "exec"), namespace)
+    printed = capsys.readouterr().out
+
+    env = make_env("cliff-walking")
+    optimum = (env.initial * value_iteration(env.model).values).sum().item()
+    assert optimum == pytest.approx(-13.0)
+    greedy = namespace["greedy"]
+    assert greedy.shape == (4,)
+    assert greedy.tolist() == pytest.approx([optimum] * 4)
+    assert f"greedy policy's return, per run: {greedy.tolist()}" in printed
+    # While exploring with ε = 0.1 the agents fall off now and then, but they finish far better than a
+    # walk that has not learned; each exploring episode is at best the optimum.
+    exploring = namespace["stats"].returns[:, -20:].mean().item()
+    assert -100.0 < exploring <= optimum
+    assert "mean return of the last 20 episodes, exploring:" in printed
+    assert "greedy policy:" in printed and "→" in printed and "G" in printed  # run 0's policy as arrows
+    assert list(tmp_path.iterdir()) == []  # the snippet writes no files
