@@ -1,8 +1,7 @@
 """rl-lecture-kit components: reusable TorchRL/TensorDict parts for the lecture algorithms.
 
-Sub-packages (see DESIGN.md):
-
-* :mod:`components.envs` -- finite MDPs that carry their model, built-in lecture tasks, grid drawing.
-* :mod:`components.planning` -- dynamic programming on a known or estimated model.
-* :mod:`components.runtime` -- what every recipe shares: CLI, output folder, metrics, progress bars.
+Sub-packages, in the order imports go (docs/design.rst, "How the kit is built", explains the layout):
+:mod:`components.functional` -> :mod:`components.modules` -> :mod:`components.objectives` ->
+:mod:`components.runtime`, with :mod:`components.envs`, :mod:`components.planning` and
+:mod:`components.data` beside them; argument checks live in :mod:`components.checks`.
 """

@@ -1,4 +1,4 @@
-"""Data containers for batched runs: online n-step windows and per-run episode buffers.
+"""Data for batched runs: n-step windows, per-run episode buffers, and experience replay on torchrl.data.
 
 * :class:`NStepWindow` -- the last n transitions of every run, for online n-step updates.
 * :class:`EpisodeBuffer` -- each run's current episode; finished episodes come out padded with a mask.

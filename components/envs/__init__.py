@@ -1,4 +1,4 @@
-"""Environments: finite MDPs that carry their model, the lectures' built-in tasks, grid worlds.
+"""Environments: finite MDPs that carry their model, the lectures' tasks, mountain car, gymnasium, dm-control, features.
 
 * :class:`FiniteModel` -- the tensors ``P[s, a, s']``, ``R[s, a, s']``, terminal mask, start distribution, γ.
 * :class:`FiniteMDP` -- a batched TorchRL environment sampling from a model.

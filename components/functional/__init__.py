@@ -1,4 +1,4 @@
-"""The math of the lectures as plain tensor functions: returns, TD targets, eligibility traces.
+"""The lectures' math as plain tensor functions: returns, TD targets, traces, importance sampling, off-policy targets.
 
 No TensorDict and no ``nn.Module`` here: every function takes and returns ``torch`` tensors, and each is
 tested against a slow, obvious Python loop (``tests/test_functional.py``). The modules and losses of

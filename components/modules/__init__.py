@@ -1,4 +1,4 @@
-"""TensorDict modules: tabular value heads, the ε-greedy actor and its exploration schedules.
+"""TensorDict modules: Q/V tables, linear heads, Q-networks, the ε-greedy actor and its schedules, target policies.
 
 * :class:`QTable` / :class:`VTable` -- lookup tables ``Q(s, a)`` / ``V(s)`` as ``nn.Parameter`` s, one per
   independent run (``batch_shape=[n_runs]``), writing TorchRL's ``action_value`` / ``state_value``.

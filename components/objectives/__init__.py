@@ -1,5 +1,6 @@
-"""Losses and updaters: TorchRL ``LossModule`` subclasses that read TensorDict keys and call
-:mod:`components.functional` for the math.
+"""Losses and updaters: prediction, MC and TD control, eligibility traces, off-policy MC and TD(λ), deep Q-learning.
+
+TorchRL ``LossModule`` subclasses that read TensorDict keys and call :mod:`components.functional` for the math.
 
 Every loss is the squared error ``½ (target − estimate)²`` of one lecture's update rule, so one SGD
 step with step size α is that rule, for tables, linear features and networks alike. Backward-view

@@ -1,4 +1,4 @@
-"""Dynamic programming on a known or estimated finite model.
+"""Dynamic programming on a known finite model, or on one estimated from experience (model-based learning).
 
 * :mod:`components.planning.dp` -- Bellman backups, policy evaluation, policy iteration, value
   iteration, Q-value iteration and policy extraction (Sutton & Barto, 2nd ed., chapter 4; lecture

@@ -1,4 +1,4 @@
-"""What every recipe shares: config -> CLI, seeding, the output folder, metrics, plots, checks.
+"""What every recipe shares: config -> CLI, run folder, metrics, loggers, plots, checkpoints, the loops, collectors.
 
 A recipe's ``main`` reads, top to bottom::
 
