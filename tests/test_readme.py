@@ -79,3 +79,40 @@ def test_compose_an_agent_snippet_learns_the_optimal_path(tmp_path, monkeypatch,
     assert "mean return of the last 20 episodes, exploring:" in printed
     assert "greedy policy:" in printed and "→" in printed and "G" in printed  # run 0's policy as arrows
     assert list(tmp_path.iterdir()) == []  # the snippet writes no files
+
+
+# --- the pages the README points to -------------------------------------------------------------------
+
+
+def test_install_page_installs_cpu_only_torch_with_the_kits_pin():
+    """docs/install.rst's CPU-only command asks for the torch release pyproject.toml pins."""
+    import tomllib
+
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["dependencies"]
+    torch_pin = next(d for d in dependencies if re.match(r"torch\b(?!rl)", d))
+    install = (ROOT / "docs" / "install.rst").read_text(encoding="utf-8")
+    assert f'pip install "{torch_pin}" --index-url https://download.pytorch.org/whl/cpu' in install
+    assert "triton" in install and "FusedTabularControl" in install
+
+
+def test_benchmarks_page_states_results_not_their_history():
+    text = (ROOT / "docs" / "benchmarks.rst").read_text(encoding="utf-8")
+    assert not re.search(r"previous (version|table|page)|used to|no longer", text, flags=re.I)
+    assert "python benchmarks/tabular_q_learning.py" in text  # the command
+    assert "2 cores" in text  # the machine
+
+
+@pytest.mark.parametrize("package, words", [
+    ("data", ["replay"]),
+    ("modules", ["tables", "linear heads", "Q-networks", "ε-greedy"]),
+    ("objectives", ["traces", "off-policy", "deep Q-learning"]),
+    ("runtime", ["checkpoints", "loggers", "loops"]),
+    ("envs", ["finite MDPs", "dm-control", "gymnasium"]),
+])
+def test_package_summary_names_what_the_package_holds(package, words):
+    """The first line of each package's docstring is its summary in the API index (docs/api.rst)."""
+    import importlib
+
+    summary = importlib.import_module(f"components.{package}").__doc__.strip().splitlines()[0]
+    for word in words:
+        assert word in summary, f"components.{package}: {word!r} not in {summary!r}"
