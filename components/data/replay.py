@@ -38,6 +38,7 @@ flat output to ``[slices, L]`` itself.
 from __future__ import annotations
 
 import json
+import logging
 import pathlib
 
 import torch
@@ -61,6 +62,29 @@ __all__ = ["make_replay_buffer", "sample_batch", "sample_slices", "complete_retu
 
 STORAGES = ("memory", "memmap")
 TRAJECTORY_KEY: NestedKey = ("collector", "traj_ids")
+
+
+class _DropStorageInitMessage(logging.Filter):
+    """Drops TorchRL's "Initialized LazyTensorStorage with ... shape" INFO record (and the memmap one).
+
+    TorchRL logs it at the first write into a lazy storage, on stdout and in colour, so it lands in the
+    middle of a recipe's progress bar. Only this record is dropped: TorchRL's other messages still show.
+    """
+
+    PREFIXES = ("Initialized LazyTensorStorage", "Initialized LazyMemmapStorage")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(self.PREFIXES)
+
+
+def _quiet_storage_init() -> None:
+    """Installs :class:`_DropStorageInitMessage` on the ``torchrl`` logger once (the kit's buffers are all built here)."""
+    torchrl_logger = logging.getLogger("torchrl")
+    if not any(isinstance(f, _DropStorageInitMessage) for f in torchrl_logger.filters):
+        torchrl_logger.addFilter(_DropStorageInitMessage())
+
+
+_quiet_storage_init()
 
 
 def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None = None, prioritized: bool = False,

@@ -135,6 +135,7 @@ print(f"{solution.sweeps} sweeps, converged: {solution.converged}")
 trajectory = greedy_trajectory(env, solution.policy)
 env.render(values=solution.values, policy=solution.policy, trajectory=trajectory,
            title="value iteration on the 4x3 grid")
+plt.show()
 
 # %%
 # Notice the bottom-right cell: its best move is *left*, the long way round, rather than up past

@@ -228,6 +228,7 @@ print("greedy action optimal in", ", ".join(f"{x:.1%}" for x in agreement(glie_q
 
 env.render(values=glie_q[0].max(-1).values, policy=glie_q[0].argmax(-1),
            title="GLIE Monte-Carlo control, ε = 1/k, 300 000 episodes")
+plt.show()
 
 # %%
 # The values look right, the policy is ragged, especially with a usable ace. The reason is in
@@ -263,6 +264,7 @@ sv_q, sv_curve = monte_carlo_control(1_000_000, exploration="per-state")
 print("greedy action optimal in", ", ".join(f"{x:.1%}" for x in agreement(sv_q).tolist()), "of the clear-cut states")
 env.render(values=sv_q[0].max(-1).values, policy=sv_q[0].argmax(-1),
            title="GLIE Monte-Carlo control, ε(s) = 100/(100 + N(s)), 10⁶ episodes")
+plt.show()
 
 # %%
 # Much closer to the book. What it still gets wrong is where the two actions are worth nearly the
@@ -285,11 +287,13 @@ es_q, es_curve = monte_carlo_control(1_000_000, n_runs=2, n_games=2000, explorat
 print("greedy action optimal in", ", ".join(f"{x:.1%}" for x in agreement(es_q).tolist()), "of the clear-cut states")
 env.render(values=es_q[0].max(-1).values, policy=es_q[0].argmax(-1),
            title="Monte-Carlo ES, 1 000 000 episodes")
+plt.show()
 
 # %%
 # And the exact answer, by value iteration on the model the agent never saw:
 
 env.render(values=optimal.values, policy=optimal.policy, title="optimal policy and v* (value iteration)")
+plt.show()
 
 # %%
 # The agent of Monte-Carlo ES found the book's policy: with a usable ace, stick on 19 to 21, and on 18

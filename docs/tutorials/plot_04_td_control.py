@@ -29,6 +29,7 @@ parts, runs SARSA on the windy gridworld and compares all three on cliff walking
 # and lets ``torch.optim.SGD(lr=α)`` take the step. The same loss will later train linear and deep
 # Q-functions. Here is one update, checked against the formula by hand:
 
+import matplotlib.pyplot as plt
 import torch
 from tensordict import TensorDict
 
@@ -95,6 +96,7 @@ time_steps = stats.lengths.cumsum(1).double()
 print(f"episodes completed in the first 8000 steps: {(time_steps <= 8000).sum(1).double().mean():.1f} "
       f"(mean of {config.runs} runs; the book's single run: about 170)")
 episodes_vs_steps(time_steps, "SARSA", "windy gridworld")
+plt.show()
 
 # %%
 # Our runs complete about 160 episodes in 8000 steps on average. The count varies from run to run
@@ -109,6 +111,7 @@ single = make_env("windy-gridworld")
 values, policy = q_table.values[0].max(-1)
 single.render(values=values, policy=policy, trajectory=greedy_trajectory(single, policy),
               title="SARSA (one run): greedy policy after 170 episodes")
+plt.show()
 
 # %%
 # Cliff walking: on-policy versus off-policy
@@ -134,6 +137,7 @@ for target in ("sarsa", "q_learning", "expected_sarsa"):
 fig = plot_curves(None, {t: smooth(c) for t, c in curves.items()}, "episode",
                   "sum of rewards during episode", "cliff walking, ε = 0.1, α = 0.5 (5 runs, smoothed)")
 fig.axes[0].set_ylim(-100, 0)
+plt.show()
 
 # %%
 # The book reads about -25 per episode for SARSA and about -50 for Q-learning. With more runs
@@ -175,6 +179,7 @@ print(f"Q-learning, 1000 runs: {last.mean():.1f} ± {last.std() / len(last) ** 0
       f"episodes (per-run spread {last.std():.1f})")
 plot_curves(None, {"Q-learning": stats.returns}, "episode", "sum of rewards during episode",
             "cliff walking, 1000 runs of the fused engine (mean ± s.e.)").axes[0].set_ylim(-100, 0)
+plt.show()
 
 # %%
 # With a thousand runs the standard error of the mean curve is a fraction of a reward, and the curve
