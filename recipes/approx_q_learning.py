@@ -28,7 +28,7 @@ class Config(LinearConfig):
     """Approximate (linear, semi-gradient) one-step Q-learning on tile-coded or RBF features."""
 
     target: str = "q_learning"
-    lmbdas: tuple[float, ...] = (0.0,)
+    lmbda: tuple[float, ...] = (0.0,)
     trace: str = "accumulating"  # with λ = 0 the trace is the gradient f(S, A): the plain update w ← w + α δ f
 
 

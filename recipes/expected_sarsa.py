@@ -1,5 +1,4 @@
-"""Expected SARSA: bootstrap from the expected value of the next state under the ε-greedy policy
-(lecture 002, Sutton & Barto §6.6).
+"""Expected SARSA: bootstrap from the expected value of the next state under the ε-greedy policy (lecture 002, S&B §6.6).
 
     Q(S, A) ← Q(S, A) + α [R + γ Σ_a π(a|S') Q(S', a) − Q(S, A)]
 

@@ -23,8 +23,8 @@ dm-control action repeat 4, optimistic Q and tilings over single dimensions and 
     python -m recipes linear_sarsa_lambda                                   # cartpole-balance, λ = 0.9
     python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
     python -m recipes linear_sarsa_lambda --task mountain-car               # the book's Example 10.1, λ = 0 and 0.9
-    python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50 --lmbdas 0 0.68 0.84 0.92 0.96  # Fig. 12.10
-    python -m recipes linear_sarsa_lambda --task mountain-car --lmbdas 0 --episodes 500 --runs 100          # Fig. 10.2
+    python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50 --lmbda 0 0.68 0.84 0.92 0.96  # Fig. 12.10
+    python -m recipes linear_sarsa_lambda --task mountain-car --lmbda 0 --episodes 500 --runs 100          # Fig. 10.2
 """
 
 from __future__ import annotations
@@ -52,11 +52,11 @@ from components.runtime.video import record_episode
 #: velocities ±2 and ±3): outside them the edge tiles stand for "fallen", and the tiles inside are fine
 #: enough to tell pushing left from right. These settings are measured in benchmarks/dm_control_learning.py.
 PRESETS = {
-    "mountain-car": dict(lmbdas=(0.0, 0.9), epsilon=0.0, episodes=30, runs=10, gamma=1.0, tile_groups="full",
+    "mountain-car": dict(lmbda=(0.0, 0.9), epsilon=0.0, episodes=30, runs=10, gamma=1.0, tile_groups="full",
                          max_steps=5000, action_repeat=1),
-    "dm_control": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs",
+    "dm_control": dict(lmbda=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs",
                        action_repeat=4),
-    "gym": dict(lmbdas=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs", action_repeat=1),
+    "gym": dict(lmbda=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs", action_repeat=1),
     "cartpole-balance": dict(episodes=500, observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0),
                              observation_high=(1.5, 1.0, 0.4, 2.0, 3.0)),
 }
@@ -79,7 +79,7 @@ class Config(BaseConfig):
     """Task: a dm-control task (cartpole-balance, cartpole-swingup, ...), mountain-car (the book's,
     Example 10.1) or a gymnasium classic-control id. Fields left unset take the task's preset (PRESETS)."""
 
-    lmbdas: tuple[float, ...] | None = None
+    lmbda: tuple[float, ...] | None = None
     """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2). Preset: 0 and
     0.9 on mountain car, 0.9 elsewhere."""
 
@@ -173,8 +173,8 @@ class Config(BaseConfig):
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--tilings", self.tilings),
                      ("--eval-episodes", self.eval_episodes),
                      ("--tiles", self.tiles), ("--max-steps", self.max_steps), ("--action-repeat", self.action_repeat))
-        if not self.lmbdas or any(not 0.0 <= x <= 1.0 for x in self.lmbdas):
-            raise ValueError(f"--lmbdas must be values in [0, 1], got {list(self.lmbdas)}")
+        if not self.lmbda or any(not 0.0 <= x <= 1.0 for x in self.lmbda):
+            raise ValueError(f"--lmbda must be values in [0, 1], got {list(self.lmbda)}")
         if self.target not in ("sarsa", "q_learning"):
             raise ValueError(f"--target must be sarsa or q_learning, got {self.target!r}")
         if self.trace not in ("replacing", "accumulating"):
@@ -246,14 +246,25 @@ def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress |
     return stats, head, env, TensorDictSequential(network, actor)
 
 
+def unfinished_note(label: str, count: int, runs: int, max_steps: int | None) -> str:
+    """The summary's line on greedy policies whose evaluation episodes did not end by termination.
+
+    Such a policy (a mountain car rocking at the bottom of the valley) is cut at the step cap, so its
+    return is the cut episode's and the mean greedy return mixes two kinds of run: say so next to it.
+    """
+    cap = f"{max_steps} steps" if max_steps else "the step limit"
+    return (f"{label}: {count} of {runs} runs' greedy policies did not reach the goal (a terminal state) within "
+            f"{cap}; the greedy return counts their cut episodes")
+
+
 def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "linear_sarsa_lambda") -> dict:
     """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary.
     ``config_class`` and ``recipe`` let approx_q_learning reuse it with its own defaults."""
     config = parse_config(config_class or Config, argv)
     seed_everything(config.seed)
     with RunDir.create(recipe, config) as run:
-        lengths, returns, results, weights, greedy, env_steps = {}, {}, {}, {}, {}, 0
-        for lmbda in config.lmbdas:
+        lengths, returns, results, weights, greedy, unfinished, env_steps = {}, {}, {}, {}, {}, {}, 0
+        for lmbda in config.lmbda:
             bar = run.progress(total=config.episodes, desc=f"λ = {lmbda:g} episodes", unit="ep")
             # Progress and each λ's weights and episode statistics as the runs go: a stopped run keeps them.
             tracker = OnlineProgress(run, env_steps_per_step=config.runs * config.action_repeat, curve=False,
@@ -274,8 +285,12 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
             last = returns[label][:, -min(10, returns[label].shape[1]):].mean(1)
             results[f"final_mean_return_lambda_{lmbda:g}"] = last.mean().item()
             results[f"final_mean_return_lambda_{lmbda:g}_se"] = standard_error(last)
-            greedy[label] = evaluate_policy(env, policy, episodes=config.eval_episodes,
-                                            max_steps=config.max_steps or 100_000).mean(1)
+            greedy_returns, reached = evaluate_policy(env, policy, episodes=config.eval_episodes,
+                                                      max_steps=config.max_steps or 100_000, with_terminated=True)
+            greedy[label] = greedy_returns.mean(1)
+            if task_kind(config.task) != "dm_control":  # dm-control tasks have no terminal state, only a time limit
+                unfinished[label] = int((~reached.all(1)).sum())
+                results[f"greedy_runs_not_terminated_lambda_{lmbda:g}"] = unfinished[label]
             results[f"greedy_return_lambda_{lmbda:g}"] = greedy[label].mean().item()
             results[f"greedy_return_lambda_{lmbda:g}_se"] = standard_error(greedy[label])
 
@@ -297,12 +312,15 @@ def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "lin
         print(f"\nsteps per episode and greedy return, mean ± s.e. over {config.runs} runs ({config.task})")
         print(format_table(rows, ["λ", f"steps, averaged over {config.episodes} episodes", "steps, last episode",
                                   f"greedy return ({config.eval_episodes} episode(s) per run)"]))
+        for label, count in unfinished.items():
+            if count:
+                print(unfinished_note(label, count, config.runs, config.max_steps))
         print(f"(outputs in {run.path})")
         # env steps count the simulator's control steps (dm-control's convention: an action repeated 4
         # times is 4 env steps); agent steps count decisions.
         return run.write_summary(env_steps=env_steps * config.action_repeat, agent_steps=env_steps,
-                                 action_repeat=config.action_repeat, episodes=config.episodes * config.runs * len(config.lmbdas),
-                                 runs=config.runs, lmbdas=list(config.lmbdas), alpha=config.alpha, **results)
+                                 action_repeat=config.action_repeat, episodes=config.episodes * config.runs * len(config.lmbda),
+                                 runs=config.runs, lmbda=list(config.lmbda), alpha=config.alpha, **results)
 
 
 if __name__ == "__main__":

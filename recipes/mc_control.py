@@ -78,7 +78,8 @@ class Config(FiniteTaskConfig):
     first envs-per-run episodes are played with ε = 1. Use fewer for tasks with long episodes."""
 
     first_visit: tyro.conf.FlagCreatePairsOff[bool] = False
-    """First-visit Monte-Carlo: only the first visit of a pair in an episode counts (the default)."""
+    """First-visit Monte-Carlo: only the first visit of a pair in an episode counts. It is used unless
+    --every-visit is given, so this flag only states the choice."""
 
     every_visit: tyro.conf.FlagCreatePairsOff[bool] = False
     """Every-visit Monte-Carlo: every visit counts. (Blackjack never revisits a state: the same there.)"""

@@ -39,6 +39,7 @@ from components.runtime.reporting import report_solution
 
 
 ENGINES = ("composed", "fused")
+FINAL_WINDOW = 100  # episodes at the end of a run whose returns the summary averages
 
 
 @dataclasses.dataclass
@@ -178,7 +179,7 @@ def report_control(run_dir, config, stats, q_table, label: str, *, env=None, act
         print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
         report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
 
-    last = returns[:, -min(100, returns.shape[1]):].mean(1)  # per-run mean of the last (up to) 100 episodes
+    last, window = final_returns(returns)
     total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
     summary = dict(
         # env steps: the simulator's control steps (with --action-repeat k, k per agent step)
@@ -193,10 +194,20 @@ def report_control(run_dir, config, stats, q_table, label: str, *, env=None, act
         summary.update(greedy_return=greedy.mean().item(), greedy_return_se=standard_error(greedy))
         print(f"greedy policy's return (one episode per run): {summary['greedy_return']:.1f} "
               f"± {summary['greedy_return_se']:.1f}")
-    print(f"mean return over the last {min(100, returns.shape[1])} episodes: {summary['final_mean_return']:.2f} "
+    print(f"mean return {window}: {summary['final_mean_return']:.2f} "
           f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
           f"{summary['episodes_in_first_8000_steps']:.1f}")
     return summary
+
+
+def final_returns(returns: torch.Tensor, window: int = FINAL_WINDOW) -> tuple[torch.Tensor, str]:
+    """Per-run mean of the last ``window`` episodes of ``returns [runs, episodes]``, and the words for it.
+
+    The words are "over the last 100 episodes", or "over all 60 episodes" when the run had no more.
+    """
+    n = returns.shape[1]
+    words = f"over the last {window} episodes" if n > window else f"over all {n} episodes"
+    return returns[:, -min(window, n):].mean(1), words
 
 
 def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:
@@ -218,7 +229,7 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
             curves[target] = returns
             if config.video:
                 record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / f"greedy_policy_{target}.gif")
-            last = returns[:, -min(100, returns.shape[1]):].mean(1)
+            last, window = final_returns(returns)
             results[f"{target}_final_mean_return"] = last.mean().item()
             results[f"{target}_final_mean_return_se"] = standard_error(last)
             results[f"{target}_env_steps"] = stats.steps * config.runs
@@ -227,7 +238,7 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
                 greedy_values, greedy_policy = q_table.values[0].max(-1)
                 run_dir.save_figure(single.render(values=greedy_values, policy=greedy_policy,
                                                   title=f"{target} (run 0): greedy policy"), f"policy_{target}")
-            print(f"{target:>15}: mean return over the last {min(100, returns.shape[1])} episodes "
+            print(f"{target:>15}: mean return {window} "
                   f"{results[f'{target}_final_mean_return']:.2f} ± {results[f'{target}_final_mean_return_se']:.2f}")
         k = min(c.shape[1] for c in curves.values())
         for episode in range(k):

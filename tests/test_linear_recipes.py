@@ -14,9 +14,15 @@ from recipes import run_recipe
 TINY = ["--episodes", "2", "--runs", "2", "--max-steps", "200", "--no-progress"]
 
 
-def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path):
-    summary = run_recipe("linear_sarsa_lambda", TINY + ["--task", "mountain-car", "--lmbdas", "0", "0.9",
+def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path, capsys):
+    summary = run_recipe("linear_sarsa_lambda", TINY + ["--task", "mountain-car", "--lmbda", "0", "0.9",
                                                         "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    for lmbda in ("0", "0.9"):  # a greedy run cut at the 200-step cap returns exactly -200 (reward -1 per step)
+        stuck = summary[f"greedy_runs_not_terminated_lambda_{lmbda}"]
+        assert 0 <= stuck <= 2 and (summary[f"greedy_return_lambda_{lmbda}"] == -200) == (stuck == 2)
+        note = f"λ = {lmbda}: {stuck} of 2 runs' greedy policies did not reach the goal (a terminal state) within 200 steps"
+        assert (note in out) == (stuck > 0), out
     assert json.loads((tmp_path / "summary.json").read_text()) == summary and summary["status"] == "finished"
     assert summary["task"] == "mountain-car" and summary["episodes"] == 2 * 2 * 2
     for lmbda in ("0", "0.9"):
@@ -32,13 +38,13 @@ def test_approx_q_learning_is_the_q_learning_target_with_rbf_features(tmp_path):
                                                       "--out", str(tmp_path)])
     config = json.loads((tmp_path / "config.json").read_text())
     assert summary["recipe"] == "approx_q_learning" and config["target"] == "q_learning"
-    assert summary["lmbdas"] == [0.0]
+    assert summary["lmbda"] == [0.0]
 
 
 @pytest.mark.parametrize("task", ["cartpole-balance", "MountainCar-v0"])
 def test_linear_recipes_run_on_dm_control_and_gymnasium_tasks(tmp_path, task):
     summary = run_recipe("linear_sarsa_lambda", ["--task", task, "--episodes", "1", "--runs", "2", "--max-steps", "30",
-                                                 "--lmbdas", "0.5", "--epsilon", "0.1", "--no-progress",
+                                                 "--lmbda", "0.5", "--epsilon", "0.1", "--no-progress",
                                                  "--out", str(tmp_path)])
     assert summary["task"] == task and summary["agent_steps"] >= 2 * 30 - 2
     repeat = 4 if task == "cartpole-balance" else 1  # the dm-control preset repeats each action 4 times
@@ -48,7 +54,7 @@ def test_linear_recipes_run_on_dm_control_and_gymnasium_tasks(tmp_path, task):
     assert weights.shape[0] == 2 and weights.shape[-1] == n_actions
 
 
-@pytest.mark.parametrize("flags, name", [(["--lmbdas", "1.5"], "--lmbdas"), (["--features", "fourier"], "--features"),
+@pytest.mark.parametrize("flags, name", [(["--lmbda", "1.5"], "--lmbda"), (["--features", "fourier"], "--features"),
                                          (["--target", "expected_sarsa"], "--target"), (["--alpha", "0"], "--alpha"),
                                          (["--features", "rbf"], "--trace accumulating")])
 def test_bad_flags_are_named(tmp_path, capsys, flags, name):
@@ -126,7 +132,7 @@ def test_video_of_the_greedy_policy_on_a_dm_control_task(tmp_path, capsys):
     from PIL import Image
 
     run_recipe("linear_sarsa_lambda", ["--task", "cartpole-swingup", "--episodes", "1", "--runs", "2", "--max-steps", "40",
-                                       "--lmbdas", "0.5", "--epsilon", "0.1", "--video", "--no-progress",
+                                       "--lmbda", "0.5", "--epsilon", "0.1", "--video", "--no-progress",
                                        "--out", str(tmp_path)])
     video = Image.open(tmp_path / "greedy_policy.gif")
     assert 15 <= video.n_frames <= 20 and video.size == (320, 240)  # every 2nd of 40 steps (identical ones fold)
@@ -159,7 +165,7 @@ def test_presets_fill_what_the_command_line_leaves_unset():
     swingup = Config(task="cartpole-swingup")
     assert swingup.observation_low is None and swingup.episodes == 100  # ranges measured, the generic budget
     car = Config(task="mountain-car")
-    assert (car.gamma, car.epsilon, car.init, car.max_steps, car.tile_groups, car.lmbdas) == (
+    assert (car.gamma, car.epsilon, car.init, car.max_steps, car.tile_groups, car.lmbda) == (
         1.0, 0.0, 0.0, 5000, "full", (0.0, 0.9))
     mine = Config(task="cartpole-balance", gamma=0.9, action_repeat=2, init=1.0, tile_groups="full")
     assert (mine.gamma, mine.action_repeat, mine.init, mine.tile_groups) == (0.9, 2, 1.0, "full")

@@ -151,7 +151,7 @@ def test_video_goes_to_tensorboard(tmp_path):
     from PIL import Image
 
     run_recipe("linear_sarsa_lambda", ["--task", "cartpole-swingup", "--episodes", "1", "--runs", "2", "--max-steps", "40",
-                                       "--lmbdas", "0.5", "--epsilon", "0.1", "--video", "--no-progress",
+                                       "--lmbda", "0.5", "--epsilon", "0.1", "--video", "--no-progress",
                                        "--out", str(tmp_path), "--logger", "tensorboard"])
     gif = (tmp_path / "greedy_policy.gif").read_bytes()
     (path,) = [p for p in event_files(tmp_path / "tensorboard") if p.parent.name == "tensorboard"]

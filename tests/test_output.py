@@ -59,3 +59,44 @@ def test_replay_buffer_does_not_log_storage_initialisation():
         torchrl_logger.setLevel(level)
     messages = [r.getMessage() for r in records]
     assert messages == ["another message"], messages
+
+
+RECIPES = sorted(p.stem for p in (ROOT / "recipes").glob("*.py") if not p.stem.startswith("_"))
+
+
+@pytest.mark.parametrize("name", RECIPES)
+def test_recipe_docstring_starts_with_a_one_line_sentence(name):
+    """``python -m recipes list`` shows the first line: it must be a whole sentence (ends with a full stop,
+    and the next line is blank, so no sentence runs on below it)."""
+    lines = ast.get_docstring(ast.parse((ROOT / "recipes" / f"{name}.py").read_text()), clean=False).splitlines()
+    assert lines[0].rstrip().endswith("."), f"{name}: first docstring line is not a sentence: {lines[0]!r}"
+    assert len(lines) == 1 or not lines[1].strip(), f"{name}: the summary runs on into a second line: {lines[1]!r}"
+
+
+def test_mc_control_help_does_not_call_first_visit_both_default_and_false(capsys):
+    from recipes import run_recipe
+
+    with pytest.raises(SystemExit):
+        run_recipe("mc_control", ["--help"])
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert "--first-visit" in text and "(the default). (default: False)" not in text
+    assert "used unless --every-visit is given" in text
+
+
+@pytest.mark.parametrize("n, words", [(100, "over all 100 episodes"), (30, "over all 30 episodes"),
+                                      (250, "over the last 100 episodes")])
+def test_final_returns_names_the_episodes_it_averages(n, words):
+    from recipes.sarsa import final_returns
+
+    returns = torch.arange(2 * n, dtype=torch.float64).reshape(2, n)
+    mean, text = final_returns(returns)
+    assert text == words
+    assert torch.equal(mean, returns[:, -min(100, n):].mean(1))
+
+
+def test_lambda_flag_has_one_name():
+    """``--lmbda`` everywhere (a list where a recipe sweeps λ); no ``--lmbdas`` left in code, tests or docs."""
+    offenders = [str(p.relative_to(ROOT)) for pattern in ("recipes/*.py", "components/**/*.py", "tests/*.py",
+                                                          "docs/**/*.rst", "docs/tutorials/*.py", "README.md")
+                 for p in ROOT.glob(pattern) if p.name != "test_output.py" and "lmbdas" in p.read_text()]
+    assert offenders == []

@@ -19,13 +19,17 @@ from components.runtime.threads import single_thread
 __all__ = ["evaluate_policy"]
 
 
-def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000) -> torch.Tensor:
+def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000, with_terminated: bool = False):
     """Returns ``[n_copies, episodes]`` of ``policy`` acting deterministically in the batched ``env``.
 
     Every copy plays ``episodes`` complete episodes (copies that finish early are reset on their own
     and wait once they have played their share). ``max_steps`` is a time limit on each round of
     episodes, for a policy that never ends one (a greedy mountain-car policy that is stuck): an episode
     still running then is cut there and its return so far counts.
+
+    With ``with_terminated=True`` it returns ``(returns, terminated)``: ``terminated [n_copies, episodes]``
+    is True where the episode ended by termination (a goal reached, a fall), False where the env's time
+    limit or ``max_steps`` cut it.
 
     Raises:
         ValueError: ``episodes`` or ``max_steps`` below 1, or an env that is not batched (``batch_size=[n]``).
@@ -36,6 +40,7 @@ def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000)
         raise ValueError(f"env must be batched with batch_size=[n_copies], got {list(env.batch_size)}")
     n = env.batch_size[0]
     returns = torch.zeros(n, episodes, dtype=torch.float64)
+    terminated = torch.zeros(n, episodes, dtype=torch.bool)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), single_thread():
         for k in range(episodes):
             td = env.reset()
@@ -44,6 +49,8 @@ def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000)
                 td = env.step(policy(td))
                 reward = td.get(("next", "reward")).reshape(n).double()
                 returns[:, k] += torch.where(running, reward, torch.zeros_like(reward))
+                if with_terminated:
+                    terminated[:, k] |= running & td.get(("next", "terminated")).reshape(n)
                 running &= ~td.get(("next", "done")).reshape(n)
                 if not running.any():
                     break
@@ -52,4 +59,4 @@ def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000)
                 if done.any():  # a finished copy restarts (its steps no longer count) so the batch can go on
                     reset_finished(env, root, done)
                 td = root
-    return returns
+    return (returns, terminated) if with_terminated else returns
