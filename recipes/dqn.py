@@ -60,6 +60,7 @@ from components.runtime import BaseConfig, RunDir, RunTerminated, check_counts, 
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
+from components.runtime.online import ProgressSignal
 from components.runtime.checkpoint import CheckpointError, check_same_experiment, load_training, open_checkpoint, save_training
 from components.runtime.video import record_episode
 
@@ -362,7 +363,8 @@ def _train(config: Config) -> dict:
 
         bar = run.progress(total=config.frames, desc="env steps", unit="step")
         bar.update(state["agent_steps"] * config.action_repeat)
-        losses = state["losses"]
+        signal = ProgressSignal(bar)  # postfix: the last training episode's return, the last loss, ε
+        losses, last_loss = state["losses"], None
         try:
             if not state["evals"]:
                 evaluate()  # the untrained policy
@@ -383,12 +385,15 @@ def _train(config: Config) -> dict:
                 if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
                     due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
                     for _ in range(due):
-                        losses.append(update(config, loss, optimizer, target_updater, buffer, state["updates"]))
+                        last_loss = update(config, loss, optimizer, target_updater, buffer, state["updates"])
+                        losses.append(last_loss)
                         state["updates"] += 1
                         run.results["updates"] = state["updates"]
                     if due > 0:
                         sync_weights(collector)  # workers act with the new weights
                 bar.update(batch.numel() * config.action_repeat)
+                signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
+                                     "loss": last_loss, "ε": actor.epsilon})
                 finished = env_steps >= config.frames
                 if env_steps >= state["next_eval"] or finished:
                     evaluate()

@@ -50,7 +50,7 @@ from components.runtime import (
     seed_everything,
     standard_error,
 )
-from components.runtime.online import CHECKPOINT_EVERY_S
+from components.runtime.online import CHECKPOINT_EVERY_S, ProgressSignal
 from components.runtime.reporting import OptimalPolicyCheck, report_solution
 
 # What the buffer keeps of every transition: what the loss reads, and the behaviour log-probability.
@@ -198,6 +198,7 @@ def main(argv: list[str] | None = None) -> dict:
     with RunDir.create("mc_control", config) as run:
         run.keep(save_tables, every_s=CHECKPOINT_EVERY_S)  # and when the run is stopped early
         bar = run.progress(total=budget, desc="episodes per run", unit="ep")
+        signal = ProgressSignal(bar)  # postfix: mean return of the episodes that just ended
         td = env.reset()
         starting = torch.ones(n, E, dtype=torch.bool)
         steps = updates = 0
@@ -242,6 +243,7 @@ def main(argv: list[str] | None = None) -> dict:
                 log_points(min(int(next_point.min()), len(points) - 1))
                 run.record_progress(env_steps=steps * n * E, episodes=int(finished.sum()), updates=updates)
                 bar.update(int(finished.min()) - bar.n)
+                signal.show(lambda: {"return": episode_return[counted].mean()})
             episode_return = torch.where(done, 0.0, episode_return)
             starting = done
             td = next_td

@@ -100,3 +100,102 @@ def test_lambda_flag_has_one_name():
                                                           "docs/**/*.rst", "docs/tutorials/*.py", "README.md")
                  for p in ROOT.glob(pattern) if p.name != "test_output.py" and "lmbdas" in p.read_text()]
     assert offenders == []
+
+
+class FakeBar:
+    """Records what a progress bar is told."""
+
+    def __init__(self):
+        self.n, self.postfixes = 0, []
+
+    def update(self, n=1):
+        self.n += n
+
+    def set_postfix(self, values=None, refresh=True, **kwargs):
+        self.postfixes.append(dict(values or {}, **kwargs))
+
+    def close(self):
+        pass
+
+
+def test_progress_signal_shows_values_at_most_once_per_interval():
+    from components.runtime.online import ProgressSignal
+
+    now = [0.0]
+    bar, calls = FakeBar(), []
+    signal = ProgressSignal(bar, every_s=1.0, clock=lambda: now[0])
+
+    def values():
+        calls.append(now[0])
+        return {"return": torch.tensor(-17.25), "loss": None, "ε": float("nan"), "episodes": 3}
+
+    assert signal.show(values)                      # the first call shows at once
+    now[0] = 0.5
+    assert not signal.show(values)                  # too soon: the values are not even computed
+    now[0] = 1.2
+    assert signal.show(values)
+    assert calls == [0.0, 1.2]
+    assert bar.postfixes == [{"return": "-17.25", "episodes": 3}] * 2  # None and NaN left out
+    assert ProgressSignal(None).show(values) is False
+
+
+def test_online_control_bar_postfix_receives_the_latest_return(monkeypatch):
+    from components.runtime import online
+    from components.runtime.online import last_episode_return, run_online_control
+    from recipes.sarsa import Config, train
+
+    monkeypatch.setattr(online, "POSTFIX_EVERY_S", 0.0)
+    env, q_table, actor, loss, optimizer = train(Config(task="cliff-walking", runs=3, episodes=4))
+    bar = FakeBar()
+    stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=4, progress=bar)
+    assert bar.n == 4 and len(bar.postfixes) >= 4
+    assert bar.postfixes[-1] == {"return": f"{last_episode_return(stats):.4g}"}
+    # the mean over runs of each run's last finished (and recorded) episode
+    expected = stats.returns[torch.arange(3), stats.finished.clamp_max(4) - 1].mean().item()
+    assert last_episode_return(stats) == pytest.approx(expected)
+    assert all(float(p["return"]) <= 0 for p in bar.postfixes)  # cliff walking: rewards -1 and -100
+
+
+def test_last_episode_return_before_any_episode_is_nan():
+    from components.runtime.episodes import EpisodeStats
+    from components.runtime.online import last_episode_return
+
+    stats = EpisodeStats(2, 3)
+    assert last_episode_return(stats) != last_episode_return(stats)  # NaN
+    stats.update(torch.tensor([-1.0, -2.0]), torch.tensor([False, True]))
+    assert last_episode_return(stats) == -2.0
+
+
+@pytest.fixture
+def fake_bars(monkeypatch):
+    """Every RunDir.progress() bar is a FakeBar, and the postfix is updated on every call."""
+    from components.runtime import RunDir, online
+
+    bars = []
+
+    def progress(self, total=None, desc="", unit="it"):
+        bars.append(FakeBar())
+        return bars[-1]
+
+    monkeypatch.setattr(online, "POSTFIX_EVERY_S", 0.0)
+    monkeypatch.setattr(RunDir, "progress", progress)
+    return bars
+
+
+def test_dqn_bar_shows_train_return_loss_and_epsilon(tmp_path, fake_bars):
+    from recipes import dqn
+
+    dqn.main(["--task", "cartpole-balance", "--action-repeat", "4", "--hidden", "16", "--batch-size", "32",
+              "--buffer-size", "5000", "--learning-starts", "100", "--updates-per-step", "0.25", "--eval-every", "1000",
+              "--eval-episodes", "1", "--frames", "1000", "--out", str(tmp_path / "run")])
+    last = fake_bars[0].postfixes[-1]
+    assert set(last) == {"return", "loss", "ε"}  # after the first episode and the first updates
+    assert 0 <= float(last["return"]) <= 1000 and float(last["loss"]) >= 0 and 0.05 <= float(last["ε"]) < 1
+
+
+def test_mc_control_bar_shows_the_return(tmp_path, fake_bars):
+    from recipes import run_recipe
+
+    run_recipe("mc_control", ["--episodes", "200", "--runs", "2", "--out", str(tmp_path / "run")])
+    returns = [float(p["return"]) for p in fake_bars[0].postfixes]
+    assert returns and all(-1 <= r <= 1.5 for r in returns)  # blackjack: each game's return is -1, 0, 1 or 1.5

@@ -20,9 +20,17 @@ done (the extra steps of early finishers change nothing and are not recorded).
 :class:`OnlineProgress` keeps the run folder up to date while the loop runs (pass it as
 ``on_episode_end``): the learning curve goes to metrics.csv as episodes complete, the progress to the
 summary, and the tables to a checkpoint at intervals and when the run is stopped early.
+
+:class:`ProgressSignal` puts the latest learning signal (return, loss, ε) into a progress bar's postfix,
+as SB3 and CleanRL users are used to seeing; :func:`run_online_control` shows the mean return of the
+last finished episode of the runs there, and the deep and Monte-Carlo recipes use the same helper.
 """
 
 from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
 
 import torch
 from tensordict import TensorDict
@@ -33,7 +41,53 @@ from components.runtime.checks import check_finite
 from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
 from components.runtime.threads import single_thread
 
-__all__ = ["OnlineProgress", "run_online_control", "reset_finished"]
+__all__ = ["OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
+
+POSTFIX_EVERY_S = 0.5
+"""Seconds between two updates of a progress bar's postfix by :class:`ProgressSignal` (the first is immediate)."""
+
+
+class ProgressSignal:
+    """Shows the latest learning signal in a tqdm-like bar's postfix (``return=-17.3, loss=0.021, ε=0.05``).
+
+    ``show(values)`` takes a mapping or a function returning one; it does something at most every
+    :data:`POSTFIX_EVERY_S` seconds, and only then calls the function and the bar's ``set_postfix``
+    (with ``refresh=False``: the bar redraws on its own schedule). Between updates a call costs one clock
+    read, so a loop can call it every step. With ``bar=None`` it does nothing. Values that are None or
+    not finite (no episode finished yet) are left out.
+    """
+
+    def __init__(self, bar, every_s: float | None = None, clock: Callable[[], float] = time.monotonic):
+        self.bar, self.clock = bar, clock
+        self.every_s = POSTFIX_EVERY_S if every_s is None else float(every_s)
+        self._last = -math.inf
+
+    def show(self, values: Mapping | Callable[[], Mapping], force: bool = False) -> bool:
+        """Put ``values`` in the postfix if the interval has passed (or ``force``); returns whether it did."""
+        if self.bar is None:
+            return False
+        now = self.clock()
+        if not force and now - self._last < self.every_s:
+            return False
+        self._last = now
+        values = values() if callable(values) else values
+        shown = {}
+        for name, value in values.items():
+            value = value.item() if isinstance(value, torch.Tensor) else value
+            if value is None or (isinstance(value, float) and not math.isfinite(value)):
+                continue
+            shown[name] = f"{value:.4g}" if isinstance(value, float) else value
+        self.bar.set_postfix(shown, refresh=False)
+        return True
+
+
+def last_episode_return(stats: EpisodeStats) -> float:
+    """Mean over runs of each run's last finished episode's return (NaN before any run has finished one)."""
+    finished = stats.finished.clamp_max(stats.max_episodes)
+    runs = (finished > 0).nonzero().squeeze(-1)
+    if runs.numel() == 0:
+        return math.nan
+    return stats.returns[runs, finished[runs] - 1].mean().item()
 
 CHECKPOINT_EVERY_S = 60.0
 """Seconds between the checkpoints :class:`OnlineProgress` writes while a run trains (tables are small)."""
@@ -129,7 +183,8 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
             the lecture's update. Ignored if ``after_update`` takes over the update.
         episodes: episodes per run (the budget).
         n_steps: n of n-step methods (1 = one-step).
-        progress: an optional tqdm-like bar; it is advanced by finished episodes (of the slowest run).
+        progress: an optional tqdm-like bar; it is advanced by finished episodes (of the slowest run), and
+            its postfix shows ``return``, the mean of the runs' last finished episodes (:class:`ProgressSignal`).
         max_steps: optional cap on batched env steps, a safety net for policies that never finish.
         after_update: optional ``after_update(batch, loss_output)`` called after each update, e.g. to
             apply eligibility traces instead of the plain gradient step.
@@ -160,6 +215,7 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
     with torch.no_grad():
         policy(td)
     shown = 0
+    signal = ProgressSignal(progress)
     while not stats.all_finished:
         if max_steps is not None and stats.steps >= max_steps:
             break
@@ -189,8 +245,10 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
         stats.update(next_td.get("reward"), done)
         actor.step()
         actor.episode_done(done)
-        if on_episode_end is not None and done.any():
-            on_episode_end(stats)
+        if done.any():
+            if on_episode_end is not None:
+                on_episode_end(stats)
+            signal.show(lambda: {"return": last_episode_return(stats)})
 
         # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
         root = next_td.exclude("reward").clone()
@@ -215,3 +273,4 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
             if slowest > shown:
                 progress.update(slowest - shown)
                 shown = slowest
+    signal.show(lambda: {"return": last_episode_return(stats)}, force=True)  # the bar's last word is current
