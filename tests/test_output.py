@@ -199,3 +199,79 @@ def test_mc_control_bar_shows_the_return(tmp_path, fake_bars):
     run_recipe("mc_control", ["--episodes", "200", "--runs", "2", "--out", str(tmp_path / "run")])
     returns = [float(p["return"]) for p in fake_bars[0].postfixes]
     assert returns and all(-1 <= r <= 1.5 for r in returns)  # blackjack: each game's return is -1, 0, 1 or 1.5
+
+
+# ------------------------------------------------------------------ grid pictures (item 2)
+def _texts(fig):
+    return [t.get_text() for t in fig.axes[0].texts]
+
+
+def test_grid_picture_labels_start_terminal_and_cliff_cells():
+    import matplotlib.pyplot as plt
+
+    from components.envs import make_env
+
+    grid = make_env("gridworld-4x3")
+    texts = _texts(grid.render(values=torch.zeros(grid.model.n_states)))
+    assert texts.count("start") == 1 and texts.count("terminal") == 2 and "cliff" not in texts
+    cliff = make_env("cliff-walking")
+    texts = _texts(cliff.render())
+    assert texts.count("cliff") == 10 and texts.count("start") == 1 and texts.count("terminal") == 1
+    plt.close("all")
+
+
+def test_unvisited_cells_are_drawn_without_a_number_or_an_arrow():
+    import matplotlib.pyplot as plt
+
+    from components.envs import make_env
+
+    env = make_env("cliff-walking")
+    S = env.model.n_states
+    values = torch.linspace(-13.0, -1.0, S)
+    visited = torch.ones(S, dtype=torch.bool)
+    live = [s for s, cell in enumerate(env.layout.cells) if cell is not None and cell not in env.layout.terminal_rewards]
+    hidden = live[:5]
+    visited[hidden] = False
+    fig_all = env.render(values=values, policy=torch.zeros(S, dtype=torch.long))
+    fig = env.render(values=values, policy=torch.zeros(S, dtype=torch.long), visited=visited)
+    texts = _texts(fig)
+    assert texts.count("—") == 5
+    for s in hidden:
+        assert f"{values[s].item():.2f}" not in texts
+    arrows = lambda f: sum(1 for a in f.axes[0].texts if a.get_text() == "")  # annotations with an arrow
+    assert arrows(fig_all) - arrows(fig) == 5
+    plt.close("all")
+
+
+def test_most_likely_path_of_the_4x3_solution_reaches_plus_one_and_the_caption_names_the_slip():
+    from components.envs import make_env
+    from components.envs.drawing import most_likely_path, path_caption
+    from components.planning import value_iteration
+
+    env = make_env("gridworld-4x3")
+    solution = value_iteration(env.model)
+    path = most_likely_path(env.model, solution.policy).tolist()
+    cells = [env.layout.cells[s] for s in path]
+    rewards = env.layout.terminal_rewards
+    assert path[0] == int(env.model.initial.argmax()) and rewards[cells[-1]] == 1.0
+    assert all(cell not in rewards for cell in cells[:-1])  # nowhere near the -1 cell on its way
+    assert path_caption(env.model, solution.policy) == "line: most likely path (a move slips w.p. 0.2)"
+    cliff = make_env("cliff-walking")
+    assert path_caption(cliff.model, value_iteration(cliff.model).policy) == "line: most likely path"
+
+
+def test_value_iteration_picture_says_its_line_is_the_most_likely_path(tmp_path, monkeypatch):
+    from components.runtime import RunDir
+    from recipes import run_recipe
+
+    titles = []
+    save = RunDir.save_figure
+
+    def keep_title(self, fig, name):
+        titles.append((name, fig.axes[0].get_title()))
+        return save(self, fig, name)
+
+    monkeypatch.setattr(RunDir, "save_figure", keep_title)
+    run_recipe("value_iteration", ["--out", str(tmp_path / "run")])
+    title = dict(titles)["policy.png"]
+    assert "most likely path" in title and "slips" in title

@@ -4,7 +4,40 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["draw_state_values", "draw_blackjack"]
+__all__ = ["draw_state_values", "draw_blackjack", "most_likely_path", "path_caption"]
+
+
+def most_likely_path(model, policy, max_steps: int = 100) -> torch.Tensor:
+    """States of the deterministic ``policy``'s most likely path in ``model`` (a :class:`FiniteModel`).
+
+    It starts in the most likely initial state and moves, each step, to the most likely next state
+    under ``P[s, policy[s], :]``, until a terminal state, a state already on the path (a loop) or
+    ``max_steps``. Unlike one sampled episode, it does not depend on a seed: under slip noise a sample
+    may slip into a cell the policy steers away from, the most likely path shows where it steers.
+    """
+    policy = torch.as_tensor(policy, dtype=torch.long).reshape(-1)
+    state = int(model.initial.argmax())
+    path = [state]
+    for _ in range(max_steps):
+        if bool(model.terminal[state]):
+            break
+        state = int(model.P[state, policy[state]].argmax())
+        if state in path:
+            path.append(state)
+            break
+        path.append(state)
+    return torch.tensor(path)
+
+
+def path_caption(model, policy) -> str:
+    """The words for a drawn :func:`most_likely_path`: "line: the policy's most likely path", and how
+    likely the policy's moves are to go elsewhere when the model is stochastic (slip noise)."""
+    policy = torch.as_tensor(policy, dtype=torch.long).reshape(-1)
+    live = (~model.terminal.bool()).nonzero().squeeze(-1)
+    intended = model.P[live, policy[live]].max(-1).values  # probability of each state's likeliest outcome
+    slip = 1.0 - float(intended.min()) if live.numel() else 0.0
+    text = "line: most likely path"
+    return text + (f" (a move slips w.p. {slip:.2g})" if slip > 1e-9 else "")
 
 
 def draw_state_values(env, values=None, policy=None, trajectory=None, ax=None, title=None):

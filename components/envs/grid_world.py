@@ -132,8 +132,10 @@ class GridLayout:
 
     # ------------------------------------------------------------------ picture
     def draw(self, values=None, policy=None, trajectory=None, ax=None, title: str | None = None,
-             decimals: int = 2):
+             decimals: int = 2, visited=None):
         """Draw the grid with optional state values (colour and number), policy arrows and a trajectory.
+
+        The start, terminal and cliff cells carry a small label ("start", "terminal", "cliff").
 
         Args:
             values: ``[S]`` state values.
@@ -141,21 +143,27 @@ class GridLayout:
             trajectory: a sequence of state indices (e.g. ``rollout["observation"]``); drawn as a line
                 through the cell centres.
             ax: a matplotlib Axes to draw into; a new figure is made if None.
+            visited: optional ``[S]`` bool, the states a learner has seen; the others are drawn as
+                unvisited (grey, hatched, "—", no arrow) instead of by their untouched initial value.
         Returns:
             The matplotlib Figure.
         """
         import matplotlib.pyplot as plt
         from matplotlib import colors
 
+        own_figure = ax is None
         if ax is None:
             fig, ax = plt.subplots(figsize=(0.9 * self.width + 1.2, 0.9 * self.height + 0.6))
         else:
             fig = ax.figure
-        value_of = {}
+        value_of, unvisited = {}, set()
+        if visited is not None:
+            visited = torch.as_tensor(visited).reshape(-1).bool()
+            unvisited = {cell for state, cell in enumerate(self.cells) if cell is not None and not visited[state]}
         if values is not None:
             values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
             for state, cell in enumerate(self.cells):
-                if cell is not None and not (cell in self.terminal_rewards and not self.exit_action):
+                if cell is not None and cell not in unvisited and not (cell in self.terminal_rewards and not self.exit_action):
                     value_of[cell] = values[state].item()
         shown = list(value_of.values()) + list(self.terminal_rewards.values())
         bound = max((abs(v) for v in shown), default=1.0) or 1.0
@@ -173,8 +181,13 @@ class GridLayout:
                 elif (r, c) in value_of:
                     face = cmap(norm(value_of[(r, c)]))
                 else:
-                    face = "white"
-                ax.add_patch(plt.Rectangle((c, y), 1, 1, facecolor=face, edgecolor="0.2", linewidth=1))
+                    face = "0.88" if (r, c) in unvisited else "white"
+                ax.add_patch(plt.Rectangle((c, y), 1, 1, facecolor=face, edgecolor="0.2", linewidth=1,
+                                           hatch="//" if (r, c) in unvisited else None))
+                tag = {"S": "start", "C": "cliff"}.get(ch) or ("terminal" if (r, c) in self.terminal_rewards else None)
+                if tag:
+                    ax.text(c + 0.05, y + 0.95, tag, ha="left", va="top", fontsize=6,
+                            color="white" if ch == "C" else "black")
                 label = None
                 if (r, c) in self.terminal_rewards:
                     label = self._terminal_label(r, c)
@@ -182,15 +195,15 @@ class GridLayout:
                         label = f"{value_of[(r, c)]:.{decimals}f}\nexit"
                 elif (r, c) in value_of:
                     label = f"{value_of[(r, c)]:.{decimals}f}"
-                elif ch in "SC":
-                    label = {"S": "S", "C": ""}[ch]
+                elif (r, c) in unvisited:
+                    label = "—"
                 if label:
                     ax.text(c + 0.5, y + 0.3 if policy is not None else y + 0.5, label, ha="center",
                             va="center", fontsize=9 if "\n" not in label else 8, color="black")
         if policy is not None:
             policy = torch.as_tensor(policy).reshape(-1)
             for state, cell in enumerate(self.cells):
-                if cell is None or cell in self.terminal_rewards:
+                if cell is None or cell in self.terminal_rewards or cell in unvisited:
                     continue
                 r, c = cell
                 name = self.action_names[int(policy[state])]
@@ -214,7 +227,9 @@ class GridLayout:
         ax.set_xticks([])
         ax.set_yticks([])
         if title:
-            ax.set_title(title)
+            ax.set_title(title, fontsize=10 if "\n" in title else None)
+        if own_figure:  # room for a two-line title
+            fig.tight_layout()
         return fig
 
 
@@ -402,9 +417,9 @@ class GridWorld(FiniteMDP):
         )
         return cls(model, layout, **env_kwargs)
 
-    def render(self, values=None, policy=None, trajectory=None, ax=None, title=None):
+    def render(self, values=None, policy=None, trajectory=None, ax=None, title=None, visited=None):
         return self.layout.draw(values=values, policy=policy, trajectory=trajectory, ax=ax,
-                                title=title if title is not None else self.name)
+                                title=title if title is not None else self.name, visited=visited)
 
     def format_values(self, values, decimals: int = 3) -> str:
         return self.layout.format_values(values, decimals)

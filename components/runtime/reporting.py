@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from components.envs.drawing import most_likely_path, path_caption
+
 __all__ = ["greedy_trajectory", "report_solution", "plot_convergence", "OptimalPolicyCheck"]
 
 
@@ -55,8 +57,11 @@ def report_solution(run, env, values, policy, *, deltas=None, title: str = "", x
         "action_names": list(model.action_names) if model.action_names else list(range(model.n_actions)),
         "values": values, "policy": policy,
     })
-    trajectory = greedy_trajectory(env, policy) if hasattr(env, "layout") else None
-    run.save_figure(env.render(values=values, policy=policy, trajectory=trajectory, title=title), "policy.png")
+    trajectory, picture_title = None, title
+    if hasattr(env, "layout"):  # a grid: the most likely path, not one sampled episode that may slip (issue 23)
+        trajectory = most_likely_path(env.model, policy)
+        picture_title = f"{title}\n{path_caption(env.model, policy)}"
+    run.save_figure(env.render(values=values, policy=policy, trajectory=trajectory, title=picture_title), "policy.png")
     if deltas:
         run.save_figure(plot_convergence(deltas, xlabel=xlabel, title=title), "convergence.png")
     return {"start_value": float((model.initial.to(values.dtype) * values).sum())}

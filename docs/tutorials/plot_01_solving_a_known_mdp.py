@@ -124,17 +124,18 @@ print(env.format_policy(policy))
 # The library's :func:`~components.planning.value_iteration` does exactly the loop above (in
 # float64, so it needs a couple more sweeps to reach the same 1e-8 tolerance; and for a whole batch of
 # MDPs at once, if you give it one) and returns the values, the Q-values, the greedy
-# policy and how many sweeps it took. Here is the solution as a picture, with one episode of the
-# greedy policy drawn through it:
+# policy and how many sweeps it took. Here is the solution as a picture: the arrows are the greedy
+# policy, and the line is its *most likely* path (each step to the likeliest next cell). One sampled
+# episode would be a poor picture of the policy: with 20% slip noise some episodes slip into the -1
+# cell however well the policy steers.
 
+from components.envs.drawing import most_likely_path, path_caption
 from components.planning import value_iteration
-from components.runtime.reporting import greedy_trajectory
 
 solution = value_iteration(env.model)
 print(f"{solution.sweeps} sweeps, converged: {solution.converged}")
-trajectory = greedy_trajectory(env, solution.policy)
-env.render(values=solution.values, policy=solution.policy, trajectory=trajectory,
-           title="value iteration on the 4x3 grid")
+env.render(values=solution.values, policy=solution.policy, trajectory=most_likely_path(env.model, solution.policy),
+           title=f"value iteration on the 4x3 grid\n{path_caption(env.model, solution.policy)}")
 plt.show()
 
 # %%
