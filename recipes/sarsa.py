@@ -177,7 +177,8 @@ def report_control(run_dir, config, stats, q_table, label: str, *, env=None, act
         greedy_values, greedy_policy = q_table.values[0].max(-1)
         single = make_env(config.task, seed=config.seed)
         print(f"{label} on {config.task}, run 0's greedy policy after {returns.shape[1]} episodes:")
-        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy")
+        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy",
+                        visited=learned_states(q_table.values[0], config.init))
 
     last, window = final_returns(returns)
     total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
@@ -206,8 +207,17 @@ def final_returns(returns: torch.Tensor, window: int = FINAL_WINDOW) -> tuple[to
     The words are "over the last 100 episodes", or "over all 60 episodes" when the run had no more.
     """
     n = returns.shape[1]
-    words = f"over the last {window} episodes" if n > window else f"over all {n} episodes"
+    words = f"over the last {window} episodes" if n > window else ("over the one episode" if n == 1 else f"over all {n} episodes")
     return returns[:, -min(window, n):].mean(1), words
+
+
+def learned_states(q_values: torch.Tensor, init: float) -> torch.Tensor:
+    """``[S]`` bool: the states whose Q-values ``[S, A]`` moved from their initial value ``init``.
+
+    These are the states one run learned from, for the picture to draw the others as unvisited rather
+    than as a bright ``init``. (A visited state's values move in the kit's grid tasks: every step costs.)
+    """
+    return (q_values.detach() != init).any(-1)
 
 
 def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:
@@ -236,7 +246,8 @@ def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> 
             if task_kind(config.task) == "finite":
                 single = make_env(config.task, seed=config.seed)
                 greedy_values, greedy_policy = q_table.values[0].max(-1)
-                run_dir.save_figure(single.render(values=greedy_values, policy=greedy_policy,
+                grid = {"visited": learned_states(q_table.values[0], config.init)} if hasattr(single, "layout") else {}
+                run_dir.save_figure(single.render(values=greedy_values, policy=greedy_policy, **grid,
                                                   title=f"{target} (run 0): greedy policy"), f"policy_{target}")
             print(f"{target:>15}: mean return {window} "
                   f"{results[f'{target}_final_mean_return']:.2f} ± {results[f'{target}_final_mean_return_se']:.2f}")

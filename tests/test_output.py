@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import json
 import logging
 import pathlib
 import re
@@ -240,6 +241,8 @@ def test_unvisited_cells_are_drawn_without_a_number_or_an_arrow():
         assert f"{values[s].item():.2f}" not in texts
     arrows = lambda f: sum(1 for a in f.axes[0].texts if a.get_text() == "")  # annotations with an arrow
     assert arrows(fig_all) - arrows(fig) == 5
+    nothing_seen = _texts(env.render(values=values, visited=torch.zeros(S, dtype=torch.bool)))
+    assert nothing_seen.count("—") == len(live) and "G" in nothing_seen  # the goal stays the goal
     plt.close("all")
 
 
@@ -275,3 +278,34 @@ def test_value_iteration_picture_says_its_line_is_the_most_likely_path(tmp_path,
     run_recipe("value_iteration", ["--out", str(tmp_path / "run")])
     title = dict(titles)["policy.png"]
     assert "most likely path" in title and "slips" in title
+
+
+def picture_count(texts):
+    return texts.count("—")
+
+
+def test_learned_states_are_those_whose_values_moved():
+    from recipes.sarsa import learned_states
+
+    q = torch.tensor([[0.0, 0.0], [0.0, -1.0], [0.5, 0.5]])
+    assert learned_states(q, 0.0).tolist() == [False, True, True]
+    assert learned_states(q, 0.5).tolist() == [True, True, False]
+
+
+def test_sarsa_policy_picture_draws_the_states_it_never_learned_from_as_unvisited(tmp_path, monkeypatch):
+    from components.runtime import RunDir
+    from recipes import run_recipe
+
+    texts = {}
+    save = RunDir.save_figure
+
+    def keep_texts(self, fig, name):
+        texts[name] = _texts(fig)
+        return save(self, fig, name)
+
+    monkeypatch.setattr(RunDir, "save_figure", keep_texts)
+    run_recipe("sarsa", ["--task", "cliff-walking", "--episodes", "1", "--runs", "1", "--out", str(tmp_path / "run")])
+    summary = json.loads((tmp_path / "run" / "solution.json").read_text())
+    unseen = [s for s, v in enumerate(summary["values"]) if v == 0.0]  # Q starts at 0; every step costs -1
+    live = 4 * 12 - 11  # cliff walking: 48 cells, 10 cliff cells and the goal
+    assert 0 < picture_count(texts["policy.png"]) <= len(unseen) < live

@@ -159,7 +159,8 @@ class GridLayout:
         value_of, unvisited = {}, set()
         if visited is not None:
             visited = torch.as_tensor(visited).reshape(-1).bool()
-            unvisited = {cell for state, cell in enumerate(self.cells) if cell is not None and not visited[state]}
+            unvisited = {cell for state, cell in enumerate(self.cells)
+                         if cell is not None and cell not in self.terminal_rewards and not visited[state]}
         if values is not None:
             values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
             for state, cell in enumerate(self.cells):

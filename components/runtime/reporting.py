@@ -39,9 +39,11 @@ def plot_convergence(deltas, xlabel: str = "sweep", title: str = ""):
 
 
 def report_solution(run, env, values, policy, *, deltas=None, title: str = "", xlabel: str = "sweep",
-                    print_text: bool = True) -> dict:
+                    print_text: bool = True, visited=None) -> dict:
     """Print and save a solved MDP: ``solution.txt``, ``solution.json``, ``policy.png`` (values,
-    greedy arrows and one greedy episode for grid tasks) and ``convergence.png``.
+    greedy arrows and, for grid tasks, the policy's most likely path) and ``convergence.png``.
+
+    ``visited`` (``[S]`` bool, grid tasks) marks the states a learner saw; the others are drawn as unvisited.
 
     Returns ``{"start_value": Σ_s d0(s) V(s)}``, the value of the task's start distribution.
     """
@@ -57,11 +59,13 @@ def report_solution(run, env, values, policy, *, deltas=None, title: str = "", x
         "action_names": list(model.action_names) if model.action_names else list(range(model.n_actions)),
         "values": values, "policy": policy,
     })
-    trajectory, picture_title = None, title
+    trajectory, picture_title, grid = None, title, {}
     if hasattr(env, "layout"):  # a grid: the most likely path, not one sampled episode that may slip (issue 23)
         trajectory = most_likely_path(env.model, policy)
         picture_title = f"{title}\n{path_caption(env.model, policy)}"
-    run.save_figure(env.render(values=values, policy=policy, trajectory=trajectory, title=picture_title), "policy.png")
+        grid = {"visited": visited}
+    run.save_figure(env.render(values=values, policy=policy, trajectory=trajectory, title=picture_title, **grid),
+                    "policy.png")
     if deltas:
         run.save_figure(plot_convergence(deltas, xlabel=xlabel, title=title), "convergence.png")
     return {"start_value": float((model.initial.to(values.dtype) * values).sum())}
