@@ -56,7 +56,7 @@ from torchrl.envs import TransformedEnv
 
 from components.data.replay import load_replay, read_replay_meta, save_replay
 from components.runtime.collection import sync_weights
-from components.runtime.rundir import to_jsonable
+from components.runtime.rundir import json_text, to_jsonable
 from components.runtime.seeding import global_random_states, restore_global_random_states
 
 __all__ = ["save_training", "open_checkpoint", "Checkpoint", "load_training", "check_same_experiment", "experiment_differences",
@@ -180,7 +180,7 @@ def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector
                 "metrics_rows": state.get("metrics_rows"), "files": _file_sizes(tmp)}
     for name in manifest["files"]:
         _fsync(tmp / name)
-    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    (tmp / MANIFEST).write_text(json_text(manifest))  # the run folder's JSON rules: never NaN
     _fsync(tmp / MANIFEST)
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)

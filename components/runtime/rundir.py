@@ -66,7 +66,7 @@ from .checks import NonFiniteError
 from .loggers import check_loggers, open_run_logger
 from .plots import use_agg_backend
 
-__all__ = ["RunDir", "RunFolderError", "RunTerminated", "Timer", "to_jsonable", "RUNS_ROOT"]
+__all__ = ["RunDir", "RunFolderError", "RunTerminated", "Timer", "json_text", "to_jsonable", "RUNS_ROOT"]
 
 RUNS_ROOT = pathlib.Path("runs")
 """Default parent of all run folders, relative to the current directory."""
@@ -152,7 +152,7 @@ def _to_csv_value(key: str, value):
     raise ValueError(f"metric {key!r} must be a number or a string, got {type(value).__name__}")
 
 
-def _json_text(obj) -> str:
+def json_text(obj) -> str:
     """``obj`` as indented JSON text (see :func:`to_jsonable`); never NaN or Infinity."""
     return json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n"
 
@@ -501,7 +501,7 @@ class RunDir:
     def save_json(self, name: str, obj) -> pathlib.Path:
         """Write ``obj`` as indented JSON (see :func:`to_jsonable`; NaN and infinity become ``null``), atomically."""
         path = self.path / name
-        _atomic_write_text(path, _json_text(obj))
+        _atomic_write_text(path, json_text(obj))
         return path
 
     def save_text(self, name: str, text: str) -> pathlib.Path:
