@@ -32,14 +32,13 @@ from components.runtime import RunDir, TabularTaskConfig, check_counts, parse_co
 from components.runtime.approximation import make_tabular_env
 from components.runtime.evaluation import evaluate_policy
 from components.runtime.fused_control import FusedTabularControl
-from components.runtime.episodes import EpisodeCurveLog
+from components.runtime.episodes import EpisodeCurveLog, final_returns
 from components.runtime.online import OnlineProgress, run_online_control
 from components.runtime.video import record_episode
-from components.runtime.reporting import report_solution
+from components.runtime.reporting import learned_states, report_solution
 
 
 ENGINES = ("composed", "fused")
-FINAL_WINDOW = 100  # episodes at the end of a run whose returns the summary averages
 
 
 @dataclasses.dataclass
@@ -199,25 +198,6 @@ def report_control(run_dir, config, stats, q_table, label: str, *, env=None, act
           f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
           f"{summary['episodes_in_first_8000_steps']:.1f}")
     return summary
-
-
-def final_returns(returns: torch.Tensor, window: int = FINAL_WINDOW) -> tuple[torch.Tensor, str]:
-    """Per-run mean of the last ``window`` episodes of ``returns [runs, episodes]``, and the words for it.
-
-    The words are "over the last 100 episodes", or "over all 60 episodes" when the run had no more.
-    """
-    n = returns.shape[1]
-    words = f"over the last {window} episodes" if n > window else ("over the one episode" if n == 1 else f"over all {n} episodes")
-    return returns[:, -min(window, n):].mean(1), words
-
-
-def learned_states(q_values: torch.Tensor, init: float) -> torch.Tensor:
-    """``[S]`` bool: the states whose Q-values ``[S, A]`` moved from their initial value ``init``.
-
-    These are the states one run learned from, for the picture to draw the others as unvisited rather
-    than as a bright ``init``. (A visited state's values move in the kit's grid tasks: every step costs.)
-    """
-    return (q_values.detach() != init).any(-1)
 
 
 def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:

@@ -87,7 +87,7 @@ def test_mc_control_help_does_not_call_first_visit_both_default_and_false(capsys
 @pytest.mark.parametrize("n, words", [(100, "over all 100 episodes"), (30, "over all 30 episodes"),
                                       (250, "over the last 100 episodes")])
 def test_final_returns_names_the_episodes_it_averages(n, words):
-    from recipes.sarsa import final_returns
+    from components.runtime.episodes import final_returns
 
     returns = torch.arange(2 * n, dtype=torch.float64).reshape(2, n)
     mean, text = final_returns(returns)
@@ -285,7 +285,7 @@ def picture_count(texts):
 
 
 def test_learned_states_are_those_whose_values_moved():
-    from recipes.sarsa import learned_states
+    from components.runtime.reporting import learned_states
 
     q = torch.tensor([[0.0, 0.0], [0.0, -1.0], [0.5, 0.5]])
     assert learned_states(q, 0.0).tolist() == [False, True, True]

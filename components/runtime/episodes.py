@@ -13,7 +13,10 @@ import torch
 
 from components.runtime.plots import standard_error
 
-__all__ = ["EpisodeCurveLog", "EpisodeStats"]
+__all__ = ["EpisodeCurveLog", "EpisodeStats", "final_returns", "FINAL_WINDOW"]
+
+FINAL_WINDOW = 100
+"""Episodes at the end of a run whose returns a summary averages."""
 
 
 class EpisodeStats:
@@ -121,3 +124,13 @@ class EpisodeCurveLog:
                      mean_time_steps=time_steps[:, j].double().mean().item())
         new_rows, self._time_steps, self.logged = k - self.logged, time_steps[:, -1], k
         return new_rows
+
+
+def final_returns(returns: torch.Tensor, window: int = FINAL_WINDOW) -> tuple[torch.Tensor, str]:
+    """Per-run mean of the last ``window`` episodes of ``returns [runs, episodes]``, and the words for it.
+
+    The words are "over the last 100 episodes", or "over all 60 episodes" when the run had no more.
+    """
+    n = returns.shape[1]
+    words = f"over the last {window} episodes" if n > window else ("over the one episode" if n == 1 else f"over all {n} episodes")
+    return returns[:, -min(window, n):].mean(1), words

@@ -6,7 +6,7 @@ import torch
 
 from components.envs.drawing import most_likely_path, path_caption
 
-__all__ = ["greedy_trajectory", "report_solution", "plot_convergence", "OptimalPolicyCheck"]
+__all__ = ["greedy_trajectory", "report_solution", "plot_convergence", "OptimalPolicyCheck", "learned_states"]
 
 
 def greedy_trajectory(env, policy, max_steps: int = 100) -> torch.Tensor:
@@ -125,3 +125,12 @@ class OptimalPolicyCheck:
         greedy = q_values.argmax(-1)
         values = policy_evaluation(self.model, greedy, gamma=self.gamma, max_sweeps=self.max_sweeps).values
         return values @ self.model.initial
+
+
+def learned_states(q_values: torch.Tensor, init: float) -> torch.Tensor:
+    """``[S]`` bool: the states whose Q-values ``[S, A]`` moved from their initial value ``init``.
+
+    These are the states one run learned from, for the picture to draw the others as unvisited rather
+    than as a bright ``init``. (A visited state's values move in the kit's grid tasks: every step costs.)
+    """
+    return (q_values.detach() != init).any(-1)
