@@ -5,7 +5,9 @@
 
 from __future__ import annotations
 
+import faulthandler
 import os
+import signal
 import sys
 import traceback
 
@@ -22,7 +24,8 @@ config.json, metrics.csv, summary.json and its plots into its output folder
 
 An error during a run prints one line (what, where, what to do) and exits with 1;
 --debug (anywhere after the recipe's name) or RLKIT_DEBUG=1 shows the traceback.
-Ctrl-C exits with 130, SIGTERM with 143; both keep the work done so far."""
+Ctrl-C exits with 130, SIGTERM with 143; both keep the work done so far.
+A run that seems stuck: `kill -USR1 <pid>` prints where every thread is (stderr) and the run goes on."""
 
 DEBUG_FLAG = "--debug"
 DEBUG_ENV = "RLKIT_DEBUG"
@@ -52,6 +55,21 @@ def _exit_code(exit: SystemExit) -> int:
         return exit.code
     print(exit.code, file=sys.stderr)
     return 1
+
+
+def show_stacks_on_sigusr1() -> None:
+    """Make ``kill -USR1 <pid>`` print every thread's Python stack to stderr; the run goes on.
+
+    For a run that seems stuck (a deadlock, a blocking call): the stack says where it waits, without
+    stopping it. (Python's own :mod:`faulthandler`; not on platforms without SIGUSR1, nor when stderr is
+    not a file, as under a test's output capture.)
+    """
+    if not hasattr(signal, "SIGUSR1"):
+        return
+    try:
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation is an OSError and a ValueError
+        pass
 
 
 def _runs_created() -> list:
@@ -103,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     name, recipe_argv = argv[0], [arg for arg in argv[1:] if arg != DEBUG_FLAG]
+    show_stacks_on_sigusr1()
     debug = DEBUG_FLAG in argv[1:] or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     runs_before = len(_runs_created())
     try:

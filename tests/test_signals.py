@@ -62,8 +62,11 @@ def stop(process: subprocess.Popen, signum) -> tuple[int, str]:
     try:
         _, err = process.communicate(timeout=120)
     except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGUSR1)  # where it is stuck: every thread's stack, on its stderr
+        time.sleep(5)
         process.kill()
-        pytest.fail("the run did not stop within 120 s of the signal")
+        _, err = process.communicate()
+        pytest.fail(f"the run did not stop within 120 s of the signal; its stderr, stacks last:\n{err[-20000:]}")
     return process.returncode, err
 
 
@@ -110,3 +113,15 @@ def test_a_dqn_run_stopped_by_a_signal_saves_a_checkpoint_and_a_summary(tmp_path
 
     checkpoint = open_checkpoint(out)  # complete and verified
     assert checkpoint.manifest["reason"] == "interrupted" and checkpoint.manifest["agent_steps"] > 0
+
+
+def test_sigusr1_prints_where_a_run_is_and_the_run_goes_on(tmp_path):
+    out = tmp_path / "sarsa"
+    process = start_recipe("sarsa", out, "--episodes", "1000000", "--runs", "2", "--no-progress")
+    wait_for(lambda: len(metrics_rows(out)) >= 3, process)
+    process.send_signal(signal.SIGUSR1)
+    rows_then = len(metrics_rows(out))
+    wait_for(lambda: len(metrics_rows(out)) > rows_then + 2, process)  # still learning after the stack dump
+    code, err = stop(process, signal.SIGTERM)
+    assert code == 143, err
+    assert "most recent call first" in err and "recipes/sarsa.py" in err.replace("\\", "/"), err
