@@ -79,7 +79,7 @@ def test_rundir_writes_config_metrics_and_summary(tmp_path):
 
     assert read_json(run.path / "config.json") == {
         "task": "gridworld", "seed": 3, "out": str(tmp_path / "run"), "progress": True, "logger": ["csv"],
-        "max_sweeps": 7, "gamma": 0.9,
+        "preset": None, "max_sweeps": 7, "gamma": 0.9,
     }
 
     header, rows = read_metrics(run.path)

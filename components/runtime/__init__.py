@@ -34,7 +34,8 @@ from components._import_guard import check_import_order
 check_import_order("components.runtime")
 
 from .checks import NonFiniteError, check_finite
-from .config import BaseConfig, FiniteTaskConfig, PlanningConfig, TabularTaskConfig, check_counts, parse_config
+from .config import (BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, check_counts, parse_config,
+                     preset_argv)
 from .loggers import LOGGERS, RunLogger, check_loggers
 from .plots import plot_curves, standard_error, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
@@ -46,6 +47,7 @@ __all__ = [
     "FiniteTaskConfig",
     "LOGGERS",
     "PlanningConfig",
+    "Preset",
     "TabularTaskConfig",
     "NonFiniteError",
     "RunLogger",
@@ -59,6 +61,7 @@ __all__ = [
     "check_loggers",
     "format_table",
     "parse_config",
+    "preset_argv",
     "plot_curves",
     "seed_everything",
     "standard_error",

@@ -69,9 +69,10 @@ MANIFEST = "manifest.json"
 STATE_FILE = "state.pt"
 LEGACY_FILE = "checkpoint.pt"  # the pickled checkpoints of kit versions before format 1
 
-RUNTIME_FLAGS = frozenset({"out", "resume", "progress", "threads", "debug", "logger", "video"})
+RUNTIME_FLAGS = frozenset({"out", "resume", "progress", "threads", "debug", "logger", "video", "preset"})
 """Flags of every recipe that say where and how a run shows its progress, not what it computes: a resumed
-run may change them. A recipe adds its own budget flags (``--frames``, evaluation and checkpoint cadence)."""
+run may change them. A recipe adds its own budget flags (``--frames``, evaluation and checkpoint cadence).
+(``--preset`` only names flags; the values it set are compared one by one.)"""
 
 
 class CheckpointError(RuntimeError):

@@ -18,6 +18,15 @@ with a docstring under each field::
 ``--max-sweeps`` (``--max_sweeps`` is accepted too), and the field docstrings become the
 ``--help`` text.
 
+Defaults are small: the default command of every recipe shows the algorithm working in under a minute on
+a 2-core CPU. A reproduction at full size is a named :class:`Preset`, a list of flags kept in the
+config's ``PRESETS``; ``--preset book`` puts the preset's flags before the command line's, so a flag
+given on the command line overrides the preset's value (``--preset book --runs 10``)::
+
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--episodes", "500", "--runs", "100"), "S&B Figure 6.4 (ten minutes)"),
+    }
+
 Every ``__post_init__`` calls ``super().__post_init__()`` first, so the shared fields are checked once, in
 :meth:`BaseConfig.__post_init__`. Values are checked with the components' own checks
 (:mod:`components.checks`, e.g. ``check_positive(self.lr, "--lr")``), so a bad value is refused at parse
@@ -27,8 +36,10 @@ time, before the run folder exists, with the message the component would give.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import pathlib
 import sys
+from typing import ClassVar
 
 import tyro
 
@@ -36,12 +47,34 @@ from components.checks import check_allocation, check_positive, check_seed
 
 from .loggers import LoggerName, check_loggers
 
-__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "check_tables_fit", "parse_config"]
+__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "Preset", "check_tables_fit", "parse_config",
+           "preset_argv"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """A named set of flags that reproduces a result at full size (``--preset <name>``).
+
+    ``flags`` are command-line tokens, exactly as a user would type them after the recipe's name;
+    ``about`` says in one line what the preset reproduces (a book figure, a benchmark). How long each
+    preset takes on the reference machine is measured by ``benchmarks/recipe_times.py`` and shown in the
+    docs (``docs/recipe_times.csv``), not written here.
+    """
+
+    flags: tuple[str, ...]
+    about: str
+
+    def command(self, recipe: str) -> str:
+        """The full command this preset stands for, e.g. ``python -m recipes sarsa --episodes 500``."""
+        return " ".join(("python -m recipes", recipe, *self.flags))
 
 
 @dataclasses.dataclass
 class BaseConfig:
     """Fields every recipe shares."""
+
+    PRESETS: ClassVar[dict[str, Preset]] = {}
+    """The recipe's named reproductions (``--preset <name>``); empty when the defaults are the reproduction."""
 
     task: str = ""
     """Which task (environment) to run on. Each recipe sets its own default."""
@@ -58,8 +91,50 @@ class BaseConfig:
     logger: tuple[LoggerName, ...] = ("csv",)
     """Where the metrics go besides metrics.csv (always written): csv (nothing else), tensorboard (<out>/tensorboard), wandb (<out>/wandb, offline unless WANDB_MODE is set); several at once: --logger tensorboard wandb. tensorboard and wandb need pip install -e ".[tracking]"."""
 
+    preset: str | None = None
+    """Named full-size settings (a book figure, a benchmark): its flags come first, so flags on the command line override them. The recipe's presets are listed at the top of --help."""
+
     def __post_init__(self):
         check_seed(self.seed, "--seed")
+        if self.preset is not None and self.preset not in self.PRESETS:
+            raise ValueError(_unknown_preset(type(self), self.preset))
+
+
+def _unknown_preset(config_cls: type, name: str) -> str:
+    presets = getattr(config_cls, "PRESETS", {})
+    if not presets:
+        return f"--preset {name!r}: this recipe has no presets (its defaults are the reproduction)"
+    return f"--preset must be one of {', '.join(presets)}, got {name!r}"
+
+
+def preset_argv(config_cls: type, argv: list[str]) -> list[str]:
+    """``argv`` with the flags of the ``--preset`` it names (the last one, if several) put in front.
+
+    Raises ``ValueError`` naming the presets for an unknown name; ``argv`` without ``--preset`` is
+    returned unchanged.
+    """
+    name = None
+    for i, token in enumerate(argv):
+        if token == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif token.startswith("--preset="):
+            name = token.split("=", 1)[1]
+    if name is None or name == "None":
+        return list(argv)
+    presets = getattr(config_cls, "PRESETS", {})
+    if name not in presets:
+        raise ValueError(_unknown_preset(config_cls, name))
+    return [*presets[name].flags, *argv]
+
+
+def _presets_help(config_cls: type, recipe: str) -> str:
+    presets = getattr(config_cls, "PRESETS", {})
+    if not presets:
+        return ""
+    lines = ["Presets (--preset <name>; flags given on the command line override the preset's):"]
+    for name, preset in presets.items():
+        lines.append(f"  {name}: {preset.about}\n    = {preset.command(recipe)}")
+    return "\n".join(lines)
 
 
 @dataclasses.dataclass
@@ -204,10 +279,14 @@ def parse_config(
         argv = sys.argv[1:]
     if prog is None:
         prog = _default_prog(config_cls)
+    presets_help = _presets_help(config_cls, (prog or "").removeprefix("python -m recipes ") or "<recipe>")
+    if presets_help:
+        description = f"{description or inspect.getdoc(config_cls) or ''}\n\n{presets_help}"
     try:
+        argv = preset_argv(config_cls, list(argv))
         # tyro itself catches ValueError from the dataclass constructor (__post_init__),
         # prints it in a box naming the config, and exits with code 2.
-        config = tyro.cli(config_cls, args=list(argv), prog=prog, description=description)
+        config = tyro.cli(config_cls, args=argv, prog=prog, description=description)
         check_loggers(getattr(config, "logger", ()))  # --logger: a missing tracking package stops here
         return config
     except ValueError as error:
