@@ -29,8 +29,9 @@ batch (``--batch-size`` steps) are stored. A NaN or infinity in the loss or the 
 step and the key (the last good checkpoint stays). Env steps are simulator control steps (an action
 repeated k times counts k)::
 
-    python -m recipes dqn                                           # cartpole-balance, a short run
-    python -m recipes dqn --task cartpole-swingup --frames 500000
+    python -m recipes dqn                                           # cartpole-balance, a first look (2.5k env steps)
+    python -m recipes dqn --preset balance                          # 100k env steps: it balances
+    python -m recipes dqn --preset benchmark                        # cartpole-swingup, 500k env steps
     python -m recipes dqn --head joint --n-steps 1 --no-double      # the lecture's DQN
     python -m recipes dqn --correction retrace --slice-len 8
     python -m recipes dqn --no-prioritized                          # uniform replay
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+from typing import ClassVar
 import functools
 import itertools
 import pathlib
@@ -56,7 +58,7 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
-from components.runtime import BaseConfig, RunDir, RunTerminated, check_counts, check_finite, parse_config, plot_curves, seed_everything
+from components.runtime import BaseConfig, Preset, RunDir, RunTerminated, check_counts, check_finite, parse_config, plot_curves, seed_everything
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.runtime.evaluation import evaluate_policy
@@ -72,8 +74,18 @@ class Config(BaseConfig):
     task: str = "cartpole-balance"
     """dm-control task (domain-task) or gymnasium classic-control id."""
 
-    frames: int = 20_000
-    """Budget in env steps (control steps: with --action-repeat k one agent step is k env steps)."""
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "balance": Preset(("--task", "cartpole-balance", "--frames", "100000"),
+                          "learns to balance: greedy return about 976 at 100k env steps (docs/deep_q.rst)"),
+        "benchmark": Preset(("--task", "cartpole-swingup", "--frames", "500000", "--eval-every", "10000",
+                             "--eval-episodes", "10"),
+                            "the docs' DQN result: cartpole-swingup at 500k env steps (docs/deep_q.rst)"),
+    }
+
+    frames: int = 2500
+    """Budget in env steps (control steps: with --action-repeat k one agent step is k env steps). The
+    default is a first look (the loop, the evaluations and the outputs in under a minute); learning takes
+    --preset balance (100k env steps) or --preset benchmark (500k)."""
 
     head: str = "decoupled"
     """decoupled (one head per action dimension, Q = mean of the heads: DecQN) or joint (one output per

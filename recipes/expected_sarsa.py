@@ -11,8 +11,9 @@ with a greedy π it is Q-learning::
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
-from components.runtime import parse_config
+from components.runtime import Preset, parse_config
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import run
 
@@ -23,8 +24,12 @@ class Config(SarsaConfig):
 
     task: str = "cliff-walking"
     target: str = "expected_sarsa"
-    episodes: int = 300
+    episodes: int = 100
     runs: int = 10
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "cliff-walking", "--episodes", "500", "--runs", "20"),
+                       "S&B Example 6.6: Expected SARSA on cliff walking, 20 runs x 500 episodes"),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:

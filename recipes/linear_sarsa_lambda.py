@@ -17,12 +17,15 @@ continuous-action tasks are discretized, bounds included (--action-bins 3: {−1
 one after the other; the plots show the return and the steps per episode against episodes, mean ± s.e.
 over runs, and the summary gives the greedy policy's return after training.
 
-Fields left unset take the task's preset (PRESETS below): the book's settings on mountain car; on
-dm-control action repeat 4, optimistic Q and tilings over single dimensions and pairs as well::
+Fields left unset take the task's settings (TASK_SETTINGS below): the book's settings on mountain car; on
+dm-control action repeat 4, optimistic Q and tilings over single dimensions and pairs as well. Budgets
+are small by default; the full-size runs are presets::
 
-    python -m recipes linear_sarsa_lambda                                   # cartpole-balance, λ = 0.9
+    python -m recipes linear_sarsa_lambda                                   # cartpole-balance, λ = 0.9, 5 episodes
+    python -m recipes linear_sarsa_lambda --preset benchmark                # 500 episodes: above 900
+    python -m recipes linear_sarsa_lambda --preset book                     # the book's Example 10.1, 10 x 30 episodes
     python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
-    python -m recipes linear_sarsa_lambda --task mountain-car               # the book's Example 10.1, λ = 0 and 0.9
+    python -m recipes linear_sarsa_lambda --task mountain-car               # λ = 0 and 0.9, 4 x 10 episodes
     python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50 --lmbda 0 0.68 0.84 0.92 0.96  # Fig. 12.10
     python -m recipes linear_sarsa_lambda --task mountain-car --lmbda 0 --episodes 500 --runs 100          # Fig. 10.2
 """
@@ -30,6 +33,7 @@ dm-control action repeat 4, optimistic Q and tilings over single dimensions and 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -37,7 +41,7 @@ from tensordict.nn import TensorDictSequential
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor
 from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
-from components.runtime import BaseConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
+from components.runtime import BaseConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
 from components.runtime.evaluation import evaluate_policy
 from components.runtime.online import OnlineProgress, run_online_control
@@ -51,23 +55,25 @@ from components.runtime.video import record_episode
 #: ranges to where balancing happens (cart within ±1.5, pole within ±0.4 of upright by its sine,
 #: velocities ±2 and ±3): outside them the edge tiles stand for "fallen", and the tiles inside are fine
 #: enough to tell pushing left from right. These settings are measured in benchmarks/dm_control_learning.py.
-PRESETS = {
-    "mountain-car": dict(lmbda=(0.0, 0.9), epsilon=0.0, episodes=30, runs=10, gamma=1.0, tile_groups="full",
+#: The budgets (episodes, runs) are the small defaults (a minute or so); the full-size runs are the
+#: presets of :class:`Config` (``--preset book``: the book's mountain car; ``--preset benchmark``: 500
+#: episodes on cartpole-balance, the run that clears 900).
+TASK_SETTINGS = {
+    "mountain-car": dict(lmbda=(0.0, 0.9), epsilon=0.0, episodes=10, runs=4, gamma=1.0, tile_groups="full",
                          max_steps=5000, action_repeat=1),
-    "dm_control": dict(lmbda=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs",
+    "dm_control": dict(lmbda=(0.9,), epsilon=0.05, episodes=5, runs=4, gamma=0.99, tile_groups="pairs",
                        action_repeat=4),
     "gym": dict(lmbda=(0.9,), epsilon=0.05, episodes=100, runs=4, gamma=0.99, tile_groups="pairs", action_repeat=1),
-    "cartpole-balance": dict(episodes=500, observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0),
-                             observation_high=(1.5, 1.0, 0.4, 2.0, 3.0)),
+    "cartpole-balance": dict(observation_low=(-1.5, -1.0, -0.4, -2.0, -3.0), observation_high=(1.5, 1.0, 0.4, 2.0, 3.0)),
 }
 
 
-def preset(task: str) -> dict:
-    """The preset settings of ``task``: those of its kind (mountain car, gymnasium, dm-control), updated
-    with the task's own entry of :data:`PRESETS`."""
+def task_settings(task: str) -> dict:
+    """The settings ``task`` gives the fields the command line leaves unset: those of its kind (mountain
+    car, gymnasium, dm-control), updated with the task's own entry of :data:`TASK_SETTINGS`."""
     kind = task_kind(task)
-    settings = dict(PRESETS["mountain-car" if kind == "mountain_car" else kind]) if kind != "finite" else {}
-    settings.update(PRESETS.get(task, {}))
+    settings = dict(TASK_SETTINGS["mountain-car" if kind == "mountain_car" else kind]) if kind != "finite" else {}
+    settings.update(TASK_SETTINGS.get(task, {}))
     return settings
 
 
@@ -75,12 +81,19 @@ def preset(task: str) -> dict:
 class Config(BaseConfig):
     """Linear SARSA(λ) (or Watkins's Q(λ)) on tile-coded features, for one or several λ."""
 
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "mountain-car", "--episodes", "30", "--runs", "10"),
+                       "S&B Example 10.1 on mountain car: semi-gradient SARSA and SARSA(0.9), 10 runs x 30 episodes"),
+        "benchmark": Preset(("--task", "cartpole-balance", "--episodes", "500", "--runs", "4", "--eval-episodes", "5"),
+                            "the linear agent above 900 on cartpole-balance, 4 runs x 500 episodes (docs/continuous.rst)"),
+    }
+
     task: str = "cartpole-balance"
     """Task: a dm-control task (cartpole-balance, cartpole-swingup, ...), mountain-car (the book's,
-    Example 10.1) or a gymnasium classic-control id. Fields left unset take the task's preset (PRESETS)."""
+    Example 10.1) or a gymnasium classic-control id. Fields left unset take the task's settings (TASK_SETTINGS)."""
 
     lmbda: tuple[float, ...] | None = None
-    """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2). Preset: 0 and
+    """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2). Task default: 0 and
     0.9 on mountain car, 0.9 elsewhere."""
 
     target: str = "sarsa"
@@ -93,21 +106,22 @@ class Config(BaseConfig):
     """Step size times the number of active tiles (the book's α·8 axis): the step size is alpha / tiles."""
 
     epsilon: float | None = None
-    """ε of the ε-greedy behaviour. Preset: 0 on mountain car (Q = 0 is optimistic when rewards are −1),
+    """ε of the ε-greedy behaviour. Task default: 0 on mountain car (Q = 0 is optimistic when rewards are −1),
     0.05 elsewhere."""
 
     episodes: int | None = None
-    """Budget: episodes per run. Preset: 30 on mountain car (the book's Figure 12.10 averages the first
-    50), 500 on cartpole-balance (where the curve flattens, at about 920), 100 elsewhere."""
+    """Budget: episodes per run. Task default: 10 on mountain car, 5 on dm-control, 100 on gymnasium
+    tasks (--preset book: 30 on mountain car; --preset benchmark: 500 on cartpole-balance, where the curve
+    flattens, at about 920)."""
 
     runs: int | None = None
-    """Independent runs, stepped as one batch. Preset: 10 on mountain car, 4 elsewhere."""
+    """Independent runs, stepped as one batch. Task default: 4 (--preset book: 10)."""
 
     gamma: float | None = None
-    """Discount. Preset: 1 on mountain car (episodic, −1 per step), 0.99 elsewhere."""
+    """Discount. Task default: 1 on mountain car (episodic, −1 per step), 0.99 elsewhere."""
 
     init: float | None = None
-    """Initial Q(s, a) of every state and action. Optimism drives exploration. Preset: 0 on mountain car
+    """Initial Q(s, a) of every state and action. Optimism drives exploration. Task default: 0 on mountain car
     (optimistic when rewards are −1); on dm-control action_repeat / (1 − γ), the largest possible return
     (rewards lie in [0, 1] per control step); 0 on gymnasium tasks."""
 
@@ -122,11 +136,11 @@ class Config(BaseConfig):
 
     tile_groups: str | None = None
     """Tile coding over which subsets of the dimensions: full (one tiling of all), singles (also each
-    dimension alone, 2·tiles tiles), pairs (also every pair). α is divided by all active tiles. Preset:
+    dimension alone, 2·tiles tiles), pairs (also every pair). α is divided by all active tiles. Task default:
     full on mountain car (the book's 8 tilings of 8 x 8), pairs elsewhere."""
 
     observation_low: tuple[float, ...] | None = None
-    """Lower ends of the feature ranges, one per observation dimension (default: the task's preset, else
+    """Lower ends of the feature ranges, one per observation dimension (default: the task's settings, else
     the spec's bounds, else measured on random rollouts). Values outside are clipped into the edge tiles."""
 
     observation_high: tuple[float, ...] | None = None
@@ -140,11 +154,11 @@ class Config(BaseConfig):
     dense: one trace per weight (EligibilityTraceUpdater; RBF features always use it). Same numbers."""
 
     max_steps: int | None = None
-    """Time limit per episode in agent steps (truncation). Preset: 5000 on mountain car (which has none);
+    """Time limit per episode in agent steps (truncation). Task default: 5000 on mountain car (which has none);
     elsewhere the task's own (dm-control: 1000 control steps)."""
 
     action_repeat: int | None = None
-    """dm-control tasks: control steps per agent step (the action is repeated, rewards summed). Preset: 4
+    """dm-control tasks: control steps per agent step (the action is repeated, rewards summed). Task default: 4
     (at 100 Hz the effect of one action is too small for Q to tell actions apart); 1 elsewhere."""
 
     eval_episodes: int = 1
@@ -162,9 +176,9 @@ class Config(BaseConfig):
                              "observations (mountain-car, gymnasium or dm-control tasks). On finite MDPs use "
                              "sarsa_lambda or q_learning (a table is LinearQ over one-hot features)")
         user_ranges = self.observation_low is not None or self.observation_high is not None
-        for name, value in preset(self.task).items():  # what the command line left unset
+        for name, value in task_settings(self.task).items():  # what the command line left unset
             if name.startswith("observation_") and user_ranges:
-                continue  # the ranges come as a pair: one given on the command line keeps the preset's out
+                continue  # the ranges come as a pair: one given on the command line keeps the task's out
             if getattr(self, name) is None:
                 setattr(self, name, value)
         if self.init is None:

@@ -19,9 +19,10 @@ uniformly random state and first action, and the agent is greedy after that. The
 is compared with the exact optimum (value iteration on the task's model): on blackjack, the book's
 Figure 5.2::
 
-    python -m recipes mc_control                        # blackjack: 10 agents x 2 000 000 episodes
+    python -m recipes mc_control                        # blackjack: 10 agents x 500 000 episodes
+    python -m recipes mc_control --preset book          # 10 agents x 2 000 000 episodes: Figure 5.2
     python -m recipes mc_control --schedule episodes    # the lecture's ε_k = 1/k
-    python -m recipes mc_control --exploring-starts     # the book's method for Figure 5.2
+    python -m recipes mc_control --preset exploring-starts   # the book's method for Figure 5.2
     python -m recipes mc_control --task gridworld-4x3 --every-visit --envs-per-run 10 --episodes 20000
 """
 
@@ -29,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 import tyro
@@ -41,6 +42,7 @@ from components.envs import make_env
 from components.modules import ConstantSchedule, EpsilonGreedyActor, GlieSchedule, QTable, StateVisitSchedule
 from components.objectives.mc_control import MCControlLoss
 from components.runtime import (
+    Preset,
     FiniteTaskConfig,
     RunDir,
     check_counts,
@@ -65,8 +67,15 @@ class Config(FiniteTaskConfig):
     task: str = "blackjack"
     """Finite-MDP task: blackjack (default), gridworld-4x3, cliff-walking, ... (see the docs' task list)."""
 
-    episodes: int = 2_000_000
-    """Budget: episodes per run (each agent learns from exactly this many)."""
+    episodes: int = 500_000
+    """Budget: episodes per run (each agent learns from exactly this many; --preset book: 2 000 000)."""
+
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "blackjack", "--episodes", "2000000", "--runs", "10"),
+                       "S&B Figure 5.2 by GLIE MC control (ε per state): blackjack, 10 agents x 2 000 000 episodes"),
+        "exploring-starts": Preset(("--task", "blackjack", "--exploring-starts", "--episodes", "2000000", "--runs", "10"),
+                                   "S&B Figure 5.2 by the book's own method, Monte-Carlo ES, 10 agents x 2 000 000 episodes"),
+    }
 
     runs: int = 10
     """Independent agents, stepped as one batch; curves show their mean ± standard error."""

@@ -20,8 +20,8 @@ first step (from the end) where A_t ≠ argmax_a Q(S_t, a), else W ← W / μ(A_
 respect to Q (--behaviour-epsilon 1, the default, is uniformly random). The learned greedy policy is
 compared with the optimum from value iteration, on the states where the optimum is clear-cut::
 
-    python -m recipes off_policy_mc                                  # both parts, blackjack
-    python -m recipes off_policy_mc --runs 20 --episodes 1000        # a quicker Figure 5.3
+    python -m recipes off_policy_mc                                  # both parts, blackjack, small
+    python -m recipes off_policy_mc --preset book                    # Figure 5.3's 100 runs x 10 000 episodes
     python -m recipes off_policy_mc --task short-corridor --init -100 --control-episodes 20000
 
 --task chooses the task of the control part (any built-in finite MDP whose episodes terminate); the
@@ -33,6 +33,7 @@ episodes (gridworld-4x3: about 60% of the greedy actions right after 5000 random
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 import math
 
 import torch
@@ -43,6 +44,7 @@ from components.modules import EpsilonGreedyActor, QTable, VTable
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.planning import policy_evaluation
 from components.runtime import (
+    Preset,
     FiniteTaskConfig,
     RunDir,
     check_counts,
@@ -67,17 +69,23 @@ class Config(FiniteTaskConfig):
     task: str = "blackjack"
     """Task of the control part (a finite MDP whose episodes terminate). The prediction part runs only on blackjack."""
 
-    runs: int = 100
-    """Prediction: independent runs (the book's Figure 5.3 averages 100)."""
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "blackjack", "--runs", "100", "--episodes", "10000", "--control-episodes", "500000"),
+                       "S&B Example 5.4 / Figure 5.3 (100 runs x 10 000 episodes) and off-policy MC control "
+                       "(10 agents x 500 000 episodes)"),
+    }
 
-    episodes: int = 10_000
-    """Prediction: episodes per run (the book: 10 000)."""
+    runs: int = 20
+    """Prediction: independent runs (the book's Figure 5.3 averages 100: --preset book)."""
+
+    episodes: int = 1000
+    """Prediction: episodes per run (the book: 10 000, --preset book)."""
 
     control_runs: int = 10
     """Control: independent agents."""
 
-    control_episodes: int = 500_000
-    """Control: episodes per agent."""
+    control_episodes: int = 100_000
+    """Control: episodes per agent (--preset book: 500 000)."""
 
     envs_per_run: int = 1000
     """Control: episodes each agent plays at once between updates. Their cut-off tests A_t ≠ π(S_t) use Q as

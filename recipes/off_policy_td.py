@@ -18,7 +18,8 @@ and Q(s_t, a_t) ← Q(s_t, a_t) + α (G_t − Q(s_t, a_t)) for every step of a s
 trajectory. Because μ is fixed, every correction learns from the same data. The error is the RMS over
 all non-terminal (s, a) of Q − Q^π, with Q^π from policy evaluation on the task's model::
 
-    python -m recipes off_policy_td                                   # gridworld-4x3, 20 runs
+    python -m recipes off_policy_td                                   # gridworld-4x3, 20 runs x 5 000 steps
+    python -m recipes off_policy_td --preset book                     # 20 runs x 20 000 steps
     python -m recipes off_policy_td --lmbda 0.5 --behaviour-epsilon 0.5
     python -m recipes off_policy_td --target-epsilon 0 --corrections one-step tree_backup retrace q_lambda
 """
@@ -26,6 +27,7 @@ all non-terminal (s, a) of Q − Q^π, with Q^π from policy evaluation on the t
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -34,7 +36,7 @@ from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable, TargetPolicy
 from components.objectives import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
 from components.planning import policy_evaluation, q_value_iteration
-from components.runtime import FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
+from components.runtime import FiniteTaskConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.tables import format_table
 
 CORRECTIONS = ("one-step", *OFF_POLICY_CORRECTIONS)
@@ -48,8 +50,13 @@ class Config(FiniteTaskConfig):
     task: str = "gridworld-4x3"
     """Finite-MDP task (gridworld-4x3, cliff-walking, windy-gridworld, ...)."""
 
-    frames: int = 20_000
-    """Budget: behaviour steps per run (the same data for every correction)."""
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "gridworld-4x3", "--frames", "20000", "--runs", "20"),
+                       "the corrections compared at the full budget of the off-policy tutorial, 20 runs x 20 000 steps"),
+    }
+
+    frames: int = 5000
+    """Budget: behaviour steps per run (the same data for every correction; --preset book: 20 000)."""
 
     runs: int = 20
     """Independent runs, stepped as one batch; curves show their mean ± standard error."""

@@ -2,19 +2,22 @@
 
     Q(S, A) ← Q(S, A) + α [R + γ max_a Q(S', a) − Q(S, A)]
 
-By default it reproduces the notes' cliff-walking comparison (Example 6.6): Q-learning learns the
-optimal path along the cliff edge but, exploring with ε = 0.1, falls off now and then, so its online
-return is worse than SARSA's safer path; Expected SARSA does better than both. `--no-compare` trains
-Q-learning alone::
+By default it runs the notes' cliff-walking comparison (Example 6.6) on a small budget (30 episodes);
+`--preset book` runs it at full size (20 runs x 500 episodes): Q-learning learns the optimal path along
+the cliff edge but, exploring with ε = 0.1, falls off now and then, so its online return is worse than
+SARSA's safer path; Expected SARSA does better than both. `--no-compare` trains Q-learning alone::
 
-    python -m recipes q_learning --task cliff-walking --episodes 500 --runs 10
+    python -m recipes q_learning                        # the comparison, 10 runs x 30 episodes
+    python -m recipes q_learning --preset book          # the comparison at full size
+    python -m recipes q_learning --no-compare --episodes 500
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
-from components.runtime import parse_config
+from components.runtime import Preset, parse_config
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import compare_targets, run
 
@@ -25,8 +28,12 @@ class Config(SarsaConfig):
 
     task: str = "cliff-walking"
     target: str = "q_learning"
-    episodes: int = 300
+    episodes: int = 30
     runs: int = 10
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "cliff-walking", "--episodes", "500", "--runs", "20"),
+                       "S&B Example 6.6: SARSA, Q-learning and Expected SARSA on cliff walking, 20 runs x 500 episodes"),
+    }
     compare: bool = True
     """Also train SARSA and Expected SARSA with the same settings and plot the three together."""
 

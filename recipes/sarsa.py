@@ -21,6 +21,7 @@ plain-Python loop, for experiments with thousands of runs::
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -28,7 +29,7 @@ from tensordict.nn import TensorDictSequential
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
-from components.runtime import RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
+from components.runtime import Preset, RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import make_tabular_env
 from components.runtime.evaluation import evaluate_policy
 from components.runtime.fused_control import FusedTabularControl
@@ -45,6 +46,11 @@ ENGINES = ("composed", "fused")
 class Config(TabularTaskConfig):
     """Tabular TD control (SARSA, Expected SARSA, Q-learning; one-step or n-step) with ε-greedy exploration."""
 
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "windy-gridworld", "--episodes", "170", "--runs", "10"),
+                       "S&B Example 6.5 / Figure 6.3: SARSA on the windy gridworld, 10 runs x 170 episodes"),
+    }
+
     task: str = "windy-gridworld"
     """Task: a finite MDP (windy-gridworld, Example 6.5; cliff-walking, Example 6.6; ...), or a continuous one
     (mountain-car, CartPole-v1, cartpole-balance, ...) through state and action discretization."""
@@ -55,8 +61,8 @@ class Config(TabularTaskConfig):
     n_steps: int = 1
     """n of the n-step return (1 = one-step TD)."""
 
-    episodes: int = 170
-    """Budget: episodes per run."""
+    episodes: int = 50
+    """Budget: episodes per run (--preset book: 170, the book's Figure 6.3)."""
 
     runs: int = 10
     """Independent runs (agents), stepped as one batch."""

@@ -155,7 +155,7 @@ def test_tabular_recipes_film_the_greedy_policy_on_dm_control(tmp_path, capsys):
     assert exit_info.value.code == 2 and "--video needs a dm-control task" in capsys.readouterr().err
 
 
-def test_presets_fill_what_the_command_line_leaves_unset():
+def test_task_settings_fill_what_the_command_line_leaves_unset():
     from recipes.linear_sarsa_lambda import Config
 
     balance = Config(task="cartpole-balance")
@@ -163,10 +163,11 @@ def test_presets_fill_what_the_command_line_leaves_unset():
     assert balance.init == pytest.approx(4 / (1 - 0.99))  # the largest return: optimism
     assert balance.observation_low == (-1.5, -1.0, -0.4, -2.0, -3.0) and balance.max_steps is None
     swingup = Config(task="cartpole-swingup")
-    assert swingup.observation_low is None and swingup.episodes == 100  # ranges measured, the generic budget
+    assert swingup.observation_low is None and (swingup.episodes, swingup.runs) == (5, 4)  # ranges measured
     car = Config(task="mountain-car")
     assert (car.gamma, car.epsilon, car.init, car.max_steps, car.tile_groups, car.lmbda) == (
         1.0, 0.0, 0.0, 5000, "full", (0.0, 0.9))
+    assert (car.episodes, car.runs) == (10, 4)  # a small budget; --preset book is the book's 30 x 10
     mine = Config(task="cartpole-balance", gamma=0.9, action_repeat=2, init=1.0, tile_groups="full")
     assert (mine.gamma, mine.action_repeat, mine.init, mine.tile_groups) == (0.9, 2, 1.0, "full")
     assert Config(task="cartpole-balance", gamma=0.9, action_repeat=2).init == pytest.approx(20.0)
@@ -196,7 +197,8 @@ def test_linear_sarsa_lambda_balances_the_cartpole_with_its_preset(tmp_path):
     # this test's two runs (seed 0) gave 816 once the actor's random stream changed: about two failed
     # episodes among twenty. So the training bound is a learning check, not a reproduction: 907 less four
     # failed episodes among the twenty (4 · 1000 / 20 = 200), far above the random policy's 223.
-    summary = run_recipe("linear_sarsa_lambda", ["--runs", "2", "--out", str(tmp_path), "--no-progress"])
+    summary = run_recipe("linear_sarsa_lambda", ["--preset", "benchmark", "--runs", "2", "--eval-episodes", "1",
+                                                "--out", str(tmp_path), "--no-progress"])
     assert summary["task"] == "cartpole-balance" and summary["env_steps"] == 500 * 1000 * 2
     assert summary["greedy_return_lambda_0.9"] >= 900 - 37, summary["greedy_return_lambda_0.9"]
     assert summary["final_mean_return_lambda_0.9"] >= 907 - 200, summary["final_mean_return_lambda_0.9"]

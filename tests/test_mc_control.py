@@ -497,13 +497,13 @@ def test_glie_mc_control_with_one_over_k_learns_blackjack_but_stalls_short_of_th
 
 @pytest.mark.slow
 def test_glie_mc_control_per_state_recovers_figure_5_2_except_at_near_ties(tmp_path):
-    # The recipe's default: GLIE with ε(s) = 100 / (100 + N(s)), 10 agents x 2 000 000 episodes.
-    # Measured (seeds 0, 1, 2; `python -m recipes mc_control --seed S`): agreement on the 195 states with
+    # The recipe's book preset: GLIE with ε(s) = 100 / (100 + N(s)), 10 agents x 2 000 000 episodes.
+    # Measured (seeds 0, 1, 2; `python -m recipes mc_control --preset book --seed S`): agreement on the 195 states with
     # |Q* gap| >= 0.02: 97.4%, 97.1%, 97.2% (s.e. ~0.3%, lowest single run 94.9%); on the 170 with gap
     # >= 0.1: 99.7%, 99.4%, 99.6% (lowest run 98.8%); greedy-policy value -0.0505, -0.0511, -0.0501
     # (optimum -0.0466). The remaining errors are states whose non-greedy action got a few hundred
     # returns, too few to resolve gaps under ~0.1. Tolerances: ~3 standard errors below the means.
-    summary = run_recipe("mc_control", ["--out", str(tmp_path), "--no-progress"])
+    summary = run_recipe("mc_control", ["--preset", "book", "--out", str(tmp_path), "--no-progress"])
     assert summary["schedule"] == "state-visits" and summary["episodes_per_run"] == 2_000_000
     agree, value, optimal_value = per_run_results(tmp_path)
     assert agree.mean() >= 0.96 and agree.min() >= 0.93, agree.tolist()

@@ -640,15 +640,15 @@ def test_recipe_bad_flags_exit_with_code_2():
 
 
 @pytest.mark.slow
-def test_recipe_default_reproduces_figure_5_3_and_learns_blackjack_off_policy(tmp_path):
-    # `python -m recipes off_policy_mc --seed S` (S = 0, 1, 2): control agreement on the 195 clear-cut states
+def test_recipe_book_preset_reproduces_figure_5_3_and_learns_blackjack_off_policy(tmp_path):
+    # `python -m recipes off_policy_mc --preset book --seed S` (S = 0, 1, 2): control agreement on the 195 clear-cut states
     # 98.2%, 98.5%, 97.8% (s.e. 0.2-0.3% over 10 agents); greedy-policy value -0.0475, -0.0473, -0.0476
     # against the optimum -0.0466 (s.e. 0.0001). Prediction (seed 0, 100 runs): MSE after 1 / 10 / 100 /
     # 1000 / 10 000 episodes 5.88 / 0.81 / 0.083 / 0.011 / 0.0012 (ordinary; exactly 10.16 / n in
     # expectation) and 0.21 / 0.48 / 0.076 / 0.0099 / 0.0011 (weighted), the shape of Figure 5.3.
     # Tolerances: ~3 standard errors below the measured means; the MSE of ordinary IS within 40% of
     # 10.16 / n (its run-to-run spread at 100 runs, from the fast tests above).
-    summary = run_recipe("off_policy_mc", ["--out", str(tmp_path), "--no-progress"])
+    summary = run_recipe("off_policy_mc", ["--preset", "book", "--out", str(tmp_path), "--no-progress"])
     assert summary["policy_agreement_clear"] >= 0.97, summary["policy_agreement_clear"]
     assert summary["greedy_policy_value"] >= summary["optimal_value"] - 0.003
     mse_ordinary, mse_weighted = summary["mse_ordinary_at"], summary["mse_weighted_at"]

@@ -73,14 +73,14 @@ def test_bad_flags_are_named(tmp_path, capsys, flags, name):
 
 @pytest.mark.slow
 def test_traces_learn_faster_than_one_step_and_importance_sampling_is_the_noisiest(tmp_path):
-    # The default run: gridworld-4x3, μ uniform, π 0.1-greedy(Q*), λ = 0.9, α = 0.05, 20 runs x 20 000 steps.
-    # Measured (`python -m recipes off_policy_td --seed S`, S = 0, 1, 2), RMS error after 4800 steps:
+    # The book preset: gridworld-4x3, μ uniform, π 0.1-greedy(Q*), λ = 0.9, α = 0.05, 20 runs x 20 000 steps.
+    # Measured (`python -m recipes off_policy_td --preset book --seed S`, S = 0, 1, 2), RMS error after 4800 steps:
     # one-step 0.464, 0.464, 0.449 (s.e. ~0.009); tree backup 0.377, 0.366, 0.358; Retrace 0.356, 0.343,
     # 0.335; IS 0.31-0.58 (s.e. 0.05-0.22). After 20 000 steps: one-step, tree backup and Retrace all
     # 0.045-0.056 (s.e. 0.003), IS 0.18-0.35 (s.e. 0.03-0.12), no run diverged.
     # The comparisons are paired (every correction learns from the same data), so they are tested on the
     # per-run differences, with tolerances of ~3 standard errors of those differences.
-    summary = run_recipe("off_policy_td", ["--out", str(tmp_path), "--no-progress"])
+    summary = run_recipe("off_policy_td", ["--preset", "book", "--out", str(tmp_path), "--no-progress"])
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     curves, points = checkpoint["rms_error_curves"], checkpoint["points"]
     early = int((points == summary["early_frames"]).nonzero())

@@ -240,7 +240,7 @@ plt.show()
 # first few games left it. States with a usable ace are rare (about one game in ten has one), so
 # their first estimates are the noisiest, and their mistakes are the ones that stay. GLIE still converges -- exploration never stops, so every early
 # mistake is corrected *eventually* -- but "eventually" is far beyond a million episodes here:
-# ``python -m recipes mc_control --schedule episodes`` (10 agents) measures 80% agreement after
+# ``python -m recipes mc_control --preset book --schedule episodes`` (10 agents) measures 80% agreement after
 # 500 000 episodes per agent and the same after 10⁶, and its greedy policies lose 0.03 per game
 # against the optimum.
 #
@@ -270,8 +270,8 @@ plt.show()
 # Much closer to the book. What it still gets wrong is where the two actions are worth nearly the
 # same: the non-greedy action of a state gets only about :math:`\tfrac12 N_0 \ln(N(s)/N_0)` of its
 # visits -- a few hundred returns of ±1, a standard error of about 0.05 -- so gaps between the two
-# actions smaller than that are still a coin toss. ``python -m recipes mc_control`` (this schedule,
-# 10 agents, 2·10⁶ episodes each) agrees with the optimum in about 97% of the states whose gap is at
+# actions smaller than that are still a coin toss. ``python -m recipes mc_control --preset book`` (this
+# schedule, 10 agents, 2·10⁶ episodes each) agrees with the optimum in about 97% of the states whose gap is at
 # least 0.02, and in 99.7% of those whose gap is at least 0.1.
 #
 # Exploring starts
@@ -322,12 +322,14 @@ fig.tight_layout()
 #
 # ::
 #
-#     python -m recipes mc_control                                   # GLIE per state, 10 agents
-#     python -m recipes mc_control --schedule episodes               # GLIE, ε = 1/k
-#     python -m recipes mc_control --exploring-starts                # Monte-Carlo ES (Figure 5.2)
-#     python -m recipes mc_control --schedule episodes --epsilon-scale 10000   # ε_k = min(1, 10⁴/k)
+#     python -m recipes mc_control                                   # GLIE per state, 10 agents x 500 000 games
+#     python -m recipes mc_control --preset book                     # ... x 2 000 000 games: the figures above
+#     python -m recipes mc_control --preset book --schedule episodes # GLIE, ε = 1/k
+#     python -m recipes mc_control --preset exploring-starts         # Monte-Carlo ES (Figure 5.2)
+#     python -m recipes mc_control --preset book --schedule episodes --epsilon-scale 10000   # ε_k = min(1, 10⁴/k)
 #     python -m recipes mc_control --task gridworld-4x3 --every-visit --envs-per-run 1 --episodes 2000
 #
-# Each run writes ``config.json``, ``metrics.csv`` (the agreement with the optimal policy and the mean
+# How long each takes on a 2-core CPU is in the table of :doc:`../cli` ("Presets and how long
+# commands take"). Each run writes ``config.json``, ``metrics.csv`` (the agreement with the optimal policy and the mean
 # return, per window of episodes), ``summary.json`` (headline: the agreement on states that are not
 # near-ties, and the exact value of the learned greedy policy), the pictures and a checkpoint.

@@ -163,8 +163,8 @@ fig.tight_layout()
 # weights :math:`W/C` make one SGD step with learning rate 1 exactly that update. The same loss does
 # **off-policy Monte-Carlo control** (§5.7): π greedy with respect to Q, μ random, each game learned
 # from backwards until the first action π would not have taken. ``python -m recipes off_policy_mc``
-# runs both; its control part finds the optimal blackjack policy in about 98% of the clear-cut states
-# from 500 000 random games per agent.
+# runs both; with ``--preset book`` its control part finds the optimal blackjack policy in about 98%
+# of the clear-cut states from 500 000 random games per agent.
 #
 # Off-policy TD: one ratio per step
 # ---------------------------------
@@ -252,7 +252,7 @@ for correction, curve in curves.items():
 # much from run to run. Tree backup and Retrace never let a coefficient exceed λ, so their errors fall
 # steadily. Retrace keeps slightly
 # more of the trace than tree backup (its coefficient for the greedy action is λ, not 0.925λ) and is a
-# little faster. With the full budget (``python -m recipes off_policy_td``, 20 runs x 20 000 steps) the
+# little faster. With the full budget (``python -m recipes off_policy_td --preset book``, 20 runs x 20 000 steps) the
 # errors after 4 800 steps are 0.46 (one-step), 0.37 (tree backup) and 0.35 (Retrace), and at the end
 # 0.05 for all three while importance sampling is still at 0.2-0.35.
 #
@@ -261,8 +261,10 @@ for correction, curve in curves.items():
 #
 # ::
 #
-#     python -m recipes off_policy_mc                                 # Example 5.4 and off-policy MC control
-#     python -m recipes off_policy_td                                 # the comparison above, full budget
+#     python -m recipes off_policy_mc                                 # Example 5.4 and off-policy MC control, small
+#     python -m recipes off_policy_mc --preset book                   # ... at the book's size (100 runs)
+#     python -m recipes off_policy_td                                 # the comparison above, 5 000 steps
+#     python -m recipes off_policy_td --preset book                   # ... the full budget, 20 000 steps
 #     python -m recipes off_policy_td --target-epsilon 0 --corrections one-step tree_backup retrace q_lambda
 #     python -m recipes off_policy_td --behaviour-epsilon 0.3 --lmbda 0.5
 #

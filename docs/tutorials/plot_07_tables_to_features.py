@@ -208,7 +208,8 @@ print({field: getattr(balance, field) for field in ("action_repeat", "init", "ga
 #
 # ::
 #
-#     python -m recipes linear_sarsa_lambda                   # cartpole-balance with its preset
+#     python -m recipes linear_sarsa_lambda                   # cartpole-balance, 5 episodes: a first look
+#     python -m recipes linear_sarsa_lambda --preset benchmark # 500 episodes: the result above 900
 #     python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
 #     python -m recipes q_learning --task cartpole-balance --no-compare --episodes 150 --action-repeat 4 --init 400 --gamma 0.99
 #
