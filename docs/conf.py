@@ -80,6 +80,7 @@ exclude_patterns = [
     "_build",
     "_templates",
     "tutorials",
+    "recipe_times.rst",  # included by cli.rst (written by benchmarks/recipe_times.py), not a page of its own
     "Thumbs.db",
     ".DS_Store",
     "**.ipynb_checkpoints",

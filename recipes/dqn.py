@@ -75,11 +75,12 @@ class Config(BaseConfig):
     """dm-control task (domain-task) or gymnasium classic-control id."""
 
     PRESETS: ClassVar[dict[str, Preset]] = {
-        "balance": Preset(("--task", "cartpole-balance", "--frames", "100000"),
-                          "learns to balance: greedy return about 976 at 100k env steps (docs/deep_q.rst)"),
+        "balance": Preset(("--task", "cartpole-balance", "--frames", "100000", "--eval-every", "10000",
+                           "--eval-episodes", "10"),
+                          "learns to balance: greedy return about 976 at 100k env steps"),
         "benchmark": Preset(("--task", "cartpole-swingup", "--frames", "500000", "--eval-every", "10000",
                              "--eval-episodes", "10"),
-                            "the docs' DQN result: cartpole-swingup at 500k env steps (docs/deep_q.rst)"),
+                            "the docs' DQN result on cartpole-swingup, 500k env steps (849 in docs/deep_q.rst)"),
     }
 
     frames: int = 2500

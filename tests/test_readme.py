@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -11,6 +13,10 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 INDEX = ROOT / "docs" / "index.rst"
 MARKER = "# Q-learning on cliff walking, composed from the kit's parts"  # the snippet's first line
+TIMES = json.loads((ROOT / "docs" / "recipe_times.json").read_text())
+_spec = importlib.util.spec_from_file_location("recipe_times", ROOT / "benchmarks" / "recipe_times.py")
+recipe_times = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(recipe_times)
 
 
 def compose_snippet(text: str) -> str:
@@ -116,3 +122,31 @@ def test_package_summary_names_what_the_package_holds(package, words):
     summary = importlib.import_module(f"components.{package}").__doc__.strip().splitlines()[0]
     for word in words:
         assert word in summary, f"components.{package}: {word!r} not in {summary!r}"
+
+
+def readme_recipe_commands() -> list[tuple[str, list[str], str]]:
+    """Every ``python -m recipes <name> [flags]  # comment`` line of the README: (name, flags, comment)."""
+    commands = []
+    for line in README.read_text(encoding="utf-8").splitlines():
+        match = re.match(r"^\.venv/bin/python -m recipes (\w+)(.*?)(?:#(.*))?$", line)
+        if match and match.group(1) != "list":
+            commands.append((match.group(1), match.group(2).split(), (match.group(3) or "").strip()))
+    return commands
+
+
+def test_every_readme_command_parses_and_every_preset_says_how_long_it_takes():
+    from components.runtime import parse_config
+    from recipes import load_recipe
+
+    commands = readme_recipe_commands()
+    assert len(commands) >= 15
+    for name, flags, comment in commands:
+        if "--help" in flags:
+            continue
+        parse_config(load_recipe(name).Config, flags)  # a stale flag or preset exits with code 2 here
+        if "--preset" in flags:
+            stated = re.search(r"~(\d+(\.\d+)? (s|min|h))$", comment)
+            assert stated, f"README: `{name} {' '.join(flags)}` gives no time"
+            key = f"{name} --preset {flags[flags.index('--preset') + 1]}"
+            assert stated.group(1) == recipe_times._human(TIMES[key]["seconds"]), (
+                f"README: `{key}` says ~{stated.group(1)}; docs/recipe_times.json measured {TIMES[key]['seconds']} s")
