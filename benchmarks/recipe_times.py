@@ -15,7 +15,7 @@ day on a shared machine shows as a large baseline rather than as slow recipes.
 It writes ``docs/recipe_times.json`` (per command: the config it ran with, the seconds, the date) and
 ``docs/recipe_times.rst`` (the table that ``docs/cli.rst`` includes). A preset whose last measurement
 took longer than ``--max-s`` is not run again; its old entry is kept as long as the preset's config is
-unchanged. ``tests/test_presets.py`` checks that every entry's config is the one the recipe would run
+unchanged. ``tests/test_recipe_times.py`` checks that every entry's config is the one the recipe would run
 now and that every default took under a minute, so a default made bigger, or a preset changed, without
 measuring it again fails the tests.
 """
@@ -35,6 +35,7 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from components.runtime import presets_of  # noqa: E402
 from recipes import available_recipes, load_recipe  # noqa: E402
 
 JSON_PATH = ROOT / "docs" / "recipe_times.json"
@@ -52,11 +53,11 @@ def entry_key(recipe: str, preset: str | None) -> str:
 
 
 def config_record(config) -> dict:
-    """The config as the run folder's ``config.json`` holds it, without the per-run fields (:data:`PER_RUN_KEYS`)."""
+    """The config (an instance, or ``config.json``'s dict) as ``config.json`` holds it, without the per-run
+    fields (:data:`PER_RUN_KEYS`)."""
     from components.runtime.rundir import to_jsonable
 
-    record = to_jsonable(config)
-    return {key: value for key, value in record.items() if key not in PER_RUN_KEYS}
+    return {key: value for key, value in to_jsonable(config).items() if key not in PER_RUN_KEYS}
 
 
 def expected_config(recipe: str, preset: str | None) -> dict:
@@ -73,7 +74,7 @@ def commands(recipes: list[str]) -> list[tuple[str, str | None]]:
     pairs = []
     for recipe in recipes:
         pairs.append((recipe, None))
-        pairs += [(recipe, name) for name in getattr(load_recipe(recipe).Config, "PRESETS", {})]
+        pairs += [(recipe, name) for name in presets_of(load_recipe(recipe).Config)]
     return pairs
 
 
@@ -93,7 +94,7 @@ def time_command(recipe: str, preset: str | None, timeout_s: float, threads: int
         seconds = time.perf_counter() - start
         config = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
     return dict(seconds=round(seconds, 1), exit_code=code, error=tail if code != 0 else None,
-                config={key: value for key, value in config.items() if key not in PER_RUN_KEYS})
+                config=config_record(config))
 
 
 def render_rst(entries: dict) -> str:
@@ -101,7 +102,7 @@ def render_rst(entries: dict) -> str:
     rows = [("command", "time", "x baseline", "what it shows")]
     for key, entry in entries.items():
         recipe, _, preset = key.partition(" --preset ")
-        about = "the default" if not preset else load_recipe(recipe).Config.PRESETS[preset].about
+        about = "the default" if not preset else presets_of(load_recipe(recipe).Config)[preset].about
         if entry.get("source"):
             about += f" (time measured by {entry['source']})"
         ratio = f"{entry['seconds'] / entry['baseline_s']:.1f}" if entry.get("baseline_s") else "-"

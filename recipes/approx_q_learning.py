@@ -18,9 +18,7 @@ linear_sarsa_lambda with the Q-learning target and λ = 0: the same loss, head a
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
-from components.runtime import Preset
 from recipes.linear_sarsa_lambda import Config as LinearConfig
 from recipes.linear_sarsa_lambda import main as linear_main
 
@@ -32,7 +30,6 @@ class Config(LinearConfig):
     target: str = "q_learning"
     lmbda: tuple[float, ...] = (0.0,)
     trace: str = "accumulating"  # with λ = 0 the trace is the gradient f(S, A): the plain update w ← w + α δ f
-    PRESETS: ClassVar[dict[str, Preset]] = {}  # (not linear_sarsa_lambda's: those are SARSA(λ) reproductions)
 
 
 def main(argv: list[str] | None = None) -> dict:

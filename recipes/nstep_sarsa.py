@@ -12,9 +12,8 @@ returns cut at the end); n = 1 is SARSA and n = ∞ Monte-Carlo control::
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
-from components.runtime import Preset, parse_config
+from components.runtime import parse_config
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import run
 
@@ -27,7 +26,6 @@ class Config(SarsaConfig):
     alpha: float = 0.2
     episodes: int = 30
     """Budget: episodes per run (fewer than SARSA's default: each step also updates the pair n steps back)."""
-    PRESETS: ClassVar[dict[str, Preset]] = {}  # (not SARSA's: its book preset is the windy-gridworld figure)
 
 
 def main(argv: list[str] | None = None) -> dict:

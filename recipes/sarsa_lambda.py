@@ -17,12 +17,11 @@ comes from the same TDControlLoss as SARSA's::
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
 from tensordict.nn import TensorDictSequential
 
 from components.objectives.traces import EligibilityTraceUpdater, control_trace_step
-from components.runtime import Preset, RunDir, parse_config, seed_everything
+from components.runtime import RunDir, parse_config, seed_everything
 from components.runtime.online import OnlineProgress, run_online_control
 from components.runtime.video import record_episode
 from recipes.sarsa import Config as SarsaConfig
@@ -41,7 +40,6 @@ class Config(SarsaConfig):
 
     alpha: float = 0.1
     episodes: int = 100
-    PRESETS: ClassVar[dict[str, Preset]] = {}  # (not SARSA's: its book preset is the windy-gridworld figure)
 
     def __post_init__(self):
         super().__post_init__()

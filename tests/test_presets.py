@@ -9,7 +9,7 @@ import dataclasses
 
 import pytest
 
-from components.runtime import BaseConfig, Preset, parse_config, preset_argv
+from components.runtime import BaseConfig, Preset, parse_config, preset_argv, presets_of
 from recipes import available_recipes, load_recipe
 
 
@@ -54,6 +54,30 @@ def test_help_lists_the_presets_with_their_commands(capsys):
         parse_config(Demo, ["--help"], prog="python -m recipes demo")
     out = capsys.readouterr().out
     assert "book: the book's figure" in out and "python -m recipes demo --episodes 500 --runs 100" in out
+
+
+@pytest.mark.parametrize("recipe", list(available_recipes()))
+def test_every_recipe_preset_parses_changes_something_and_says_what_it_shows(recipe):
+    config_cls = load_recipe(recipe).Config
+    default = dataclasses.asdict(parse_config(config_cls, []))
+    for name, preset in presets_of(config_cls).items():
+        assert preset.about and not preset.about.endswith("."), f"{recipe} --preset {name}: one line, no full stop"
+        config = dataclasses.asdict(parse_config(config_cls, ["--preset", name]))
+        changed = {key for key, value in config.items() if default[key] != value}
+        assert changed - {"preset"}, f"{recipe} --preset {name} changes nothing"
+
+
+def test_presets_are_not_inherited(capsys):
+    @dataclasses.dataclass
+    class Variant(Demo):
+        """A config built on Demo's, with other figures."""
+
+    assert presets_of(Variant) == {} and presets_of(Demo).keys() == {"book", "quick"}
+    with pytest.raises(SystemExit):
+        parse_config(Variant, ["--preset", "book"])
+    assert "this recipe has no presets" in capsys.readouterr().err
+    sarsa, nstep = load_recipe("sarsa").Config, load_recipe("nstep_sarsa").Config
+    assert "book" in presets_of(sarsa) and issubclass(nstep, sarsa) and presets_of(nstep) == {}
 
 
 def test_a_resume_compares_the_values_a_preset_set_not_its_name():

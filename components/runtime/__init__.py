@@ -35,7 +35,7 @@ check_import_order("components.runtime")
 
 from .checks import NonFiniteError, check_finite
 from .config import (BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, check_counts, parse_config,
-                     preset_argv)
+                     preset_argv, presets_of)
 from .loggers import LOGGERS, RunLogger, check_loggers
 from .plots import plot_curves, standard_error, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
@@ -62,6 +62,7 @@ __all__ = [
     "format_table",
     "parse_config",
     "preset_argv",
+    "presets_of",
     "plot_curves",
     "seed_everything",
     "standard_error",

@@ -24,8 +24,11 @@ config's ``PRESETS``; ``--preset book`` puts the preset's flags before the comma
 given on the command line overrides the preset's value (``--preset book --runs 10``)::
 
     PRESETS: ClassVar[dict[str, Preset]] = {
-        "book": Preset(("--episodes", "500", "--runs", "100"), "S&B Figure 6.4 (ten minutes)"),
+        "book": Preset(("--episodes", "500", "--runs", "100"), "S&B Figure 6.4, 100 runs x 500 episodes"),
     }
+
+Presets belong to the config class that declares them: a recipe whose ``Config`` subclasses another
+recipe's does not inherit its presets (they name that recipe's figures), see :func:`presets_of`.
 
 Every ``__post_init__`` calls ``super().__post_init__()`` first, so the shared fields are checked once, in
 :meth:`BaseConfig.__post_init__`. Values are checked with the components' own checks
@@ -48,7 +51,7 @@ from components.checks import check_allocation, check_positive, check_seed
 from .loggers import LoggerName, check_loggers
 
 __all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "Preset", "check_tables_fit", "parse_config",
-           "preset_argv"]
+           "preset_argv", "presets_of"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +61,7 @@ class Preset:
     ``flags`` are command-line tokens, exactly as a user would type them after the recipe's name;
     ``about`` says in one line what the preset reproduces (a book figure, a benchmark). How long each
     preset takes on the reference machine is measured by ``benchmarks/recipe_times.py`` and shown in the
-    docs (``docs/recipe_times.csv``), not written here.
+    docs (``docs/recipe_times.json``, the table of ``docs/cli.rst``), not written here.
     """
 
     flags: tuple[str, ...]
@@ -74,7 +77,8 @@ class BaseConfig:
     """Fields every recipe shares."""
 
     PRESETS: ClassVar[dict[str, Preset]] = {}
-    """The recipe's named reproductions (``--preset <name>``); empty when the defaults are the reproduction."""
+    """The recipe's named reproductions (``--preset <name>``); empty when the defaults are the reproduction.
+    Not inherited: read them with :func:`presets_of`."""
 
     task: str = ""
     """Which task (environment) to run on. Each recipe sets its own default."""
@@ -96,12 +100,17 @@ class BaseConfig:
 
     def __post_init__(self):
         check_seed(self.seed, "--seed")
-        if self.preset is not None and self.preset not in self.PRESETS:
+        if self.preset is not None and self.preset not in presets_of(type(self)):
             raise ValueError(_unknown_preset(type(self), self.preset))
 
 
+def presets_of(config_cls: type) -> dict[str, Preset]:
+    """The presets ``config_cls`` declares itself (its own ``PRESETS``), not those of a parent config."""
+    return vars(config_cls).get("PRESETS", {})
+
+
 def _unknown_preset(config_cls: type, name: str) -> str:
-    presets = getattr(config_cls, "PRESETS", {})
+    presets = presets_of(config_cls)
     if not presets:
         return f"--preset {name!r}: this recipe has no presets (its defaults are the reproduction)"
     return f"--preset must be one of {', '.join(presets)}, got {name!r}"
@@ -121,14 +130,14 @@ def preset_argv(config_cls: type, argv: list[str]) -> list[str]:
             name = token.split("=", 1)[1]
     if name is None or name == "None":
         return list(argv)
-    presets = getattr(config_cls, "PRESETS", {})
+    presets = presets_of(config_cls)
     if name not in presets:
         raise ValueError(_unknown_preset(config_cls, name))
     return [*presets[name].flags, *argv]
 
 
 def _presets_help(config_cls: type, recipe: str) -> str:
-    presets = getattr(config_cls, "PRESETS", {})
+    presets = presets_of(config_cls)
     if not presets:
         return ""
     lines = ["Presets (--preset <name>; flags given on the command line override the preset's):"]
