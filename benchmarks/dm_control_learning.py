@@ -25,7 +25,7 @@ import time
 import torch
 
 from components.envs import make_env
-from components.runtime.plots import plot_curves
+from components.io.plots import plot_curves
 from recipes import run_recipe
 
 REPEAT = 4  # the linear preset's action repeat on dm-control; the tabular agent gets the same

@@ -32,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402  (torch before dm_control: see components/envs/dm_control.py)
 
-from components.runtime.plots import standard_error  # noqa: E402
+from components.functional.statistics import standard_error  # noqa: E402
 from recipes import dqn  # noqa: E402
 
 SAC_500K = {"cartpole-swingup": 835, "cartpole-balance": 984, "ball_in_cup-catch": 978, "reacher-easy": 918,
@@ -69,7 +69,7 @@ def plot_learning_curves(curves: dict, path: pathlib.Path) -> None:
     policy and SAC at 500k as horizontal lines. ``curves``: task -> (summaries, random return)."""
     import matplotlib.pyplot as plt
 
-    from components.runtime.plots import plot_curves, use_agg_backend
+    from components.io.plots import plot_curves, use_agg_backend
 
     use_agg_backend()
     columns = min(3, len(curves))

@@ -29,7 +29,7 @@ import torch  # noqa: E402  (torch before dm_control: see components/envs/dm_con
 from torchrl.objectives import SoftUpdate  # noqa: E402
 
 from components.data.replay import TRAJECTORY_KEY  # noqa: E402
-from components.runtime.collection import flat_batch, make_collector  # noqa: E402
+from components.loops.collection import flat_batch, make_collector  # noqa: E402
 from recipes import dqn  # noqa: E402
 
 

@@ -35,7 +35,7 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from components.runtime import presets_of  # noqa: E402
+from components.io import presets_of  # noqa: E402
 from recipes import available_recipes, load_recipe  # noqa: E402
 
 JSON_PATH = ROOT / "docs" / "recipe_times.json"
@@ -55,14 +55,14 @@ def entry_key(recipe: str, preset: str | None) -> str:
 def config_record(config) -> dict:
     """The config (an instance, or ``config.json``'s dict) as ``config.json`` holds it, without the per-run
     fields (:data:`PER_RUN_KEYS`)."""
-    from components.runtime.rundir import to_jsonable
+    from components.io.rundir import to_jsonable
 
     return {key: value for key, value in to_jsonable(config).items() if key not in PER_RUN_KEYS}
 
 
 def expected_config(recipe: str, preset: str | None) -> dict:
     """The config ``python -m recipes <recipe> [--preset <preset>]`` would run with now."""
-    from components.runtime import parse_config
+    from components.io import parse_config
 
     module = load_recipe(recipe)
     argv = [] if preset is None else ["--preset", preset]

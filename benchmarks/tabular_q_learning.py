@@ -31,8 +31,8 @@ import torch
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
 from components.objectives import TDControlLoss
-from components.runtime.online import run_online_control
-from components.runtime.fused_control import FusedTabularControl
+from components.loops.online import run_online_control
+from components.loops.fused_control import FusedTabularControl
 
 
 def deterministic_outcomes(env):
@@ -59,7 +59,7 @@ def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: f
 
 def engine_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: float, seed: int,
                       compiled: bool):
-    """The kit's fused engine (:class:`~components.runtime.fused_control.FusedTabularControl`): the same
+    """The kit's fused engine (:class:`~components.loops.fused_control.FusedTabularControl`): the same
     Q-learning on a flat table, ``steps_per_call`` steps per call, eagerly or through ``torch.compile``.
     Compiled, a first run of the same size compiles the step (about a minute, not counted); the timed run
     starts again from the initial tables and the seed's first uniform."""

@@ -1,5 +1,7 @@
 """Argument checks shared by every layer: each returns the clean value or raises a ``ValueError`` that
-names the parameter and what is allowed. Imports nothing heavy, so the pure functional layer can use it.
+names the parameter and what is allowed. Imports nothing of the kit, so every layer can use it.
+
+:func:`check_finite` is the one data check: it stops a run at the first NaN or infinity in its numbers.
 
 The recipes' configs call the same functions with the flag as the name (``check_positive(lr, "--lr")``),
 so a bad value is refused at parse time with the message a library user of the component gets.
@@ -11,8 +13,12 @@ each check tests that the value lies *inside* its range (``not 0 < x``), never t
 from __future__ import annotations
 
 import math
+import numbers
 import operator
 import os
+
+import numpy as np
+import torch
 
 __all__ = [
     "check_unit_interval",
@@ -24,6 +30,13 @@ __all__ = [
     "check_seed",
     "check_allocation",
     "SEED_MAX",
+    "check_positive_int",
+    "check_sizes",
+    "check_size_argument",
+    "check_bounds",
+    "check_last_dim",
+    "NonFiniteError",
+    "check_finite",
 ]
 
 SEED_MAX = 2**63 - 1
@@ -139,3 +152,122 @@ def check_allocation(shape, itemsize: int, name: str, hint: str = "") -> None:
 
 def _gigabytes(n_bytes: int) -> str:
     return f"{n_bytes / 2**30:.3g} GiB"
+
+
+# ----------------------------------------------------------------------------- sizes, ranges and shapes
+def check_sizes(num, d: int | None, name: str, minimum: int = 1) -> tuple[int, ...]:
+    """``num`` (an int for every dimension, or one int per dimension) as a tuple of ``d`` ints >= minimum."""
+    if isinstance(num, torch.Tensor):
+        num = num.tolist()
+    if isinstance(num, (int, float)) and not isinstance(num, bool):
+        if d is None:
+            raise ValueError(f"{name}={num!r} is one number, but the number of dimensions is not known yet")
+        num = [num] * d
+    try:
+        sizes = tuple(num)
+    except TypeError:
+        raise TypeError(f"{name} must be an int or a sequence of ints, got {num!r}") from None
+    if d is not None and len(sizes) != d:
+        raise ValueError(f"{name} must have one entry per dimension ({d}), got {len(sizes)}: {list(sizes)}")
+    if not sizes or any(isinstance(n, bool) or int(n) != n or n < minimum for n in sizes):
+        raise ValueError(f"{name} must be integers >= {minimum}, got {list(sizes)}")
+    return tuple(int(n) for n in sizes)
+
+
+def check_size_argument(num, name: str) -> None:
+    """Check an int-or-sequence size argument before the number of dimensions is known."""
+    if isinstance(num, (int, float)) and not isinstance(num, bool):
+        check_positive_int(num, name)
+    else:
+        check_sizes(num, None, name)
+
+
+def check_bounds(low, high, name: str = "low/high") -> tuple[torch.Tensor, torch.Tensor]:
+    """``low``/``high`` as float64 1-D tensors of equal length, finite, ``low < high`` everywhere."""
+    low = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
+    high = torch.as_tensor(high, dtype=torch.float64).reshape(-1)
+    if low.shape != high.shape:
+        raise ValueError(f"{name}: low and high must have the same length, got {low.numel()} and {high.numel()}")
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise ValueError(f"{name} must be finite, got low={low.tolist()}, high={high.tolist()}")
+    if not (low < high).all():
+        bad = (~(low < high)).nonzero().squeeze(-1).tolist()
+        raise ValueError(
+            f"{name}: low must be < high in every dimension; dimensions {bad} have low={low[bad].tolist()}, "
+            f"high={high[bad].tolist()}"
+        )
+    return low, high
+
+
+def check_last_dim(x: torch.Tensor, d: int, name: str) -> None:
+    if x.ndim == 0 or x.shape[-1] != d:
+        raise ValueError(f"{name} must have shape [..., {d}] (one entry per dimension), got {list(x.shape)}")
+
+
+def check_positive_int(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+# ----------------------------------------------------------------------------- data checks during a run
+class NonFiniteError(ValueError):
+    """A NaN or infinity appeared. ``step`` and ``key`` say when and where."""
+
+    def __init__(self, message: str, *, step: int, key: str):
+        super().__init__(message)
+        self.step = step
+        self.key = key
+
+
+def _count_non_finite(value) -> tuple[int, int]:
+    """Return (number of NaN/inf entries, number of entries) of a tensor, array or number."""
+    if isinstance(value, torch.Tensor):
+        if not (value.is_floating_point() or value.is_complex()):
+            return 0, value.numel()  # integer and bool tensors cannot hold NaN or inf
+        bad = ~torch.isfinite(value.detach())
+        return int(bad.sum()), value.numel()
+    if isinstance(value, np.ndarray):
+        if not np.issubdtype(value.dtype, np.inexact):
+            return 0, value.size
+        return int((~np.isfinite(value)).sum()), value.size
+    if isinstance(value, numbers.Number):
+        return (0 if math.isfinite(abs(value)) else 1), 1
+    raise TypeError(f"check_finite expects tensors, arrays or numbers, got {type(value).__name__}")
+
+
+def check_finite(step: int, **tensors) -> None:
+    """Raise :class:`NonFiniteError` if any value holds a NaN or an infinity.
+
+    Call it on the quantities of an update (loss, targets, parameters...) so a run that blows up
+    stops at the first bad step instead of silently training on NaN::
+
+        check_finite(step, loss=loss, q_values=q)
+
+    Values may be tensors, NumPy arrays, Python numbers, or TensorDicts (every leaf is checked
+    and named like ``batch[('next', 'reward')]``). Keys are checked in the order given.
+
+    Raises:
+        NonFiniteError: names the step and the key, e.g.
+            ``"non-finite value in 'loss' at step 120: 1 of 1 entries are NaN or inf"``.
+    """
+    from tensordict import TensorDictBase
+
+    for key, value in tensors.items():
+        if isinstance(value, TensorDictBase):  # imported lazily: the functional layer needs no tensordict
+            # Nested keys are tuples such as ("next", "reward"): name them batch[('next', 'reward')].
+            leaves = [
+                (f"{key}[{sub_key!r}]", leaf)
+                for sub_key, leaf in value.items(include_nested=True, leaves_only=True)
+            ]
+        else:
+            leaves = [(key, value)]
+        for name, leaf in leaves:
+            n_bad, n_total = _count_non_finite(leaf)
+            if n_bad:
+                raise NonFiniteError(
+                    f"non-finite value in '{name}' at step {step}: "
+                    f"{n_bad} of {n_total} entries are NaN or inf",
+                    step=step,
+                    key=name,
+                )

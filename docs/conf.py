@@ -131,7 +131,8 @@ API_PACKAGES = (
     "components.modules",
     "components.objectives",
     "components.data",
-    "components.runtime",
+    "components.loops",
+    "components.io",
     "recipes",
 )
 

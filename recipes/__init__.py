@@ -3,7 +3,7 @@
 A recipe is a module in this package whose name does not start with ``_``. It has
 
 * a module docstring whose first line describes it in one line (shown by ``python -m recipes list``),
-* a ``Config`` dataclass, a subclass of :class:`components.runtime.BaseConfig`,
+* a ``Config`` dataclass, a subclass of :class:`components.io.BaseConfig`,
 * ``main(argv: list[str] | None = None) -> dict`` that parses ``argv`` into a ``Config``, runs,
   and returns the summary (the contents of ``summary.json``).
 

@@ -37,8 +37,8 @@ EXIT_ERROR, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 130, 143
 def recipes_table() -> str:
     """The recipes as an aligned two-column text: name, one-line description.
 
-    (Aligned by hand rather than with components.runtime.format_table, because importing
-    components.runtime imports torch, which would make `python -m recipes list` take seconds.)
+    (Aligned by hand rather than with components.text.format_table, because importing
+    components.io imports torch, which would make `python -m recipes list` take seconds.)
     """
     recipes = available_recipes()
     if not recipes:
@@ -75,17 +75,17 @@ def show_stacks_on_sigusr1() -> None:
 def _runs_created() -> list:
     """The run folders created in this process so far (none if the run-folder module is not loaded yet,
     which keeps ``list`` free of the torch import)."""
-    rundir = sys.modules.get("components.runtime.rundir")
+    rundir = sys.modules.get("components.io.rundir")
     return list(rundir.RUNS_CREATED) if rundir is not None else []
 
 
 def _error_line(name: str, error: Exception, run_path, debug: bool = False) -> str:
     """One line for a run-time error: ``python -m recipes <name>: error: <what> (<where>); <what to do>``.
 
-    A ``ValueError`` (bad input, :class:`~components.runtime.NonFiniteError`, a bad ``--out``) is shown
+    A ``ValueError`` (bad input, :class:`~components.checks.NonFiniteError`, a bad ``--out``) is shown
     by its message, any other error with its type name first.
     """
-    checks = sys.modules.get("components.runtime.checks")  # loaded if the recipe got as far as training
+    checks = sys.modules.get("components.checks")  # loaded if the recipe got as far as training
     non_finite = checks is not None and isinstance(error, checks.NonFiniteError)
     what = str(error) or type(error).__name__
     if not isinstance(error, ValueError):
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit:  # from the recipe's flag parser: --help (0) or a bad flag (2)
         return _exit_code(exit)
     except KeyboardInterrupt as stop:
-        rundir = sys.modules.get("components.runtime.rundir")  # (not imported yet: stopped while loading)
+        rundir = sys.modules.get("components.io.rundir")  # (not imported yet: stopped while loading)
         terminated = rundir is not None and isinstance(stop, rundir.RunTerminated)
         new_runs = _runs_created()[runs_before:]
         what = "terminated (SIGTERM)" if terminated else "interrupted (Ctrl-C)"

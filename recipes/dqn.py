@@ -17,7 +17,7 @@ control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off
 Steps are collected by TorchRL's ``Collector`` in batches of ``--frames-per-batch`` agent steps; every
 ``--eval-every`` env steps the greedy policy plays ``--eval-episodes`` episodes. A checkpoint (networks,
 optimizer, ε schedule, replay buffer, random generators; ``checkpoint/`` in the run folder, loaded as
-data only: components/runtime/checkpoint.py) is written at the first episode end after every
+data only: components/io/checkpoint.py) is written at the first episode end after every
 ``--checkpoint-every`` env steps, at the end, and on Ctrl-C. ``--resume <folder>`` continues a run from
 its checkpoint into a new folder that holds the whole run (metrics.csv starts with the saved run's rows
 up to the checkpoint); when that checkpoint was written at an episode end the continued run is the same
@@ -58,13 +58,21 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
-from components.runtime import BaseConfig, Preset, RunDir, RunTerminated, check_counts, check_finite, parse_config, plot_curves, seed_everything
-from components.runtime.approximation import n_actions_of, with_discrete_actions
-from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
-from components.runtime.evaluation import evaluate_policy
-from components.runtime.online import ProgressSignal
-from components.runtime.checkpoint import CheckpointError, check_same_experiment, load_training, open_checkpoint, save_training
-from components.runtime.video import record_episode
+from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_counts, parse_config, plot_curves
+from components.checks import check_finite
+from components.loops import seed_everything
+from components.envs.wrappers import n_actions_of, with_discrete_actions
+from components.loops.collection import COLLECTORS, flat_batch, make_collector, sync_weights
+from components.loops.evaluation import evaluate_policy
+from components.loops.online import ProgressSignal
+from components.io.checkpoint import (
+    CheckpointError,
+    check_same_experiment,
+    load_training,
+    open_checkpoint,
+    save_training,
+)
+from components.io.video import record_episode
 
 
 @dataclasses.dataclass
@@ -464,7 +472,7 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
 
 
 def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:
-    """Load ``checkpoint`` (from :func:`~components.runtime.checkpoint.open_checkpoint`) into the run's parts and
+    """Load ``checkpoint`` (from :func:`~components.io.checkpoint.open_checkpoint`) into the run's parts and
     copy the saved run's metrics.csv rows up to it into the new folder; returns the loop's state."""
     state = load_training(checkpoint, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
     state["wall_s_before"] = state["wall_s"]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
-from components.runtime import Preset, parse_config
+from components.io import Preset, parse_config
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import run
 

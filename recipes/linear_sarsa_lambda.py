@@ -41,12 +41,15 @@ from tensordict.nn import TensorDictSequential
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor
 from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
-from components.runtime import BaseConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
-from components.runtime.evaluation import evaluate_policy
-from components.runtime.online import OnlineProgress, run_online_control
-from components.runtime.tables import format_table
-from components.runtime.video import record_episode
+from components.io import BaseConfig, Preset, RunDir, check_counts, parse_config, plot_curves
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.modules.features import FEATURE_KINDS, TILE_GROUPS, linear_q_network
+from components.envs.wrappers import observation_ranges, with_discrete_actions
+from components.loops.evaluation import evaluate_policy
+from components.loops.online import OnlineProgress, run_online_control
+from components.text import format_table
+from components.io.video import record_episode
 
 
 #: The settings a field takes when the command line leaves it unset, per task (as RL Zoo keeps tuned
@@ -231,16 +234,18 @@ def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress |
     repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
     env = make_env(config.task, batch_size=[config.runs], seed=config.seed, max_steps=config.max_steps, **repeat)
     env, n_actions = with_discrete_actions(env, config.action_bins)
-    ranges = {}
-    if config.observation_low is not None:
+    if config.observation_low is None:
+        low, high = observation_ranges(env)
+    else:
         dims = env.observation_spec["observation"].shape[-1]
         if len(config.observation_low) != dims:
             raise ValueError(f"--observation-low/--observation-high need {dims} values for {config.task}'s "
                              f"observation, got {len(config.observation_low)}")
-        ranges = dict(low=torch.tensor(config.observation_low, dtype=torch.float64),
-                      high=torch.tensor(config.observation_high, dtype=torch.float64))
-    network, head = linear_q_network(env, n_actions, config.runs, features=config.features, tilings=config.tilings,
-                                     tiles=config.tiles, groups=config.tile_groups, init=config.init, **ranges)
+        low = torch.tensor(config.observation_low, dtype=torch.float64)
+        high = torch.tensor(config.observation_high, dtype=torch.float64)
+    network, head = linear_q_network(low, high, n_actions, config.runs, features=config.features,
+                                     tilings=config.tilings, tiles=config.tiles, groups=config.tile_groups,
+                                     init=config.init)
     actor = EpsilonGreedyActor(n_actions, config.epsilon, [config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
     loss = TDControlLoss(network, target=config.target, gamma=config.gamma)

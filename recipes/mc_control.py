@@ -41,19 +41,12 @@ from components.data.episodes import EpisodeBuffer
 from components.envs import make_env
 from components.modules import ConstantSchedule, EpsilonGreedyActor, GlieSchedule, QTable, StateVisitSchedule
 from components.objectives.mc_control import MCControlLoss
-from components.runtime import (
-    Preset,
-    FiniteTaskConfig,
-    RunDir,
-    check_counts,
-    check_finite,
-    parse_config,
-    plot_curves,
-    seed_everything,
-    standard_error,
-)
-from components.runtime.online import CHECKPOINT_EVERY_S, ProgressSignal
-from components.runtime.reporting import OptimalPolicyCheck, report_solution
+from components.io import Preset, FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves
+from components.checks import check_finite
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.loops.online import CHECKPOINT_EVERY_S, ProgressSignal
+from components.io.reporting import OptimalPolicyCheck, report_solution
 
 # What the buffer keeps of every transition: what the loss reads, and the behaviour log-probability.
 EPISODE_KEYS_USED = ["observation", "action", "action_log_prob", ("next", "reward"), ("next", "done"),
@@ -122,7 +115,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_interval, check_non_negative, check_positive
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--envs-per-run", self.envs_per_run),

@@ -28,7 +28,10 @@ from components.envs import TASKS, make_env
 from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss
 from components.planning import policy_evaluation
-from components.runtime import FiniteTaskConfig, RunDir, check_counts, check_finite, parse_config, plot_curves, seed_everything, standard_error
+from components.io import FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves
+from components.checks import check_finite
+from components.loops import seed_everything
+from components.functional import standard_error
 
 
 @dataclasses.dataclass
@@ -58,7 +61,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_interval
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--episodes", self.episodes), ("--runs", self.runs), ("--max-steps", self.max_steps))

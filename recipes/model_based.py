@@ -22,8 +22,10 @@ from torchrl.envs.utils import RandomPolicy
 
 from components.envs import make_env
 from components.planning import ModelEstimate, greedy_action_mask, policy_evaluation, value_iteration
-from components.runtime import FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.reporting import report_solution
+from components.io import FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.io.reporting import report_solution
 
 
 @dataclasses.dataclass
@@ -47,7 +49,7 @@ class Config(FiniteTaskConfig):
     (possible early on) is scored by its value over this many steps."""
 
     def __post_init__(self):
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--frames", self.frames), ("--runs", self.runs), ("--evaluations", self.evaluations),

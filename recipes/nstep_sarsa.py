@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from components.runtime import parse_config
+from components.io import parse_config
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import run
 

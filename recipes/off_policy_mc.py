@@ -43,20 +43,13 @@ from components.envs import TASKS, FiniteMDP, blackjack_state, make_env, stick_f
 from components.modules import EpsilonGreedyActor, QTable, VTable
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.planning import policy_evaluation
-from components.runtime import (
-    Preset,
-    FiniteTaskConfig,
-    RunDir,
-    check_counts,
-    check_finite,
-    parse_config,
-    plot_curves,
-    seed_everything,
-    standard_error,
-)
-from components.runtime.online import CHECKPOINT_EVERY_S
-from components.runtime.reporting import OptimalPolicyCheck, report_solution
-from components.runtime.threads import single_thread
+from components.io import Preset, FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves
+from components.checks import check_finite
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.loops.online import CHECKPOINT_EVERY_S
+from components.io.reporting import OptimalPolicyCheck, report_solution
+from components.loops.threads import single_thread
 from components.data.episodes import collect_episodes
 
 START = blackjack_state(13, 2, True)  # Example 5.4: player sum 13, usable ace, dealer showing 2
@@ -115,7 +108,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_non_negative
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--control-runs", self.control_runs),

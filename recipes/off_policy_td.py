@@ -36,8 +36,10 @@ from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable, TargetPolicy
 from components.objectives import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
 from components.planning import policy_evaluation, q_value_iteration
-from components.runtime import FiniteTaskConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.tables import format_table
+from components.io import FiniteTaskConfig, Preset, RunDir, check_counts, parse_config, plot_curves
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.text import format_table
 
 CORRECTIONS = ("one-step", *OFF_POLICY_CORRECTIONS)
 DIVERGED = 1e6  # |Q| beyond this: the run has diverged (the task's returns are orders of magnitude smaller)
@@ -84,7 +86,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_interval, check_unit_interval
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         check_counts(("--frames", self.frames), ("--runs", self.runs), ("--segment", self.segment),

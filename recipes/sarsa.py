@@ -12,7 +12,7 @@ batched run; the plots show their mean and standard error::
     python -m recipes sarsa --task windy-gridworld --episodes 170 --runs 10
 
 `--engine fused` runs the same one-step algorithm on a finite MDP through the compiled engine
-(:class:`~components.runtime.fused_control.FusedTabularControl`): a minute to compile, then about 10x a
+(:class:`~components.loops.fused_control.FusedTabularControl`): a minute to compile, then about 10x a
 plain-Python loop, for experiments with thousands of runs::
 
     python -m recipes q_learning --engine fused --runs 10000 --episodes 500 --no-compare
@@ -29,14 +29,16 @@ from tensordict.nn import TensorDictSequential
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
-from components.runtime import Preset, RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.approximation import make_tabular_env
-from components.runtime.evaluation import evaluate_policy
-from components.runtime.fused_control import FusedTabularControl
-from components.runtime.episodes import EpisodeCurveLog, final_returns
-from components.runtime.online import OnlineProgress, run_online_control
-from components.runtime.video import record_episode
-from components.runtime.reporting import learned_states, report_solution
+from components.io import Preset, RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.envs.wrappers import make_tabular_env
+from components.loops.evaluation import evaluate_policy
+from components.loops.fused_control import FusedTabularControl
+from components.loops.episodes import EpisodeCurveLog, final_returns
+from components.loops.online import OnlineProgress, run_online_control
+from components.io.video import record_episode
+from components.io.reporting import learned_states, report_solution
 
 
 ENGINES = ("composed", "fused")
@@ -85,7 +87,7 @@ class Config(TabularTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_interval, check_unit_interval
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         super().__post_init__()
         if self.target not in TD_CONTROL_TARGETS:
@@ -166,7 +168,7 @@ def run(config: Config, recipe: str) -> dict:
 
 def report_control(run_dir, config, stats, q_table, label: str, *, env=None, actor=None, curve=None) -> dict:
     """What every tabular control recipe shows at the end: one metrics row per episode index (those the
-    :class:`~components.runtime.episodes.EpisodeCurveLog` ``curve`` has not written yet), the return curve
+    :class:`~components.loops.episodes.EpisodeCurveLog` ``curve`` has not written yet), the return curve
     and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers (returned, not yet
     written). On a continuous task (which has a time limit) with ``env`` and ``actor`` given, also the
     greedy policy's return, one episode per run."""

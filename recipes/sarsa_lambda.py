@@ -21,9 +21,10 @@ import dataclasses
 from tensordict.nn import TensorDictSequential
 
 from components.objectives.traces import EligibilityTraceUpdater, control_trace_step
-from components.runtime import RunDir, parse_config, seed_everything
-from components.runtime.online import OnlineProgress, run_online_control
-from components.runtime.video import record_episode
+from components.io import RunDir, parse_config
+from components.loops import seed_everything
+from components.loops.online import OnlineProgress, run_online_control
+from components.io.video import record_episode
 from recipes.sarsa import Config as SarsaConfig
 from recipes.sarsa import report_control, train
 

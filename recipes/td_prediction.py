@@ -39,9 +39,11 @@ from components.functional import td_errors
 from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss, n_step_transitions
 from components.objectives.traces import TrueOnlineTDLambda
-from components.runtime import FiniteTaskConfig, RunDir, parse_config, plot_curves, seed_everything, standard_error
-from components.runtime.collection import NO_POLICY_TRANSFORMS
-from components.runtime.threads import single_thread
+from components.io import FiniteTaskConfig, RunDir, parse_config, plot_curves
+from components.loops import seed_everything
+from components.functional import standard_error
+from components.loops.collection import NO_POLICY_TRANSFORMS
+from components.loops.threads import single_thread
 from recipes.mc_prediction import random_policy_task, rms_error
 
 DEFAULTS = {"td-vs-mc": ("random-walk-5", 100, 100, 0.5), "nstep": ("random-walk-19", 10, 100, 0.0),
@@ -87,7 +89,7 @@ class Config(FiniteTaskConfig):
 
     def __post_init__(self):
         from components.checks import check_finite_number
-        from components.runtime.config import check_tables_fit
+        from components.io.config import check_tables_fit
 
         task, episodes, runs, init = DEFAULTS[self.experiment]
         self.task = self.task or task

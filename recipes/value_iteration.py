@@ -16,8 +16,9 @@ import dataclasses
 
 from components.envs import make_env
 from components.planning import value_iteration
-from components.runtime import PlanningConfig, RunDir, parse_config, seed_everything
-from components.runtime.reporting import report_solution
+from components.io import PlanningConfig, RunDir, parse_config
+from components.loops import seed_everything
+from components.io.reporting import report_solution
 
 
 @dataclasses.dataclass

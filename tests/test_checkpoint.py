@@ -1,4 +1,4 @@
-"""Checkpoints (components/runtime/checkpoint.py): loaded as data only (planted pickles never run), written
+"""Checkpoints (components/io/checkpoint.py): loaded as data only (planted pickles never run), written
 as one unit, verified against their manifest on load (truncated, empty, random, missing, added, mixed
 files), the previous one used when a save was cut short, and the experiment checks of --resume."""
 
@@ -13,10 +13,16 @@ import numpy as np
 import pytest
 import torch
 
-from components.runtime.checkpoint import (CheckpointError, ExperimentMismatchError, check_same_experiment,
-                                           experiment_differences, open_checkpoint, random_states_to_tensors,
-                                           tensors_to_random_states)
-from components.runtime.seeding import global_random_states, restore_global_random_states
+from components.io.checkpoint import (
+    CheckpointError,
+    ExperimentMismatchError,
+    check_same_experiment,
+    experiment_differences,
+    open_checkpoint,
+    random_states_to_tensors,
+    tensors_to_random_states,
+)
+from components.loops.seeding import global_random_states, restore_global_random_states
 from recipes import dqn
 
 TINY = ["--task", "cartpole-balance", "--action-repeat", "4", "--hidden", "16", "--batch-size", "32",

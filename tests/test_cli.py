@@ -24,7 +24,8 @@ More text that `list` must not show.
 
 import dataclasses
 
-from components.runtime import BaseConfig, RunDir, check_finite, parse_config
+from components.io import BaseConfig, RunDir, parse_config
+from components.checks import check_finite
 
 
 @dataclasses.dataclass

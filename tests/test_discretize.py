@@ -16,23 +16,23 @@ from torchrl.modules import QValueActor
 from components.envs.discretize import (
     FactorizedActionDiscretizer,
     JointActionDiscretizer,
-    OneHotFeatures,
-    RBFFeatures,
     StateDiscretizer,
-    TileCoder,
     cell_centres,
     discretize_state,
     estimate_ranges,
     joint_action_table,
     nearest_bin_indices,
     observation_bounds,
+    state_bin_indices,
+    uniform_action_bins,
+)
+from components.modules.features import OneHotFeatures, RBFFeatures, TileCoder
+from components.functional.features import (
     ravel_index,
     rbf_features,
-    state_bin_indices,
     tile_features,
     tile_indices,
     tile_offsets,
-    uniform_action_bins,
     unravel_index,
 )
 from components.envs.mountain_car import MountainCar
@@ -558,7 +558,7 @@ def test_mountain_car_seeding_starts_and_partial_resets():
 
 # --------------------------------------------------------------------------- tilings over subsets of dims
 def test_tile_coder_groups_concatenate_the_groups_tiles_with_offsets():
-    from components.envs import TileCoderGroups
+    from components.modules import TileCoderGroups
 
     low, high = torch.tensor([-1.0, 0.0, -2.0]), torch.tensor([1.0, 1.0, 2.0])
     # Same-shape groups are coded together (the two singles); the output keeps the groups' order.
@@ -582,7 +582,7 @@ def test_tile_coder_groups_concatenate_the_groups_tiles_with_offsets():
 
 
 def test_tile_coder_groups_errors_name_the_group():
-    from components.envs import TileCoderGroups
+    from components.modules import TileCoderGroups
 
     low, high = torch.zeros(2), torch.ones(2)
     with pytest.raises(ValueError, match="at least one"):

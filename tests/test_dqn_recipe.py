@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from components.data import REPLAY_FILES
-from components.runtime import NonFiniteError
+from components.checks import NonFiniteError
 from recipes import dqn
 
 # cartpole-balance with action repeat 4: one episode is 250 agent steps = 1000 env steps
@@ -176,7 +176,7 @@ def finished_run(tmp_path_factory):
     (["--no-prioritized", "--gamma", "0.9"], ["--gamma was 0.99, now 0.9", "--prioritized was True, now False"]),
 ])
 def test_resume_refuses_another_experiment_listing_the_differences(tmp_path, finished_run, flags, differences):
-    from components.runtime.checkpoint import ExperimentMismatchError
+    from components.io.checkpoint import ExperimentMismatchError
 
     with pytest.raises(ExperimentMismatchError) as error:
         _run(tmp_path, "run", "--frames", "2000", "--resume", str(finished_run), *flags)
@@ -239,7 +239,7 @@ def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecu
     the weights sent by sync_weights, and slices sampled from the flattened batches are consecutive steps."""
     _needs(kind)
     from components.data import make_replay_buffer, sample_slices
-    from components.runtime.collection import flat_batch, make_collector, sync_weights
+    from components.loops.collection import flat_batch, make_collector, sync_weights
 
     make_agent_env, _, network, policy, _ = dqn.build(dqn.Config(hidden=(8,), action_repeat=4, collector=kind), 0)
     collector = make_collector(kind, make_agent_env, policy, frames_per_batch=100, seed=0, workers=2)

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
 from components.planning import value_iteration
-from components.runtime.evaluation import evaluate_policy
+from components.loops.evaluation import evaluate_policy
 
 
 def optimal_policy(env, runs: int, epsilon: float):

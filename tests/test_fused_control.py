@@ -6,7 +6,7 @@ import torch
 
 from components.envs import FiniteMDP, make_env
 from components.functional import spawn_seeds
-from components.runtime.fused_control import FusedTabularControl
+from components.loops.fused_control import FusedTabularControl
 
 TARGETS = ("sarsa", "expected_sarsa", "q_learning")
 

@@ -35,7 +35,7 @@ needs_mesa_egl = pytest.mark.skipif(not egl_available(), reason="dm_control does
 
 
 @needs_mesa_egl
-@pytest.mark.parametrize("package", ["components.envs", "components.runtime"])
+@pytest.mark.parametrize("package", ["components.envs", "components.loops", "components.io"])
 @pytest.mark.parametrize("first", ["from dm_control import suite", "import torch; from dm_control import suite"])
 def test_dm_control_with_egl_before_the_kit_raises_import_error_not_sigsegv(first, package):
     result = run_python(f"{first}; import {package}")

@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, LinearQ, LinearV, QTable, epsilon_greedy_probabilities
 from components.objectives import TDControlLoss
-from components.runtime.online import run_online_control
+from components.loops.online import run_online_control
 
 N_RUNS, F, A = 3, 5, 4
 

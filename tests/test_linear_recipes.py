@@ -67,7 +67,8 @@ def test_discrete_actions_and_ranges_for_the_linear_agents():
     from torchrl.envs.utils import check_env_specs
 
     from components.envs import make_env
-    from components.runtime.approximation import linear_q_network, observation_ranges, with_discrete_actions
+    from components.modules.features import linear_q_network
+    from components.envs.wrappers import observation_ranges, with_discrete_actions
 
     car = make_env("mountain-car", batch_size=[2])
     assert with_discrete_actions(car)[1] == 3 and with_discrete_actions(car)[0] is car  # already discrete
@@ -76,7 +77,7 @@ def test_discrete_actions_and_ranges_for_the_linear_agents():
     cartpole, n_actions = with_discrete_actions(make_env("cartpole-balance", batch_size=[2], max_steps=20), 3)
     assert n_actions == 3
     check_env_specs(cartpole)
-    network, head = linear_q_network(cartpole, n_actions, 2)  # ranges measured on random rollouts
+    network, head = linear_q_network(*observation_ranges(cartpole), n_actions, 2)  # measured on random rollouts
     out = network(cartpole.reset())
     assert out["action_value"].shape == (2, 3) and head.sparse
     with pytest.raises(ValueError, match="action_bins"):
@@ -114,7 +115,7 @@ def test_tabular_td_control_recipes_run_on_dm_control_through_discretization(tmp
 def test_tabular_env_of_a_continuous_task_has_integer_states_and_actions():
     from torchrl.envs.utils import check_env_specs
 
-    from components.runtime.approximation import CONTINUOUS_GAMMA, make_tabular_env
+    from components.envs.wrappers import CONTINUOUS_GAMMA, make_tabular_env
 
     env = make_tabular_env("mountain-car", [3], state_bins=10, max_steps=50)
     assert (env.n_states, env.n_actions, env.gamma) == (100, 3, CONTINUOUS_GAMMA)

@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from components.runtime import BaseConfig, RunDir, check_loggers, parse_config
-from components.runtime.loggers import logger_for, row_step
+from components.io import BaseConfig, RunDir, check_loggers, parse_config
+from components.io.loggers import logger_for, row_step
 from recipes import run_recipe
 
 try:

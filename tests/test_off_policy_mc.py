@@ -41,7 +41,7 @@ from components.objectives.mc_control import MCControlLoss
 from components.objectives.off_policy_mc import OffPolicyMCLoss
 from components.objectives.prediction import MCPredictionLoss
 from components.planning import policy_evaluation
-from components.runtime.threads import single_thread
+from components.loops.threads import single_thread
 from recipes import run_recipe
 
 NEG_INF = float("-inf")

@@ -87,7 +87,7 @@ def test_mc_control_help_does_not_call_first_visit_both_default_and_false(capsys
 @pytest.mark.parametrize("n, words", [(100, "over all 100 episodes"), (30, "over all 30 episodes"),
                                       (250, "over the last 100 episodes")])
 def test_final_returns_names_the_episodes_it_averages(n, words):
-    from components.runtime.episodes import final_returns
+    from components.loops.episodes import final_returns
 
     returns = torch.arange(2 * n, dtype=torch.float64).reshape(2, n)
     mean, text = final_returns(returns)
@@ -120,7 +120,7 @@ class FakeBar:
 
 
 def test_progress_signal_shows_values_at_most_once_per_interval():
-    from components.runtime.online import ProgressSignal
+    from components.loops.online import ProgressSignal
 
     now = [0.0]
     bar, calls = FakeBar(), []
@@ -141,8 +141,8 @@ def test_progress_signal_shows_values_at_most_once_per_interval():
 
 
 def test_online_control_bar_postfix_receives_the_latest_return(monkeypatch):
-    from components.runtime import online
-    from components.runtime.online import last_episode_return, run_online_control
+    from components.loops import online
+    from components.loops.online import last_episode_return, run_online_control
     from recipes.sarsa import Config, train
 
     monkeypatch.setattr(online, "POSTFIX_EVERY_S", 0.0)
@@ -158,8 +158,8 @@ def test_online_control_bar_postfix_receives_the_latest_return(monkeypatch):
 
 
 def test_last_episode_return_before_any_episode_is_nan():
-    from components.runtime.episodes import EpisodeStats
-    from components.runtime.online import last_episode_return
+    from components.loops.episodes import EpisodeStats
+    from components.loops.online import last_episode_return
 
     stats = EpisodeStats(2, 3)
     assert last_episode_return(stats) != last_episode_return(stats)  # NaN
@@ -170,7 +170,8 @@ def test_last_episode_return_before_any_episode_is_nan():
 @pytest.fixture
 def fake_bars(monkeypatch):
     """Every RunDir.progress() bar is a FakeBar, and the postfix is updated on every call."""
-    from components.runtime import RunDir, online
+    from components.io import RunDir
+    from components.loops import online
 
     bars = []
 
@@ -264,7 +265,7 @@ def test_most_likely_path_of_the_4x3_solution_reaches_plus_one_and_the_caption_n
 
 
 def test_value_iteration_picture_says_its_line_is_the_most_likely_path(tmp_path, monkeypatch):
-    from components.runtime import RunDir
+    from components.io import RunDir
     from recipes import run_recipe
 
     titles = []
@@ -285,7 +286,7 @@ def picture_count(texts):
 
 
 def test_learned_states_are_those_whose_values_moved():
-    from components.runtime.reporting import learned_states
+    from components.io.reporting import learned_states
 
     q = torch.tensor([[0.0, 0.0], [0.0, -1.0], [0.5, 0.5]])
     assert learned_states(q, 0.0).tolist() == [False, True, True]
@@ -293,7 +294,7 @@ def test_learned_states_are_those_whose_values_moved():
 
 
 def test_sarsa_policy_picture_draws_the_states_it_never_learned_from_as_unvisited(tmp_path, monkeypatch):
-    from components.runtime import RunDir
+    from components.io import RunDir
     from recipes import run_recipe
 
     texts = {}

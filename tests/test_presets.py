@@ -9,7 +9,7 @@ import dataclasses
 
 import pytest
 
-from components.runtime import BaseConfig, Preset, parse_config, preset_argv, presets_of
+from components.io import BaseConfig, Preset, parse_config, preset_argv, presets_of
 from recipes import available_recipes, load_recipe
 
 
@@ -81,8 +81,8 @@ def test_presets_are_not_inherited(capsys):
 
 
 def test_a_resume_compares_the_values_a_preset_set_not_its_name():
-    from components.runtime.checkpoint import experiment_differences
-    from components.runtime.rundir import to_jsonable
+    from components.io.checkpoint import experiment_differences
+    from components.io.rundir import to_jsonable
 
     dqn = load_recipe("dqn")
     saved = to_jsonable(parse_config(dqn.Config, ["--preset", "benchmark"]))

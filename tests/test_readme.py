@@ -135,7 +135,7 @@ def readme_recipe_commands() -> list[tuple[str, list[str], str]]:
 
 
 def test_every_readme_command_parses_and_every_preset_says_how_long_it_takes():
-    from components.runtime import parse_config
+    from components.io import parse_config
     from recipes import load_recipe
 
     commands = readme_recipe_commands()

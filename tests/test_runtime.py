@@ -1,4 +1,4 @@
-"""Tests for components.runtime: run folder, config parsing, seeding, plots, checks, tables."""
+"""Tests for components.io and components.loops: run folder, config parsing, seeding, plots, checks, tables."""
 
 from __future__ import annotations
 
@@ -18,17 +18,10 @@ import torch
 from matplotlib.collections import PolyCollection
 from tensordict import TensorDict
 
-from components.runtime import (
-    BaseConfig,
-    NonFiniteError,
-    RunDir,
-    check_finite,
-    format_table,
-    parse_config,
-    plot_curves,
-    seed_everything,
-    to_jsonable,
-)
+from components.io import BaseConfig, RunDir, parse_config, plot_curves, to_jsonable
+from components.checks import NonFiniteError, check_finite
+from components.text import format_table
+from components.loops import seed_everything
 
 REQUIRED_SUMMARY_KEYS = {"recipe", "task", "seed", "env_steps", "episodes", "wall_time_s", "status"}
 
@@ -248,7 +241,7 @@ def test_json_files_never_hold_nan_or_infinity(tmp_path):
     ("FILE/run", "cannot create --out"),
 ])
 def test_an_unusable_out_raises_one_clear_error_naming_it(tmp_path, out, message):
-    from components.runtime.rundir import RunFolderError
+    from components.io.rundir import RunFolderError
 
     (tmp_path / "FILE").write_text("a regular file")
     out = pathlib.Path(str(out).replace("FILE", str(tmp_path / "FILE"))) if out else pathlib.Path(out)
@@ -263,7 +256,7 @@ def test_sigterm_stops_the_run_like_ctrl_c_and_the_summary_says_terminated(tmp_p
 
     import threading
 
-    from components.runtime.rundir import RunTerminated
+    from components.io.rundir import RunTerminated
 
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signal handlers can only be installed in the main thread")  # (the signal would kill pytest)
@@ -554,7 +547,7 @@ def test_format_table_aligns_columns():
 
 
 def test_episode_stats_records_each_runs_episodes_in_order():
-    from components.runtime.episodes import EpisodeStats
+    from components.loops.episodes import EpisodeStats
 
     stats = EpisodeStats(n_runs=2, max_episodes=2)
     rewards = [[1.0, -1.0], [2.0, -1.0], [3.0, -1.0], [4.0, -1.0], [5.0, -1.0]]
@@ -571,7 +564,7 @@ def test_episode_stats_records_each_runs_episodes_in_order():
 
 def test_episode_curve_log_written_as_it_goes_equals_the_curve_written_at_the_end():
     """Rows appear as soon as every run has finished an episode index; the rows are those of one call at the end."""
-    from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
+    from components.loops.episodes import EpisodeCurveLog, EpisodeStats
 
     generator = torch.Generator().manual_seed(0)
     stats = EpisodeStats(3, 8)
@@ -594,7 +587,7 @@ def test_episode_curve_log_written_as_it_goes_equals_the_curve_written_at_the_en
 
 
 def test_standard_error_matches_the_plot_band_definition():
-    from components.runtime import standard_error
+    from components.functional import standard_error
 
     x = torch.tensor([1.0, 2.0, 3.0, 5.0])
     assert standard_error(x) == pytest.approx(float(np.std(x.numpy(), ddof=1) / 2))
@@ -608,7 +601,7 @@ def test_optimal_policy_check_on_blackjack():
     import torch
 
     from components.envs import make_env
-    from components.runtime.reporting import OptimalPolicyCheck
+    from components.io.reporting import OptimalPolicyCheck
 
     model = make_env("blackjack").model
     check = OptimalPolicyCheck(model, near_tie=0.02)
@@ -627,7 +620,7 @@ def test_optimal_policy_check_on_blackjack():
 
 
 def test_check_counts_names_the_first_flag_below_its_minimum():
-    from components.runtime import check_counts
+    from components.io import check_counts
 
     check_counts(("--runs", 1), ("--max-steps", None))  # None: an optional flag left unset
     with pytest.raises(ValueError, match="--episodes must be at least 1, got 0"):

@@ -109,7 +109,7 @@ def test_a_dqn_run_stopped_by_a_signal_saves_a_checkpoint_and_a_summary(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == STATUS[signum]
     assert summary["env_steps"] > 0 and summary["episodes"] >= 1  # the progress made, not 0
-    from components.runtime.checkpoint import open_checkpoint
+    from components.io.checkpoint import open_checkpoint
 
     checkpoint = open_checkpoint(out)  # complete and verified
     assert checkpoint.manifest["reason"] == "interrupted" and checkpoint.manifest["agent_steps"] > 0

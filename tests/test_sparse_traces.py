@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, LinearQ, QTable
 from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
-from components.runtime.online import run_online_control
+from components.loops.online import run_online_control
 
 RUNS, F, A, K = 3, 40, 3, 4
 

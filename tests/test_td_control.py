@@ -9,7 +9,7 @@ from components.envs import FiniteMDP, make_env
 from components.functional import greedy_probabilities
 from components.modules import EpsilonGreedyActor, QTable
 from components.objectives.td_control import TDControlLoss
-from components.runtime.online import run_online_control
+from components.loops.online import run_online_control
 
 S, A = 4, 3
 

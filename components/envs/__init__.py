@@ -1,4 +1,4 @@
-"""Environments: finite MDPs that carry their model, the lectures' tasks, mountain car, gymnasium, dm-control, features.
+"""Environments: finite MDPs that carry their model, the lectures' tasks, mountain car, gymnasium, dm-control, discretizers.
 
 * :class:`FiniteModel` -- the tensors ``P[s, a, s']``, ``R[s, a, s']``, terminal mask, start distribution, γ.
 * :class:`FiniteMDP` -- a batched TorchRL environment sampling from a model.
@@ -8,8 +8,9 @@
   gymnasium's classic control (``MountainCar-v0``, ...) as fast TorchRL envs, built by :func:`make_env`.
 * :class:`MountainCar` -- the book's mountain car (Example 10.1), batched pure torch.
 * :mod:`~components.envs.discretize` -- action discretizers (joint, factorized, with the bounds among the
-  bins) and a state discretizer as TorchRL transforms; tile coding, radial basis and one-hot features as
-  TensorDict modules.
+  bins) and a state discretizer as TorchRL transforms.
+* :mod:`~components.envs.wrappers` -- a task as a value-based agent needs it: :func:`with_discrete_actions`,
+  :func:`make_tabular_env` (integer states and actions), :func:`observation_ranges`.
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
@@ -21,13 +22,9 @@ from components.envs.blackjack import Blackjack, blackjack_decode, blackjack_mod
 from components.envs.discretize import (
     FactorizedActionDiscretizer,
     JointActionDiscretizer,
-    OneHotFeatures,
-    RBFFeatures,
     StateDiscretizer,
-    TileCoder,
-    TileCoderGroups,
     estimate_ranges,
-    tile_indices,
+    observation_bounds,
 )
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.grid_world import GridLayout, GridWorld, build_grid_model
@@ -35,6 +32,7 @@ from components.envs.model import FiniteModel, check_discount
 from components.envs.mountain_car import MountainCar
 from components.envs.dm_control import DMControl
 from components.envs.gym_classic import GYM_CLASSIC_TASKS, GymClassic
+from components.envs.wrappers import CONTINUOUS_GAMMA, make_tabular_env, n_actions_of, observation_ranges, with_discrete_actions
 from components.envs.tasks import (
     TASKS,
     double_bandit_model,
@@ -59,11 +57,12 @@ __all__ = [
     "FactorizedActionDiscretizer",
     "StateDiscretizer",
     "estimate_ranges",
-    "TileCoder",
-    "TileCoderGroups",
-    "tile_indices",
-    "RBFFeatures",
-    "OneHotFeatures",
+    "observation_bounds",
+    "CONTINUOUS_GAMMA",
+    "make_tabular_env",
+    "n_actions_of",
+    "observation_ranges",
+    "with_discrete_actions",
     "FiniteModel",
     "FiniteMDP",
     "GridWorld",

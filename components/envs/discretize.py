@@ -1,10 +1,9 @@
-"""Discretizers and feature maps: tabular agents on continuous tasks, linear agents with features.
+"""Discretizers: tabular and value-based agents on continuous tasks, as TorchRL transforms.
 
-Value-based agents need a finite action set and, for tables, a finite state set; linear agents need a
-feature vector ``x(s)`` (lecture notes 001 and 003, "approximate Q-learning with features":
-``Q_w(s, a) = Σ_i w_i f_i(s, a)``; Sutton & Barto, 2nd ed., §9.5). This module provides both, as
-TorchRL transforms (they change what the environment shows the agent) and as TensorDict modules (they
-compute features inside a value network), each calling a pure tensor function of the same name.
+Value-based agents need a finite action set and, for tables, a finite state set. This module provides
+both as TorchRL transforms (they change what the environment shows the agent), each calling a pure tensor
+function of the same name. Features for linear agents (tile coding, RBF, one-hot) are not a change of the
+environment but part of the value network: :mod:`components.modules.features`.
 
 Actions (TorchRL transforms on a continuous-action env; the agent's ``action`` is an int64 index, the
 base env receives the continuous action):
@@ -25,19 +24,10 @@ States:
   so :class:`~components.modules.QTable` works unchanged; ranges from the observation spec, given by
   hand, or measured by :func:`estimate_ranges` on random rollouts.
 
-Features (TensorDict modules, reading ``observation`` and writing ``features``):
+Index order. The joint action table and the state cells are **row-major** (C order, the last dimension
+varies fastest), as :func:`~components.functional.ravel_index` and ``numpy.ravel_multi_index``.
 
-* :class:`TileCoder` / :func:`tile_indices` -- tile coding (S&B §9.5.4): ``num_tilings`` offset grids,
-  one active tile per tiling, as indices ``[..., num_tilings]`` or a binary feature vector.
-* :class:`RBFFeatures` / :func:`rbf_features` -- Gaussian radial basis functions (S&B §9.5.5).
-* :class:`OneHotFeatures` -- one-hot of an integer state: a linear head over it *is* a table (S&B §9.3).
-
-Index order. Everything that turns per-dimension indices into one index is **row-major** (C order, the
-last dimension varies fastest), as :func:`ravel_index` / :func:`unravel_index` and
-``numpy.ravel_multi_index`` do: with bins ``(n_0, ..., n_{d-1})`` the index of ``(k_0, ..., k_{d-1})``
-is ``Σ_i k_i Π_{j>i} n_j``. The joint action table, the state cells and the RBF centre grid all follow it.
-
-Batching. Every function and module works on any leading dims ``[..., d]`` at once; nothing loops over
+Batching. Every function and transform works on any leading dims ``[..., d]`` at once; nothing loops over
 batch elements (loops run over the ``d`` dimensions or the tilings only where shapes are ragged).
 
 What TorchRL has, and why not only that
@@ -76,18 +66,17 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, MultiCategorical
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
+from components.checks import check_bounds, check_last_dim, check_positive_int, check_size_argument, check_sizes
+from components.functional.features import cartesian_grid, ravel_index
+
 __all__ = [
     # pure functions
-    "ravel_index",
-    "unravel_index",
-    "cartesian_grid",
     "uniform_action_bins",
     "joint_action_table",
     "nearest_bin_indices",
@@ -96,109 +85,11 @@ __all__ = [
     "cell_centres",
     "observation_bounds",
     "estimate_ranges",
-    "tile_offsets",
-    "tile_indices",
-    "tile_features",
-    "rbf_features",
     # transforms
     "JointActionDiscretizer",
     "FactorizedActionDiscretizer",
     "StateDiscretizer",
-    # modules
-    "TileCoder",
-    "TileCoderGroups",
-    "RBFFeatures",
-    "OneHotFeatures",
 ]
-
-
-# =========================================================================== argument checks
-def _sizes(num, d: int | None, name: str, minimum: int = 1) -> tuple[int, ...]:
-    """``num`` (an int for every dimension, or one int per dimension) as a tuple of ``d`` ints >= minimum."""
-    if isinstance(num, torch.Tensor):
-        num = num.tolist()
-    if isinstance(num, (int, float)) and not isinstance(num, bool):
-        if d is None:
-            raise ValueError(f"{name}={num!r} is one number, but the number of dimensions is not known yet")
-        num = [num] * d
-    try:
-        sizes = tuple(num)
-    except TypeError:
-        raise TypeError(f"{name} must be an int or a sequence of ints, got {num!r}") from None
-    if d is not None and len(sizes) != d:
-        raise ValueError(f"{name} must have one entry per dimension ({d}), got {len(sizes)}: {list(sizes)}")
-    if not sizes or any(isinstance(n, bool) or int(n) != n or n < minimum for n in sizes):
-        raise ValueError(f"{name} must be integers >= {minimum}, got {list(sizes)}")
-    return tuple(int(n) for n in sizes)
-
-
-def _check_num(num, name: str) -> None:
-    """Check an int-or-sequence size argument before the number of dimensions is known."""
-    if isinstance(num, (int, float)) and not isinstance(num, bool):
-        _positive_int(num, name)
-    else:
-        _sizes(num, None, name)
-
-
-def _bounds(low, high, name: str = "low/high") -> tuple[torch.Tensor, torch.Tensor]:
-    """``low``/``high`` as float64 1-D tensors of equal length, finite, ``low < high`` everywhere."""
-    low = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
-    high = torch.as_tensor(high, dtype=torch.float64).reshape(-1)
-    if low.shape != high.shape:
-        raise ValueError(f"{name}: low and high must have the same length, got {low.numel()} and {high.numel()}")
-    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
-        raise ValueError(f"{name} must be finite, got low={low.tolist()}, high={high.tolist()}")
-    if not (low < high).all():
-        bad = (~(low < high)).nonzero().squeeze(-1).tolist()
-        raise ValueError(
-            f"{name}: low must be < high in every dimension; dimensions {bad} have low={low[bad].tolist()}, "
-            f"high={high[bad].tolist()}"
-        )
-    return low, high
-
-
-def _check_last_dim(x: torch.Tensor, d: int, name: str) -> None:
-    if x.ndim == 0 or x.shape[-1] != d:
-        raise ValueError(f"{name} must have shape [..., {d}] (one entry per dimension), got {list(x.shape)}")
-
-
-def _positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-# =========================================================================== index arithmetic
-def ravel_index(indices: torch.Tensor, sizes: Sequence[int]) -> torch.Tensor:
-    """One row-major index from per-dimension indices: ``Σ_i k_i Π_{j>i} n_j``.
-
-    Args:
-        indices: integer tensor ``[..., d]`` with ``0 <= indices[..., i] < sizes[i]`` (not checked).
-        sizes: ``(n_0, ..., n_{d-1})``.
-
-    Returns:
-        int64 ``[...]``.
-    """
-    sizes = _sizes(sizes, None, "sizes")
-    _check_last_dim(indices, len(sizes), "indices")
-    strides = [math.prod(sizes[i + 1:]) for i in range(len(sizes))]
-    return (indices.long() * torch.tensor(strides, dtype=torch.long, device=indices.device)).sum(-1)
-
-
-def unravel_index(index: torch.Tensor, sizes: Sequence[int]) -> torch.Tensor:
-    """The inverse of :func:`ravel_index`: int64 ``[..., d]`` per-dimension indices of a row-major index ``[...]``."""
-    sizes = _sizes(sizes, None, "sizes")
-    return torch.stack(torch.unravel_index(index.long(), sizes), -1)
-
-
-def cartesian_grid(values: Sequence[torch.Tensor]) -> torch.Tensor:
-    """All combinations of per-dimension values, row-major: ``[Π n_i, d]``; row ``ravel_index(k)`` is
-    ``(values[0][k_0], ..., values[d-1][k_{d-1}])``."""
-    values = [torch.as_tensor(v).reshape(-1) for v in values]
-    if not values or any(v.numel() == 0 for v in values):
-        raise ValueError("cartesian_grid needs at least one dimension and at least one value per dimension")
-    mesh = torch.meshgrid(*values, indexing="ij")
-    return torch.stack([m.reshape(-1) for m in mesh], -1)
 
 
 # =========================================================================== actions: functions
@@ -215,8 +106,8 @@ def uniform_action_bins(low, high, num_bins: int | Sequence[int] = 3) -> list[to
     Returns:
         a list of ``d`` float64 tensors, entry ``i`` of shape ``[num_bins[i]]``, increasing.
     """
-    low, high = _bounds(low, high, "action bounds")
-    sizes = _sizes(num_bins, low.numel(), "num_bins")
+    low, high = check_bounds(low, high, "action bounds")
+    sizes = check_sizes(num_bins, low.numel(), "num_bins")
     return [
         torch.linspace(lo, hi, n, dtype=torch.float64) if n > 1 else ((low[i] + high[i]) / 2).reshape(1)
         for i, (lo, hi, n) in enumerate(zip(low.tolist(), high.tolist(), sizes))
@@ -238,7 +129,7 @@ def nearest_bin_indices(actions: torch.Tensor, bins: Sequence[torch.Tensor]) -> 
     Maps continuous actions (e.g. demonstrations) onto the discrete set; on bin values it inverts the
     lookup exactly. ``actions`` ``[..., d]`` → int64 ``[..., d]``.
     """
-    _check_last_dim(actions, len(bins), "actions")
+    check_last_dim(actions, len(bins), "actions")
     columns = []
     for i, values in enumerate(bins):
         values = values.to(device=actions.device, dtype=torch.float64)
@@ -266,9 +157,9 @@ def state_bin_indices(x: torch.Tensor, low, high, num_bins: int | Sequence[int])
     Raises:
         ValueError: ``x`` holds NaN (a NaN has no cell), or shapes do not match.
     """
-    low, high = _bounds(low, high, "state ranges")
-    sizes = _sizes(num_bins, low.numel(), "num_bins")
-    _check_last_dim(x, low.numel(), "observation")
+    low, high = check_bounds(low, high, "state ranges")
+    sizes = check_sizes(num_bins, low.numel(), "num_bins")
+    check_last_dim(x, low.numel(), "observation")
     if x.is_floating_point() and torch.isnan(x).any():
         raise ValueError("observation holds NaN; a NaN cannot be discretized")
     low, high = low.to(x.device), high.to(x.device)
@@ -283,8 +174,8 @@ def discretize_state(x: torch.Tensor, low, high, num_bins: int | Sequence[int]) 
     ``x`` ``[..., d]`` → int64 ``[...]`` in ``[0, Π n_i − 1]`` (row-major over the dimensions), ready for
     :class:`~components.modules.QTable` (state aggregation, S&B §9.3).
     """
-    low_t, _ = _bounds(low, high, "state ranges")
-    sizes = _sizes(num_bins, low_t.numel(), "num_bins")
+    low_t, _ = check_bounds(low, high, "state ranges")
+    sizes = check_sizes(num_bins, low_t.numel(), "num_bins")
     return ravel_index(state_bin_indices(x, low, high, sizes), sizes)
 
 
@@ -293,8 +184,8 @@ def cell_centres(low, high, num_bins: int | Sequence[int]) -> torch.Tensor:
 
     For plots of a learned table over the state space (``values[s]`` at ``cell_centres(...)[s]``).
     """
-    low, high = _bounds(low, high, "state ranges")
-    sizes = _sizes(num_bins, low.numel(), "num_bins")
+    low, high = check_bounds(low, high, "state ranges")
+    sizes = check_sizes(num_bins, low.numel(), "num_bins")
     width = (high - low) / torch.tensor(sizes, dtype=torch.float64)
     return cartesian_grid([low[i] + (torch.arange(n, dtype=torch.float64) + 0.5) * width[i] for i, n in enumerate(sizes)])
 
@@ -351,7 +242,7 @@ def estimate_ranges(
     Returns:
         ``(low, high)``: float64 ``[d]`` (``d = 1`` for a scalar observation).
     """
-    steps = _positive_int(steps, "steps")
+    steps = check_positive_int(steps, "steps")
     q_low, q_high = (float(q) for q in quantiles)
     if not 0.0 <= q_low < q_high <= 1.0:
         raise ValueError(f"quantiles must satisfy 0 <= low < high <= 1, got {quantiles!r}")
@@ -368,126 +259,6 @@ def estimate_ranges(
     low, high = ranges[0], ranges[1]
     width = high - low
     return low - margin * width, high + margin * width
-
-
-# =========================================================================== tile coding: functions
-_HASH_PRIME = 2_147_483_647  # 2^31 − 1; every product below stays under 2^62, so int64 is exact
-_HASH_MULTIPLIER = 1_000_003
-
-
-def tile_offsets(num_tilings: int, d: int) -> torch.Tensor:
-    """The asymmetric offsets of the tilings, in units of ``1 / num_tilings`` of a tile width.
-
-    Tiling ``t`` is displaced by ``t · (1, 3, 5, ..., 2d − 1)`` fundamental units ``w / num_tilings``
-    (taken modulo one tile), the displacement vector Sutton & Barto recommend (§9.5.4, after Miller and
-    Glanz, 1996): uniform offsets ``t · (1, 1, ...)`` would align all tilings along the diagonal.
-    Returns int64 ``[num_tilings, d]``.
-    """
-    t = torch.arange(_positive_int(num_tilings, "num_tilings"))[:, None]
-    odd = 2 * torch.arange(_positive_int(d, "d")) + 1
-    return (t * odd) % num_tilings
-
-
-def _tile_coordinates(x, low, high, num_tilings: int, sizes: tuple[int, ...]) -> torch.Tensor:
-    """Integer tile coordinates ``[..., num_tilings, d]``, entry ``[t, i]`` in ``[0, tiles_per_dim_i]``."""
-    low, high = low.to(x.device), high.to(x.device)
-    scaled = ((x.double() - low) / (high - low)).clamp(0.0, 1.0)
-    units = torch.tensor(sizes, dtype=torch.float64, device=x.device)
-    q = torch.floor(scaled * units * num_tilings).long()  # position in 1/num_tilings tile units
-    return torch.div(q[..., None, :] + tile_offsets(num_tilings, len(sizes)).to(x.device), num_tilings,
-                     rounding_mode="floor")
-
-
-def tile_indices(
-    x: torch.Tensor,
-    low,
-    high,
-    num_tilings: int = 8,
-    tiles_per_dim: int | Sequence[int] = 8,
-    size: int | None = None,
-) -> torch.Tensor:
-    """Active tile of every tiling: tile coding (Sutton & Barto, 2nd ed., §9.5.4), the idea of Sutton's tiles3.
-
-    Each dimension's range ``[low_i, high_i]`` is cut into ``tiles_per_dim_i`` tiles of width ``w_i``;
-    tiling ``t`` is that grid shifted by ``−offset[t, i] · w_i / num_tilings`` (:func:`tile_offsets`), so
-    each tiling needs ``tiles_per_dim_i + 1`` tiles per dimension to cover the range. A point activates
-    exactly one tile in each tiling. Observations are clipped to the range first. Computed in float64 and
-    integers: ``q_i = floor(clip((x_i − low_i)/(high_i − low_i), 0, 1) · tiles_per_dim_i · num_tilings)``,
-    coordinate ``c[t, i] = (q_i + offset[t, i]) // num_tilings``.
-
-    Without hashing (``size=None``) the index is exact and collision-free:
-    ``t · Π_i (tiles_per_dim_i + 1) + ravel_index(c[t], tiles_per_dim + 1)``, in
-    ``[0, num_tilings · Π_i (tiles_per_dim_i + 1))``. With ``size`` the coordinates ``(t, c[t, 0], ...)``
-    are hashed (a polynomial hash modulo the prime 2³¹ − 1, then modulo ``size``) into ``[0, size)``: memory
-    no longer grows as ``tiles^d``, at the price of random collisions (unlike tiles3's index hash table,
-    which hands out fresh indices until full, a stateless hash cannot be vectorised otherwise). Choose
-    ``size`` several times the number of tiles actually visited.
-
-    Args:
-        x: observations ``[..., d]``.
-        low, high: ranges ``[d]``.
-        num_tilings: number of tilings ``n``; the book recommends a power of 2 with ``n >= 4 d``.
-        tiles_per_dim: tiles across the range per dimension (tile width ``(high_i − low_i) / tiles_per_dim_i``).
-        size: optional hash size.
-
-    Returns:
-        int64 ``[..., num_tilings]``, entry ``t`` the active feature of tiling ``t``.
-    """
-    low, high = _bounds(low, high, "tile-coding ranges")
-    num_tilings = _positive_int(num_tilings, "num_tilings")
-    sizes = _sizes(tiles_per_dim, low.numel(), "tiles_per_dim")
-    _check_last_dim(x, low.numel(), "observation")
-    if x.is_floating_point() and torch.isnan(x).any():
-        raise ValueError("observation holds NaN; a NaN has no tile")
-    coords = _tile_coordinates(x, low, high, num_tilings, sizes)  # [..., n, d]
-    return _coordinates_to_indices(coords, num_tilings, sizes, None if size is None else _positive_int(size, "size"))
-
-
-def _coordinates_to_indices(coords, num_tilings: int, sizes: tuple[int, ...], size: int | None) -> torch.Tensor:
-    """Tile coordinates ``[..., n, d]`` -> the index of each tiling's tile ``[..., n]`` (exact or hashed)."""
-    tiling = torch.arange(num_tilings, device=coords.device)
-    if size is None:
-        per_tiling = [n + 1 for n in sizes]
-        return tiling * math.prod(per_tiling) + ravel_index(coords, per_tiling)
-    h = tiling.expand(coords.shape[:-1])
-    for i in range(len(sizes)):
-        h = (h * _HASH_MULTIPLIER + coords[..., i]) % _HASH_PRIME
-    return h % size
-
-
-def tile_features(indices: torch.Tensor, n_features: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """The dense binary feature vector of active tile indices: ``[..., num_tilings]`` → ``[..., n_features]``.
-
-    Entry ``j`` counts the tilings whose active tile is ``j`` (1 for each active tile; 2 or more only where
-    hashing made two tilings collide), so ``features @ w == w[indices].sum(-1)`` always.
-    """
-    n_features = _positive_int(n_features, "n_features")
-    out = torch.zeros(*indices.shape[:-1], n_features, dtype=dtype, device=indices.device)
-    return out.scatter_add_(-1, indices.long(), torch.ones(indices.shape, dtype=dtype, device=indices.device))
-
-
-# =========================================================================== RBF: function
-def rbf_features(x: torch.Tensor, centres: torch.Tensor, sigma) -> torch.Tensor:
-    """Gaussian radial basis features (Sutton & Barto, 2nd ed., §9.5.5).
-
-    ``features[..., k] = exp(−Σ_i (x_i − c_{k,i})² / (2 σ_i²))``: the book's ``exp(−‖s − c_k‖² / 2σ²)``
-    with one width per dimension (a scalar ``sigma`` is the book's isotropic case).
-
-    Args:
-        x: ``[..., d]``.
-        centres: ``[K, d]``.
-        sigma: a positive number or ``[d]``.
-
-    Returns:
-        ``[..., K]`` in the dtype of ``x`` (float32 for integer input).
-    """
-    _check_last_dim(centres, x.shape[-1] if x.ndim else 1, "centres")
-    dtype = x.dtype if x.is_floating_point() else torch.float32
-    sigma = torch.as_tensor(sigma, dtype=dtype, device=x.device)
-    if not (sigma > 0).all():
-        raise ValueError(f"sigma must be positive, got {sigma.tolist()}")
-    diff = (x.to(dtype)[..., None, :] - centres.to(device=x.device, dtype=dtype)) / sigma
-    return torch.exp(-0.5 * diff.square().sum(-1))
 
 
 # =========================================================================== action transforms
@@ -520,7 +291,7 @@ class _BinnedActions(Transform):
                 raise ValueError("pass both low and high (or neither, to read them from the env's action spec)")
             self._set_bins(uniform_action_bins(low, high, num_bins))
         else:
-            _check_num(num_bins, "num_bins")
+            check_size_argument(num_bins, "num_bins")
             self._bins = None
 
     # ------------------------------------------------------------------ the bins
@@ -746,7 +517,7 @@ class FactorizedActionDiscretizer(_BinnedActions):
     def to_continuous(self, index: torch.Tensor) -> torch.Tensor:
         """Per-dimension indices ``[..., d]`` → continuous actions float64 ``[..., d]``."""
         self._ensure_bins()
-        _check_last_dim(index, self.action_dim, self.action_key)
+        check_last_dim(index, self.action_dim, self.action_key)
         self._check_index(index, self._nvec.to(index.device), "bin indices")
         table = self._table.to(index.device).expand(*index.shape[:-1], *self._table.shape)
         return table.gather(-1, index.long().unsqueeze(-1)).squeeze(-1)
@@ -808,14 +579,14 @@ class StateDiscretizer(Transform):
         if low is not None or high is not None:
             if low is None or high is None:
                 raise ValueError("pass both low and high (or neither, to read them from the observation spec)")
-            self._set_ranges(*_bounds(low, high, "state ranges"))
+            self._set_ranges(*check_bounds(low, high, "state ranges"))
         else:
             self._low = self._high = None
             self._num_bins = None
-            _check_num(num_bins, "num_bins")
+            check_size_argument(num_bins, "num_bins")
 
     def _set_ranges(self, low: torch.Tensor, high: torch.Tensor) -> None:
-        self._num_bins = _sizes(self._num_bins_arg, low.numel(), "num_bins")
+        self._num_bins = check_sizes(self._num_bins_arg, low.numel(), "num_bins")
         self._low, self._high = low, high
 
     def _ensure_ranges(self) -> None:
@@ -881,293 +652,3 @@ class StateDiscretizer(Transform):
     def __repr__(self) -> str:
         bins = self._num_bins if self._num_bins is not None else self._num_bins_arg
         return f"StateDiscretizer(num_bins={bins}, in_key={self.in_key!r}, out_key={self.out_key!r})"
-
-
-# =========================================================================== feature modules
-class TileCoder(TensorDictModuleBase):
-    """Tile-coding features as a TensorDict module (Sutton & Barto, 2nd ed., §9.5.4).
-
-    Reads ``observation`` ``[..., d]`` and writes, depending on ``output``:
-
-    * ``"features"`` (default): the binary vector ``features`` ``[..., n_features]`` (float32), exactly
-      ``num_tilings`` ones (:func:`tile_features`), for a linear head ``Q(s, ·) = W x(s)``;
-    * ``"indices"``: the sparse form ``tile_indices`` int64 ``[..., num_tilings]`` (:func:`tile_indices`),
-      for a head that sums ``w[indices]`` (cheaper when ``n_features`` is large);
-    * ``"both"``.
-
-    With ``num_tilings = n`` tilings the value of a state is the sum of ``n`` weights, so the book's step
-    size for tile coding is ``α = α₀ / n`` (e.g. ``0.1 / 8``), §9.5.4. The book's Mountain Car agent
-    (Example 10.1) uses 8 tilings of 8 x 8 tiles: ``TileCoder(*observation_bounds(env), 8, 8)``.
-
-    Args:
-        low, high: ranges ``[d]``; observations outside are clipped to the range.
-        num_tilings: tilings ``n`` (book: a power of 2, at least ``4 d``).
-        tiles_per_dim: tiles across the range in each dimension.
-        size: optional hash size (see :func:`tile_indices`); ``n_features`` is then ``size``.
-        output: ``"features"``, ``"indices"`` or ``"both"``.
-        in_key, features_key, indices_key: keys read and written.
-        dtype: dtype of ``features``.
-
-    Attributes:
-        n_features: ``num_tilings · Π_i (tiles_per_dim_i + 1)`` without hashing, else ``size``.
-    """
-
-    OUTPUTS = ("features", "indices", "both")
-
-    def __init__(
-        self,
-        low,
-        high,
-        num_tilings: int = 8,
-        tiles_per_dim: int | Sequence[int] = 8,
-        *,
-        size: int | None = None,
-        output: str = "features",
-        in_key: NestedKey = "observation",
-        features_key: NestedKey = "features",
-        indices_key: NestedKey = "tile_indices",
-        dtype: torch.dtype = torch.float32,
-    ):
-        super().__init__()
-        low, high = _bounds(low, high, "tile-coding ranges")
-        self.register_buffer("low", low)
-        self.register_buffer("high", high)
-        self.num_tilings = _positive_int(num_tilings, "num_tilings")
-        self.tiles_per_dim = _sizes(tiles_per_dim, low.numel(), "tiles_per_dim")
-        self.size = None if size is None else _positive_int(size, "size")
-        if output not in self.OUTPUTS:
-            raise ValueError(f"output must be one of {self.OUTPUTS}, got {output!r}")
-        self.output = output
-        self.dtype = dtype
-        self.in_key, self.features_key, self.indices_key = in_key, features_key, indices_key
-        self.in_keys = [in_key]
-        self.out_keys = {"features": [features_key], "indices": [indices_key], "both": [features_key, indices_key]}[output]
-
-    @property
-    def n_features(self) -> int:
-        if self.size is not None:
-            return self.size
-        return self.num_tilings * math.prod(n + 1 for n in self.tiles_per_dim)
-
-    def indices(self, observation: torch.Tensor) -> torch.Tensor:
-        """The active tiles ``[..., num_tilings]`` of observations ``[..., d]``."""
-        return tile_indices(observation, self.low, self.high, self.num_tilings, self.tiles_per_dim, self.size)
-
-    @dispatch(auto_batch_size=False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        idx = self.indices(tensordict.get(self.in_key))
-        if self.output in ("indices", "both"):
-            tensordict.set(self.indices_key, idx)
-        if self.output in ("features", "both"):
-            tensordict.set(self.features_key, tile_features(idx, self.n_features, self.dtype))
-        return tensordict
-
-    def __repr__(self) -> str:
-        return (f"TileCoder(num_tilings={self.num_tilings}, tiles_per_dim={self.tiles_per_dim}, size={self.size}, "
-                f"n_features={self.n_features}, in_keys={self.in_keys}, out_keys={self.out_keys})")
-
-
-class TileCoderGroups(TensorDictModuleBase):
-    """Tile codings over several subsets of the observation's dimensions, as one set of active tiles.
-
-    Sutton & Barto (2nd ed., §9.5.4) note that tilings need not cover all dimensions: tilings over one
-    dimension ("stripes") generalise along all the others, and combining tilings over single dimensions,
-    pairs and the full space lets a linear value learn coarse trends fast and details later. (Sutton's
-    1996 acrobot agent used tilings over all four variables, over every three, two and one of them.)
-    On cartpole this matters: the advantage of pushing left or right is close to linear in the state,
-    which sums of one-dimensional tilings represent exactly, while a tiling of all five dimensions needs
-    far more visits per tile.
-
-    Each group is one :class:`TileCoder` over ``observation[..., dims]``; the module writes the
-    concatenation of the groups' active tiles, each group's indices offset past the previous groups'
-    features, so ``tile_indices`` ``[..., num_tilings]`` indexes one weight table of ``n_features``
-    rows (for ``LinearQ(..., sparse=True)``).
-
-    Args:
-        low, high: ranges ``[d]`` of the full observation (each group takes its dims' ranges).
-        groups: a sequence of ``(dims, num_tilings, tiles_per_dim)`` or ``(dims, num_tilings,
-            tiles_per_dim, size)``; ``dims`` a sequence of observation indices, ``size`` an optional hash
-            size for that group (as :class:`TileCoder`).
-        in_key, indices_key: keys read and written.
-
-    Attributes:
-        coders: the groups' :class:`TileCoder` modules. n_features: total features. num_tilings: active
-            tiles per observation (the sum of the groups' tilings; the step size is ``α / num_tilings``).
-    """
-
-    def __init__(self, low, high, groups, *, in_key: NestedKey = "observation",
-                 indices_key: NestedKey = "tile_indices"):
-        super().__init__()
-        low, high = _bounds(low, high, "tile-coding ranges")
-        d = low.numel()
-        groups = list(groups)
-        if not groups:
-            raise ValueError("groups must list at least one (dims, num_tilings, tiles_per_dim) group")
-        coders, dims_list = [], []
-        for k, group in enumerate(groups):
-            if not isinstance(group, Sequence) or len(group) not in (3, 4):
-                raise ValueError(f"groups[{k}] must be (dims, num_tilings, tiles_per_dim[, size]), got {group!r}")
-            dims, tilings, tiles = group[0], group[1], group[2]
-            size = group[3] if len(group) == 4 else None
-            dims = [int(i) for i in dims] if isinstance(dims, Sequence) else None
-            if not dims or any(not 0 <= i < d for i in dims) or len(set(dims)) != len(dims):
-                raise ValueError(f"groups[{k}] dims must be distinct observation indices in [0, {d - 1}], got {group[0]!r}")
-            coders.append(TileCoder(low[dims], high[dims], tilings, tiles, size=size, output="indices"))
-            dims_list.append(torch.tensor(dims))
-        self.coders = torch.nn.ModuleList(coders)
-        self._d = d
-        self.groups = [(tuple(x.tolist()), c.num_tilings, c.tiles_per_dim, c.size) for x, c in zip(dims_list, coders)]
-        offsets = torch.tensor([0] + [c.n_features for c in coders]).cumsum(0)[:-1]
-        self.n_features = sum(c.n_features for c in coders)
-        self.num_tilings = sum(c.num_tilings for c in coders)
-        # Groups of the same shape (e.g. all the single dimensions) are coded in one batched call:
-        # bucket -> (group positions, dims [G, k], low [G, k], high [G, k], offsets [G]).
-        buckets: dict[tuple, list[int]] = {}
-        for g, c in enumerate(coders):
-            buckets.setdefault((len(dims_list[g]), c.num_tilings, c.tiles_per_dim, c.size), []).append(g)
-        self._buckets = [(key, members, torch.stack([dims_list[g] for g in members]),
-                          torch.stack([coders[g].low for g in members]), torch.stack([coders[g].high for g in members]),
-                          offsets[members]) for key, members in buckets.items()]
-        order = [g for _, members, *_ in self._buckets for g in members]
-        # position of group g's tilings in the bucketed concatenation, to restore the groups' order
-        starts = torch.tensor([0] + [coders[g].num_tilings for g in order]).cumsum(0)
-        where = {g: range(int(starts[i]), int(starts[i + 1])) for i, g in enumerate(order)}
-        self._restore = None if order == sorted(order) else torch.tensor([j for g in range(len(coders)) for j in where[g]])
-        self.in_key, self.indices_key = in_key, indices_key
-        self.in_keys, self.out_keys = [in_key], [indices_key]
-
-    def indices(self, observation: torch.Tensor) -> torch.Tensor:
-        """The active tiles of every group, offset into one table, ``[..., num_tilings]``."""
-        _check_last_dim(observation, self._d, "observation")
-        if observation.is_floating_point() and torch.isnan(observation).any():
-            raise ValueError("observation holds NaN; a NaN has no tile")
-        parts = []
-        for (k, tilings, tiles, size), members, dims, low, high, offsets in self._buckets:
-            x = observation[..., dims]  # [..., G, k]
-            coords = _tile_coordinates(x, low, high, tilings, tiles)  # [..., G, n, k]
-            index = _coordinates_to_indices(coords, tilings, tiles, size) + offsets[:, None]  # [..., G, n]
-            parts.append(index.flatten(-2))
-        out = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
-        return out if self._restore is None else out[..., self._restore]
-
-    @dispatch(auto_batch_size=False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.indices_key, self.indices(tensordict.get(self.in_key)))
-        return tensordict
-
-    def __repr__(self) -> str:
-        return f"TileCoderGroups(groups={self.groups}, n_features={self.n_features}, num_tilings={self.num_tilings})"
-
-
-class RBFFeatures(TensorDictModuleBase):
-    """Gaussian radial-basis features on a grid of centres (Sutton & Barto, 2nd ed., §9.5.5).
-
-    Reads ``observation`` ``[..., d]`` and writes ``features`` ``[..., n_features]``,
-    ``features[..., k] = exp(−Σ_i (x_i − c_{k,i})² / (2 σ_i²))`` (:func:`rbf_features`). The centres form a
-    row-major grid, ``num_centres[i]`` evenly spaced values per dimension from ``low_i`` to ``high_i``
-    inclusive (one centre: the midpoint). Widths are per dimension, in the observation's units, so
-    dimensions of very different scale (Mountain Car's position and velocity) each get a sensible width.
-
-    Args:
-        low, high: ranges ``[d]`` of the centre grid (observations outside are not clipped).
-        num_centres: centres per dimension.
-        sigma: width, a number or ``[d]``; default: the spacing of the centres per dimension
-            (``(high_i − low_i) / (num_centres_i − 1)``, the whole range for one centre).
-        in_key, out_key: keys read and written.
-        dtype: dtype of the features.
-
-    Attributes:
-        centres: ``[n_features, d]``; sigma: ``[d]``; n_features: ``Π_i num_centres[i]``.
-    """
-
-    def __init__(
-        self,
-        low,
-        high,
-        num_centres: int | Sequence[int] = 5,
-        sigma=None,
-        *,
-        in_key: NestedKey = "observation",
-        out_key: NestedKey = "features",
-        dtype: torch.dtype = torch.float32,
-    ):
-        super().__init__()
-        low, high = _bounds(low, high, "RBF ranges")
-        sizes = _sizes(num_centres, low.numel(), "num_centres")
-        axes = [torch.linspace(lo, hi, n, dtype=torch.float64) if n > 1 else ((lo + hi) / 2 * torch.ones(1, dtype=torch.float64))
-                for lo, hi, n in zip(low.tolist(), high.tolist(), sizes)]
-        if sigma is None:
-            sigma = torch.tensor([(hi - lo) / (n - 1) if n > 1 else hi - lo
-                                  for lo, hi, n in zip(low.tolist(), high.tolist(), sizes)], dtype=torch.float64)
-        sigma = torch.as_tensor(sigma, dtype=torch.float64).expand(low.numel()).clone()
-        if not (sigma > 0).all():
-            raise ValueError(f"sigma must be positive, got {sigma.tolist()}")
-        self.num_centres = sizes
-        self.dtype = dtype
-        self.register_buffer("centres", cartesian_grid(axes).to(dtype))
-        self.register_buffer("sigma", sigma.to(dtype))
-        self.in_key, self.out_key = in_key, out_key
-        self.in_keys, self.out_keys = [in_key], [out_key]
-
-    @property
-    def n_features(self) -> int:
-        return self.centres.shape[0]
-
-    @dispatch(auto_batch_size=False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x = tensordict.get(self.in_key).to(self.dtype)
-        tensordict.set(self.out_key, rbf_features(x, self.centres, self.sigma))
-        return tensordict
-
-    def __repr__(self) -> str:
-        return (f"RBFFeatures(num_centres={self.num_centres}, sigma={self.sigma.tolist()}, "
-                f"in_keys={self.in_keys}, out_keys={self.out_keys})")
-
-
-class OneHotFeatures(TensorDictModuleBase):
-    """One-hot features of an integer state: ``features[..., s] = 1`` for ``observation == s``.
-
-    A linear head over one-hot features is exactly a table (Sutton & Barto, 2nd ed., §9.3: tabular methods
-    are the linear case with one-hot features), so linear and tabular agents can be compared on the same
-    finite task, or behind a :class:`StateDiscretizer`.
-
-    Args:
-        n_states: number of states; observations must lie in ``[0, n_states − 1]``.
-        in_key, out_key: keys read (int64 ``[...]``) and written (``[..., n_states]``).
-        dtype: dtype of the features.
-
-    Raises (when called):
-        ValueError: the observation is not an integer tensor. IndexError: an index is out of range.
-    """
-
-    def __init__(
-        self,
-        n_states: int,
-        *,
-        in_key: NestedKey = "observation",
-        out_key: NestedKey = "features",
-        dtype: torch.dtype = torch.float32,
-    ):
-        super().__init__()
-        self.n_states = _positive_int(n_states, "n_states")
-        self.dtype = dtype
-        self.in_key, self.out_key = in_key, out_key
-        self.in_keys, self.out_keys = [in_key], [out_key]
-
-    @property
-    def n_features(self) -> int:
-        return self.n_states
-
-    @dispatch(auto_batch_size=False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict.get(self.in_key)
-        if state.is_floating_point() or state.is_complex() or state.dtype == torch.bool:
-            raise ValueError(f"{self.in_key!r} must hold integer state indices for one-hot features, got {state.dtype}")
-        if state.numel() and (state.min() < 0 or state.max() >= self.n_states):
-            outside = state[(state < 0) | (state >= self.n_states)].unique()
-            raise IndexError(f"{self.in_key!r} holds states outside [0, {self.n_states - 1}]: {outside[:10].tolist()}")
-        tensordict.set(self.out_key, torch.nn.functional.one_hot(state.long(), self.n_states).to(self.dtype))
-        return tensordict
-
-    def __repr__(self) -> str:
-        return f"OneHotFeatures(n_states={self.n_states}, in_keys={self.in_keys}, out_keys={self.out_keys})"

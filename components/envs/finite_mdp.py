@@ -187,7 +187,7 @@ class FiniteMDP(EnvBase):
 
         Grid worlds and blackjack override this with pictures in text (grids of numbers and arrows).
         """
-        from components.runtime.tables import format_table
+        from components.text import format_table
 
         live = (~self.terminal).nonzero().squeeze(-1).tolist()
         header, rows = ["state"], [[self.model.state_names[s] if self.model.state_names else str(s)] for s in live]

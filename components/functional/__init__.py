@@ -14,6 +14,9 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
 * :mod:`~components.functional.off_policy` -- importance-corrected TD targets, off-policy n-step SARSA,
   and the general off-policy λ-return with trace coefficients (importance sampling, tree backup,
   Retrace, Watkins's Q(λ)).
+* :mod:`~components.functional.features` -- row-major index arithmetic, tile coding and radial basis
+  functions (the math of :mod:`components.modules.features`).
+* :mod:`~components.functional.statistics` -- the standard error over independent runs.
 * :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions
   (the finite MDPs' and the ε-greedy actor's sampler), and the derived seeds that keep components'
   random streams apart.
@@ -63,6 +66,17 @@ episode into NaN; it wants time at dim -2 with a trailing feature dim; and it ha
 no SARSA / Expected SARSA / Q-learning targets and no eligibility traces.
 """
 
+from components.functional.features import (
+    cartesian_grid,
+    rbf_features,
+    ravel_index,
+    tile_coordinates,
+    tile_coordinates_to_indices,
+    tile_features,
+    tile_indices,
+    tile_offsets,
+    unravel_index,
+)
 from components.functional.importance import importance_ratios, log_importance_ratios, log_probabilities_of_actions
 from components.functional.importance_sampling import (
     cumulative_ratios,
@@ -82,6 +96,7 @@ from components.functional.off_policy import (
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
 from components.functional.sampling import sample_categorical, sample_from_cdf, spawn_seeds
+from components.functional.statistics import standard_error
 from components.functional.td import (
     expected_sarsa_targets,
     expected_values,
@@ -94,6 +109,18 @@ from components.functional.td import (
 from components.functional.traces import accumulating_trace, dutch_trace, replacing_trace, reset_traces
 
 __all__ = [
+    # features
+    "cartesian_grid",
+    "rbf_features",
+    "ravel_index",
+    "tile_coordinates",
+    "tile_coordinates_to_indices",
+    "tile_features",
+    "tile_indices",
+    "tile_offsets",
+    "unravel_index",
+    # statistics
+    "standard_error",
     # td
     "td_targets",
     "td_errors",

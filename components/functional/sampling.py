@@ -7,7 +7,7 @@ entry is never drawn.
 
 Used by :class:`~components.envs.FiniteMDP` for its transitions and start states, and by
 :class:`~components.modules.EpsilonGreedyActor` for its actions (:func:`sample_categorical`), and by
-:class:`~components.runtime.fused_control.FusedTabularControl` with uniforms it drew beforehand. Rows up to
+:class:`~components.loops.fused_control.FusedTabularControl` with uniforms it drew beforehand. Rows up to
 16 entries are counted with one broadcast comparison, longer ones binary-searched
 (``torch.searchsorted``); both give the same index.
 

@@ -1,4 +1,4 @@
-"""TensorDict modules: Q/V tables, linear heads, Q-networks, the ε-greedy actor and its schedules, target policies.
+"""TensorDict modules: Q/V tables, features and linear heads, Q-networks, the ε-greedy actor and its schedules, target policies.
 
 * :class:`QTable` / :class:`VTable` -- lookup tables ``Q(s, a)`` / ``V(s)`` as ``nn.Parameter`` s, one per
   independent run (``batch_shape=[n_runs]``), writing TorchRL's ``action_value`` / ``state_value``.
@@ -10,6 +10,8 @@
   all subclasses of :class:`EpsilonSchedule`.
 * :class:`LinearQ` / :class:`LinearV` -- linear heads over dense features or active-feature indices (tile
   coding), batched over runs; with one-hot features they are the tables.
+* Features: :class:`TileCoder`, :class:`TileCoderGroups` (tile coding), :class:`RBFFeatures`,
+  :class:`OneHotFeatures`, and :func:`linear_q_network` (``observation → features → LinearQ``).
 * :class:`MLPQ` / :class:`DecoupledQ` -- Q-networks for deep Q-learning: an MLP over a discrete action set
   and DecQN's per-dimension head (``Q(s, a) = mean_d Q_d(s, a_d)``), both optionally dueling.
 * :class:`TargetPolicy` -- a target policy as data: ``π(·|s)`` (greedy, ε-greedy, softmax or a given table) and
@@ -26,6 +28,8 @@ from components.modules.schedules import (
     StateVisitSchedule,
 )
 from components.modules.linear import LinearQ, LinearV
+from components.modules.features import (FEATURE_KINDS, TILE_GROUPS, OneHotFeatures, RBFFeatures, TileCoder, TileCoderGroups,
+                                         linear_q_network, tile_groups)
 from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.tables import QTable, VTable
 from components.modules.target_policy import TARGET_POLICY_KINDS, TargetPolicy
@@ -35,6 +39,14 @@ __all__ = [
     "VTable",
     "LinearQ",
     "LinearV",
+    "TileCoder",
+    "TileCoderGroups",
+    "RBFFeatures",
+    "OneHotFeatures",
+    "FEATURE_KINDS",
+    "TILE_GROUPS",
+    "tile_groups",
+    "linear_q_network",
     "MLPQ",
     "DecoupledQ",
     "joint_action_value",

@@ -66,7 +66,7 @@ def epsilon_greedy_probabilities(q_values: torch.Tensor, epsilon: float | torch.
 def _epsilon_greedy_formula(q_values: torch.Tensor, epsilon) -> torch.Tensor:
     """:func:`epsilon_greedy_probabilities` without its checks: ``q_values`` floating ``[*B, A]``, ``epsilon``
     a number or a tensor already shaped to broadcast (``[*B, 1]``). It has no data-dependent branch, so
-    ``torch.compile`` traces it into one graph (:class:`~components.runtime.fused_control.FusedTabularControl`)."""
+    ``torch.compile`` traces it into one graph (:class:`~components.loops.fused_control.FusedTabularControl`)."""
     n_actions = q_values.shape[-1]
     is_greedy = q_values == q_values.amax(-1, keepdim=True)
     n_greedy = is_greedy.sum(-1, keepdim=True)

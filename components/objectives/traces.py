@@ -404,7 +404,7 @@ def _to_param(value, param: torch.Tensor, batch_dims: int):
 
 def control_trace_step(traces: EligibilityTraceUpdater, value_network, batch, loss_output, *,
                        watkins: bool = False) -> None:
-    """One backward-view step of SARSA(λ) or Watkins's Q(λ) in :func:`~components.runtime.online.run_online_control`.
+    """One backward-view step of SARSA(λ) or Watkins's Q(λ) in :func:`~components.loops.online.run_online_control`.
 
     Pass it as ``after_update=lambda batch, output: control_trace_step(traces, q, batch, output)``, with
     the loss's gradient step left out (``optimizer=None``). For the last transition of every run

@@ -61,7 +61,7 @@ for target in ("sarsa", "q_learning"):
 # --------------------------
 #
 # Lecture 000's SARSA box reads, line by line, against the kit's loop
-# (:func:`~components.runtime.online.run_online_control`):
+# (:func:`~components.loops.online.run_online_control`):
 #
 # ==================================================  ================================================
 # SARSA (lecture 000)                                 the kit
@@ -87,7 +87,7 @@ for target in ("sarsa", "q_learning"):
 # steps.
 
 from recipes.sarsa import Config, episodes_vs_steps, train
-from components.runtime.online import run_online_control
+from components.loops.online import run_online_control
 
 config = Config(task="windy-gridworld", target="sarsa", alpha=0.5, epsilon=0.1, runs=10, episodes=170)
 env, q_table, actor, loss, optimizer = train(config)
@@ -104,7 +104,7 @@ plt.show()
 # well within the spread (``tests/test_td_control.py`` checks exactly this). The greedy policy of one
 # run, with its path from S to G, shows how it leans against the wind:
 
-from components.runtime.reporting import greedy_trajectory
+from components.io.reporting import greedy_trajectory
 from components.envs import make_env
 
 single = make_env("windy-gridworld")
@@ -125,7 +125,7 @@ plt.show()
 # the target and does better than both.
 
 from recipes.sarsa import smooth
-from components.runtime import plot_curves
+from components.io import plot_curves
 
 curves = {}
 for target in ("sarsa", "q_learning", "expected_sarsa"):
@@ -160,7 +160,7 @@ plt.show()
 #
 # The loop above pays for its TensorDicts, modules, autograd and optimizer at every step, a few
 # milliseconds whatever the batch: ideal for reading and for swapping parts, slow for an experiment with
-# thousands of seeds. :class:`~components.runtime.fused_control.FusedTabularControl` runs the same one-step
+# thousands of seeds. :class:`~components.loops.fused_control.FusedTabularControl` runs the same one-step
 # SARSA, Expected SARSA or Q-learning on a finite MDP with the whole step on bare tensors (a flat table
 # read and written by index, the model's transitions looked up) and, by default, fuses 16 steps into one
 # C++ loop nest with ``torch.compile``. It reuses the kit's ε-greedy formula, its inverse-CDF draw and the
@@ -169,7 +169,7 @@ plt.show()
 # ten times faster than the plain-Python lecture loop (:doc:`/benchmarks`). Here it runs eagerly
 # (``compile=False``, the same code without the compilation), 1000 runs of Q-learning on cliff walking:
 
-from components.runtime.fused_control import FusedTabularControl
+from components.loops.fused_control import FusedTabularControl
 
 engine = FusedTabularControl(make_env("cliff-walking"), runs=1000, target="q_learning", alpha=0.5, epsilon=0.1,
                              compile=False)

@@ -65,7 +65,7 @@ import csv
 import io
 import tempfile
 
-from components.runtime import plot_curves
+from components.io import plot_curves
 from recipes import run_recipe
 
 out = tempfile.mkdtemp()

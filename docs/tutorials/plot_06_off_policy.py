@@ -134,7 +134,7 @@ for name, estimate in estimates.items():
 # %%
 # The mean squared error over the 100 runs, on the book's logarithmic axis (compare Figure 5.3):
 
-from components.runtime import plot_curves
+from components.io import plot_curves
 
 games_seen = torch.arange(1, n_episodes + 1)
 fig = plot_curves(games_seen, {f"{name} importance sampling": error for name, error in squared_errors.items()},

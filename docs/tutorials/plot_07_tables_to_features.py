@@ -31,10 +31,11 @@ import matplotlib.pyplot as plt
 import torch
 from tensordict.nn import TensorDictSequential
 
-from components.envs import OneHotFeatures, make_env
+from components.modules import OneHotFeatures
+from components.envs import make_env
 from components.modules import EpsilonGreedyActor, LinearQ, QTable
 from components.objectives import TDControlLoss
-from components.runtime.online import run_online_control
+from components.loops.online import run_online_control
 
 
 def sarsa(value_network, runs=4, episodes=100):
@@ -66,7 +67,8 @@ print("largest difference between the table and the linear weights:",
 # one tile per tiling. With 8 tilings of 8 x 8 tiles, every state has 8 active features out of 648, and
 # two states share as many of them as they are close:
 
-from components.envs import MountainCar, TileCoder
+from components.envs import MountainCar
+from components.modules import TileCoder
 from components.envs.discretize import observation_bounds
 
 car = MountainCar(batch_size=[1])
@@ -93,7 +95,7 @@ for other in [(-0.5, 0.0), (-0.48, 0.001), (-0.4, 0.005), (0.2, 0.05)]:
 #
 # The book's set-up: ε = 0 (the −1 rewards make :math:`Q = 0` optimistic, so greedy actions explore),
 # step size 0.5/8 (α is per tiling), replacing traces. ``recipes/linear_sarsa_lambda.py`` builds it from
-# the pieces above (:func:`~components.runtime.approximation.linear_q_network`) and the same
+# the pieces above (:func:`~components.modules.features.linear_q_network`) and the same
 # :class:`~components.objectives.EligibilityTraceUpdater` as the tabular SARSA(λ):
 
 from recipes import linear_sarsa_lambda
@@ -107,7 +109,7 @@ for lmbda in (0.0, 0.9):
     print(f"λ = {lmbda:g}: steps per episode {curves[f'λ = {lmbda:g}'].mean(0)[[0, 4, 9, 19]].round().tolist()} "
           "(episodes 1, 5, 10, 20)")
 
-from components.runtime import plot_curves
+from components.io import plot_curves
 
 fig = plot_curves(torch.arange(1, config.episodes + 1), curves, "episode", "steps per episode",
                   "linear SARSA(λ), 8 tilings of 8 x 8, α = 0.5/8")
@@ -148,11 +150,11 @@ fig.tight_layout()
 #
 # dm-control tasks have continuous *actions* too. For a value-based agent the kit discretizes them with
 # the bounds among the bins (3 bins: push left fully, not at all, right fully) and, for a table, the
-# observation into uniform cells (:func:`~components.runtime.approximation.make_tabular_env`); every
+# observation into uniform cells (:func:`~components.envs.make_tabular_env`); every
 # tabular TD-control recipe takes ``--task cartpole-balance`` this way. One episode of the balance task
 # lasts 1000 steps and pays up to 1 per step while the pole is up:
 
-from components.runtime.approximation import make_tabular_env
+from components.envs.wrappers import make_tabular_env
 
 cartpole = make_tabular_env("cartpole-balance", [2], seed=0, state_bins=6)
 print(f"cartpole as a table: {cartpole.n_states} states, {cartpole.n_actions} actions, γ = {cartpole.gamma}")
@@ -188,7 +190,7 @@ fig.tight_layout()
 #    state (a balancing controller pushes by the sign of :math:`k_1 x + k_2 θ + k_3 \dot x + k_4 \dot θ`).
 #    A sum of tilings over *single* dimensions represents exactly such additive functions, and tilings
 #    over pairs add the interactions, each learning from every visit along the other dimensions
-#    (:class:`~components.envs.TileCoderGroups`, S&B §9.5.4). One tiling of all five dimensions splits
+#    (:class:`~components.modules.TileCoderGroups`, S&B §9.5.4). One tiling of all five dimensions splits
 #    the experience over 472 392 tiles instead.
 # 4. **Put the resolution where the task is.** Balancing keeps the pole within a few degrees of upright;
 #    ranges measured on random episodes (where the pole falls and swings) spend most tiles on states a

@@ -52,7 +52,7 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule
 from components.objectives import DeepQLoss
-from components.runtime.evaluation import evaluate_policy
+from components.loops.evaluation import evaluate_policy
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small matrices: one thread is faster here than two (the dqn recipe's --threads)

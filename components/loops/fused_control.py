@@ -1,6 +1,6 @@
 """One-step tabular TD control on a finite MDP, many runs at once, as one compiled step.
 
-The same algorithm as :func:`~components.runtime.online.run_online_control` with a
+The same algorithm as :func:`~components.loops.online.run_online_control` with a
 :class:`~components.modules.QTable`, an :class:`~components.modules.EpsilonGreedyActor` (constant ε) and
 a one-step :class:`~components.objectives.TDControlLoss` (Sutton & Barto, 2nd ed., §6.4-6.6)::
 
@@ -36,8 +36,8 @@ from components.functional.sampling import sample_from_cdf, spawn_seeds
 from components.functional.td import _bootstrap_values
 from components.modules.epsilon_greedy import _epsilon_greedy_formula
 from components.objectives.td_control import TD_CONTROL_TARGETS
-from components.runtime.episodes import EpisodeStats
-from components.runtime.threads import single_thread
+from components.loops.episodes import EpisodeStats
+from components.loops.threads import single_thread
 
 __all__ = ["FusedTabularControl"]
 
@@ -203,8 +203,8 @@ class FusedTabularControl:
         """Learn until every run has finished ``episodes`` episodes (or about ``max_steps`` batched steps:
         the cap is checked every ``steps_per_call`` steps).
 
-        Returns the :class:`~components.runtime.episodes.EpisodeStats` of the runs (returns, lengths,
-        finished, steps), as :func:`~components.runtime.online.run_online_control` does. ``progress``: an
+        Returns the :class:`~components.loops.episodes.EpisodeStats` of the runs (returns, lengths,
+        finished, steps), as :func:`~components.loops.online.run_online_control` does. ``progress``: an
         optional tqdm-like bar, advanced by the episodes of the slowest run. Each call of ``run`` starts
         fresh episodes from the current tables.
         """

@@ -5,7 +5,7 @@ episode and every frame comes from :meth:`components.envs.DMControl.render` (MuJ
 ``MUJOCO_GL=egl``, no screen needed). The GIF is written with Pillow (a dependency of matplotlib), so no
 video codec or download is needed; it is written to a temporary file first and then renamed, so an
 interrupted run never leaves a half-written video. A GIF written into a run folder whose run has a
-tracker (``--logger tensorboard`` / ``wandb``, :mod:`components.runtime.loggers`) is sent to it too.
+tracker (``--logger tensorboard`` / ``wandb``, :mod:`components.io.loggers`) is sent to it too.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def record_episode(env, policy, path, *, max_steps: int = 1000, every: int = 2, 
         every: keep every ``every``-th frame (2: 1000 steps give a 40 s clip at 25 fps).
         size: ``(height, width)`` of the frames.
         fps: frames per second of the GIF.
-        logger: a :class:`~components.runtime.loggers.RunLogger` to send the video to (under the file's
+        logger: a :class:`~components.io.loggers.RunLogger` to send the video to (under the file's
             stem, e.g. ``greedy_policy``). Default: the open run logger whose run folder holds ``path``
             (a run's own ``run.logger``), if any.
 

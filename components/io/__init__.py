@@ -1,15 +1,16 @@
-"""What every recipe shares: config -> CLI, run folder, metrics, loggers, plots, checkpoints, the loops, collectors.
+"""What a run reads and writes: its configuration and command line, run folder, metrics, loggers, plots,
+video, reports and checkpoints.
 
 A recipe's ``main`` reads, top to bottom::
 
     def main(argv=None) -> dict:
         config = parse_config(Config, argv)
-        generator = seed_everything(config.seed)
+        generator = seed_everything(config.seed)                  # components.loops
         with RunDir.create("my_recipe", config) as run:
             bar = run.progress(total=config.episodes, desc="episodes")
             for episode in range(config.episodes):
                 ...
-                check_finite(episode, loss=loss)
+                check_finite(episode, loss=loss)                   # components.checks
                 run.log(episode=episode, ret=episode_return)
                 bar.update()
             run.save_figure(plot_curves(None, {"return": returns}, "episode", "return"), "returns")
@@ -17,30 +18,27 @@ A recipe's ``main`` reads, top to bottom::
 
 Modules:
 
-* :mod:`.config` -- :class:`BaseConfig` (``--task --seed --out --progress``), :func:`parse_config`.
-* :mod:`.seeding` -- :func:`seed_everything`.
+* :mod:`.config` -- :class:`BaseConfig` (``--task --seed --out --progress --preset``), :class:`Preset`,
+  :func:`parse_config`.
 * :mod:`.rundir` -- :class:`RunDir` (``config.json``, ``metrics.csv``, ``summary.json``, figures),
   :class:`Timer`, :func:`to_jsonable`.
+* :mod:`.loggers` -- ``--logger tensorboard|wandb``: :class:`RunLogger` (TorchRL's loggers fed by the run).
 * :mod:`.plots` -- :func:`plot_curves` (mean ± standard error over runs), :func:`use_agg_backend`.
-* :mod:`.tables` -- :func:`format_table`.
-* :mod:`.checks` -- :func:`check_finite`, :class:`NonFiniteError`.
-* :mod:`.loggers` -- ``--logger tensorboard|wandb``: :class:`RunLogger` (TorchRL's loggers fed by the run),
-  :func:`check_loggers`.
+* :mod:`.video` -- :func:`record_episode` (``--video``).
+* :mod:`.reporting` -- what the tabular recipes print and draw about a learned solution.
+* :mod:`.checkpoint` -- :func:`save_training` / :func:`load_training` (``--resume``).
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
 from components._import_guard import check_import_order
 
-check_import_order("components.runtime")
+check_import_order("components.io")
 
-from .checks import NonFiniteError, check_finite
 from .config import (BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, check_counts, parse_config,
                      preset_argv, presets_of)
 from .loggers import LOGGERS, RunLogger, check_loggers
-from .plots import plot_curves, standard_error, use_agg_backend
+from .plots import plot_curves, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
-from .seeding import seed_everything
-from .tables import format_table
 
 __all__ = [
     "BaseConfig",
@@ -49,7 +47,6 @@ __all__ = [
     "PlanningConfig",
     "Preset",
     "TabularTaskConfig",
-    "NonFiniteError",
     "RunLogger",
     "RUNS_ROOT",
     "RunDir",
@@ -57,15 +54,10 @@ __all__ = [
     "RunTerminated",
     "Timer",
     "check_counts",
-    "check_finite",
     "check_loggers",
-    "format_table",
     "parse_config",
     "preset_argv",
     "presets_of",
     "plot_curves",
-    "seed_everything",
-    "standard_error",
-    "to_jsonable",
     "use_agg_backend",
 ]

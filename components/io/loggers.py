@@ -1,7 +1,7 @@
 """Experiment tracking: a run's metrics, config and videos sent to TensorBoard or Weights & Biases too.
 
-``--logger`` (a field of :class:`~components.runtime.config.BaseConfig`) names where a run reports
-besides ``metrics.csv``, which :class:`~components.runtime.rundir.RunDir` always writes:
+``--logger`` (a field of :class:`~components.io.config.BaseConfig`) names where a run reports
+besides ``metrics.csv``, which :class:`~components.io.rundir.RunDir` always writes:
 
 * ``csv`` (the default): ``metrics.csv`` only, nothing else;
 * ``tensorboard``: TorchRL's :class:`~torchrl.record.loggers.TensorboardLogger`, event files in
@@ -17,11 +17,11 @@ Several at once: ``--logger tensorboard wandb``. What each tracker receives:
   ``iteration``), else the row's index in metrics.csv (0, 1, 2, ...);
 * **hyperparameters** -- the config, as ``config.json`` holds it (lists and ``None`` as JSON text), logged
   when the run starts;
-* **videos** -- each GIF :func:`~components.runtime.video.record_episode` writes, at the last step logged.
+* **videos** -- each GIF :func:`~components.io.video.record_episode` writes, at the last step logged.
 
 TensorBoard and W&B are optional: ``pip install -e ".[tracking]"``. :func:`check_loggers` refuses a
 name that is not a tracker and a tracker whose package is missing, with one line naming the flag and
-the extra; :func:`~components.runtime.config.parse_config` and :meth:`RunDir.create` call it, so a
+the extra; :func:`~components.io.config.parse_config` and :meth:`RunDir.create` call it, so a
 run never starts without its tracker.
 """
 
@@ -107,7 +107,7 @@ def row_step(row: dict, index: int) -> int:
 
 
 class RunLogger:
-    """The TorchRL loggers of one run, fed by :class:`~components.runtime.rundir.RunDir`.
+    """The TorchRL loggers of one run, fed by :class:`~components.io.rundir.RunDir`.
 
     Build it with :func:`open_run_logger`. :meth:`log_row` receives every metrics.csv row,
     :meth:`log_gif` every video, :meth:`close` flushes and closes the loggers (RunDir calls it when the
@@ -206,7 +206,7 @@ def open_run_logger(path, recipe: str, config) -> RunLogger | None:
 def logger_for(file) -> RunLogger | None:
     """The open :class:`RunLogger` whose run folder holds ``file`` (the innermost one), or None.
 
-    :func:`~components.runtime.video.record_episode` uses it to send a video written into a run folder
+    :func:`~components.io.video.record_episode` uses it to send a video written into a run folder
     to that run's trackers, without the recipe passing the logger along.
     """
     file = pathlib.Path(file).resolve()

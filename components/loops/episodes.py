@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from components.runtime.plots import standard_error
+from components.functional.statistics import standard_error
 
 __all__ = ["EpisodeCurveLog", "EpisodeStats", "final_returns", "FINAL_WINDOW"]
 

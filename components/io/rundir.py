@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checks import NonFiniteError
+from components.checks import NonFiniteError
 from .loggers import check_loggers, open_run_logger
 from .plots import use_agg_backend
 
@@ -304,7 +304,7 @@ class RunDir:
 
         In the main thread, also installs the SIGTERM handler (see the module docstring) until
         :meth:`close`. Selects matplotlib's non-interactive "Agg" backend if no backend was chosen
-        yet (see :func:`components.runtime.plots.use_agg_backend`).
+        yet (see :func:`components.io.plots.use_agg_backend`).
 
         Raises:
             RunFolderError: ``--out`` is empty or ``.``, or the folder cannot be created (naming
@@ -357,7 +357,7 @@ class RunDir:
         * any other exception: status ``"failed"``.
 
         After an exception, the functions given to :meth:`keep` save the partial work first (except
-        after a :class:`~components.runtime.NonFiniteError`: what they would save holds the NaN, and the
+        after a :class:`~components.checks.NonFiniteError`: what they would save holds the NaN, and the
         last good checkpoint must stay), and ``error`` holds ``"TypeName: message"``.
         """
         try:
@@ -460,7 +460,7 @@ class RunDir:
         a dict of results to merge into :attr:`results`. It is called
 
         * once when the run ends with an exception (Ctrl-C, SIGTERM, an error other than
-          :class:`~components.runtime.NonFiniteError`), before summary.json,
+          :class:`~components.checks.NonFiniteError`), before summary.json,
         * from :meth:`record_progress` when ``every_s`` seconds have passed since its last call
           (``None``: only on an early stop).
 

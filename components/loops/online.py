@@ -37,9 +37,9 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
 from components.data.window import NStepWindow
-from components.runtime.checks import check_finite
-from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
-from components.runtime.threads import single_thread
+from components.checks import check_finite
+from components.loops.episodes import EpisodeCurveLog, EpisodeStats
+from components.loops.threads import single_thread
 
 __all__ = ["OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
 
@@ -94,11 +94,11 @@ CHECKPOINT_EVERY_S = 60.0
 
 
 class OnlineProgress:
-    """Follows :func:`run_online_control` in a :class:`~components.runtime.RunDir`, so that a stopped run keeps its work.
+    """Follows :func:`run_online_control` in a :class:`~components.io.RunDir`, so that a stopped run keeps its work.
 
     Pass it as ``on_episode_end``; it is then called after every step in which an episode ended, and
 
-    * writes the learning curve as it goes (an :class:`~components.runtime.episodes.EpisodeCurveLog`:
+    * writes the learning curve as it goes (an :class:`~components.loops.episodes.EpisodeCurveLog`:
       one metrics.csv row per episode index, once every run has finished it; ``curve=False`` skips it),
     * records ``env_steps`` and ``episodes`` so far with :meth:`RunDir.record_progress`,
     * once :meth:`watch` has named the modules to keep, saves them (their ``state_dict``) and the episode
@@ -194,7 +194,7 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
             ended, e.g. an :class:`OnlineProgress` that writes the curve and checkpoints as the run goes.
 
     Returns:
-        the :class:`~components.runtime.episodes.EpisodeStats` of all runs.
+        the :class:`~components.loops.episodes.EpisodeStats` of all runs.
     """
     n_runs = env.batch_size[0]
     policy = TensorDictSequential(value_network, actor)

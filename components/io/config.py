@@ -170,7 +170,7 @@ class FiniteTaskConfig(BaseConfig):
 @dataclasses.dataclass
 class TabularTaskConfig(FiniteTaskConfig):
     """Fields of tabular learning recipes, which also run on continuous tasks through discretization
-    (:func:`components.runtime.approximation.make_tabular_env`)."""
+    (:func:`components.envs.make_tabular_env`)."""
 
     state_bins: int = 6
     """Continuous tasks only: uniform cells per observation dimension (cartpole's 5 dimensions at 6: 7776 states)."""

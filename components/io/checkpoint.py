@@ -55,9 +55,9 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
 from components.data.replay import load_replay, read_replay_meta, save_replay
-from components.runtime.collection import sync_weights
-from components.runtime.rundir import json_text, to_jsonable
-from components.runtime.seeding import global_random_states, restore_global_random_states
+from components.loops.collection import sync_weights
+from components.io.rundir import json_text, to_jsonable
+from components.loops.seeding import global_random_states, restore_global_random_states
 
 __all__ = ["save_training", "open_checkpoint", "Checkpoint", "load_training", "check_same_experiment", "experiment_differences",
            "saved_config", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
@@ -98,7 +98,7 @@ def _tensors_to_numpy_state(state: dict) -> tuple:
 
 
 def random_states_to_tensors(states: dict) -> dict:
-    """What :func:`~components.runtime.seeding.global_random_states` returns, as plain data and tensors.
+    """What :func:`~components.loops.seeding.global_random_states` returns, as plain data and tensors.
 
     Python's state is a tuple of 625 ints and NumPy's holds an array: neither loads with
     ``torch.load(weights_only=True)`` as it is. Undo with :func:`tensors_to_random_states`.
@@ -156,7 +156,7 @@ def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector
     """Write the run's whole training state into ``run.path / "checkpoint"`` as one unit (see the module).
 
     Args:
-        run: the :class:`~components.runtime.RunDir`.
+        run: the :class:`~components.io.RunDir`.
         state: the loop's own counters and histories: plain data (numbers, strings, lists, dicts, tensors).
             Its ``agent_steps`` and ``metrics_rows`` (if present) go into the manifest too.
         loss: the loss module (online and target parameters).

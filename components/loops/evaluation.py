@@ -13,8 +13,8 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from components.checks import check_count
-from components.runtime.online import reset_finished
-from components.runtime.threads import single_thread
+from components.loops.online import reset_finished
+from components.loops.threads import single_thread
 
 __all__ = ["evaluate_policy"]
 

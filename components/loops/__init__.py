@@ -1,0 +1,45 @@
+"""The loops that run an agent: online TD control, the fused tabular engine, evaluation, collection.
+
+Every loop takes its parts (env, value network, actor, loss, optimizer) as arguments and returns what it
+measured; none writes files: progress and metrics go to the objects the caller passes in (a run folder of
+:mod:`components.io`, a progress bar, or nothing).
+
+* :mod:`.online` -- :func:`run_online_control`: SARSA, Expected SARSA, Q-learning (n-step) and SARSA(λ)
+  step by step on batched envs, with :class:`OnlineProgress` feeding a run folder.
+* :mod:`.fused_control` -- :class:`FusedTabularControl`: one-step tabular TD control on a finite MDP,
+  many runs at once, as one compiled step.
+* :mod:`.evaluation` -- :func:`evaluate_policy`: greedy returns of complete episodes.
+* :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
+* :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
+* :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`.
+"""
+
+# Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
+from components._import_guard import check_import_order
+
+check_import_order("components.loops")
+
+from .episodes import FINAL_WINDOW, EpisodeCurveLog, EpisodeStats, final_returns
+from .evaluation import evaluate_policy
+from .fused_control import FusedTabularControl
+from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_finished, run_online_control
+from .seeding import global_random_states, restore_global_random_states, seed_everything
+from .threads import single_thread
+
+__all__ = [
+    "EpisodeCurveLog",
+    "EpisodeStats",
+    "FINAL_WINDOW",
+    "final_returns",
+    "evaluate_policy",
+    "FusedTabularControl",
+    "OnlineProgress",
+    "ProgressSignal",
+    "last_episode_return",
+    "reset_finished",
+    "run_online_control",
+    "global_random_states",
+    "restore_global_random_states",
+    "seed_everything",
+    "single_thread",
+]
