@@ -1,7 +1,7 @@
 """Agent-steps per second of batched tabular Q-learning vs a tight plain-Python loop, same process.
 
 The kit runs every independent run as one batch (``make_env(task, batch_size=[runs])``, a
-``QTable`` with ``batch_shape=[runs]`` and ``sparse_grad=True``, ``TDControlLoss`` and
+``QTable`` with ``batch_shape=[runs]`` and ``sparse_grad=True``, ``ActionValueLoss`` and
 ``run_online_control``). The baseline is
 the lecture's Q-learning box written as plainly and tightly as Python allows: lists for Q, the
 model's deterministic next-state table, ``random.random()``; it runs the same number of runs one after
@@ -30,7 +30,7 @@ import torch
 
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable
-from components.objectives import TDControlLoss
+from components.objectives import ActionValueLoss
 from components.runtime.online import run_online_control
 from components.runtime.fused_control import FusedTabularControl
 
@@ -48,7 +48,7 @@ def kit_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon: f
     env = make_env(task, batch_size=[runs], seed=seed)
     q_table = QTable(env.n_states, env.n_actions, batch_shape=[runs], sparse_grad=True)
     actor = EpsilonGreedyActor(env.n_actions, epsilon, batch_shape=[runs], generator=torch.Generator().manual_seed(seed))
-    loss = TDControlLoss(q_table, target="q_learning", gamma=env.gamma)
+    loss = ActionValueLoss(q_table, bootstrap="q_learning", gamma=env.gamma)
     optimizer = torch.optim.SGD(q_table.parameters(), lr=alpha)
     start = time.perf_counter()
     stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=episodes)

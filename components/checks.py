@@ -16,6 +16,8 @@ import os
 
 __all__ = [
     "check_unit_interval",
+    "check_discount",
+    "check_choice",
     "check_non_negative",
     "check_positive",
     "check_finite_number",
@@ -48,6 +50,18 @@ def check_unit_interval(value, name: str) -> float:
     if not 0.0 <= number <= 1.0:  # also rejects NaN
         raise ValueError(f"{name} must lie in [0, 1], got {number}")
     return number
+
+
+def check_discount(gamma, name: str = "gamma") -> float:
+    """``gamma`` as a float after checking that it is a discount factor γ in [0, 1] (Sutton & Barto, 2nd ed., §3.3)."""
+    return check_unit_interval(gamma, name)
+
+
+def check_choice(value, name: str, allowed) -> str:
+    """``value`` after checking that it is one of the strings ``allowed`` (a bootstrap, a correction, a reduction)."""
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+    return value
 
 
 def check_non_negative(value, name: str) -> float:

@@ -57,7 +57,7 @@ from components.envs import make_env, task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
-from components.objectives import OFF_POLICY_CORRECTIONS, DeepQLoss
+from components.objectives import CORRECTIONS, DeepQLoss
 from components.runtime import BaseConfig, Preset, RunDir, RunTerminated, check_counts, check_finite, parse_config, plot_curves, seed_everything
 from components.runtime.approximation import n_actions_of, with_discrete_actions
 from components.runtime.collection import COLLECTORS, flat_batch, make_collector, sync_weights
@@ -223,8 +223,8 @@ class Config(BaseConfig):
         check_counts(("--learning-starts", self.learning_starts), minimum=0)
         if self.head not in ("decoupled", "joint"):
             raise ValueError(f"--head must be decoupled or joint, got {self.head!r}")
-        if self.correction is not None and self.correction not in OFF_POLICY_CORRECTIONS:
-            raise ValueError(f"--correction must be one of {', '.join(OFF_POLICY_CORRECTIONS)} (or unset for n-step "
+        if self.correction is not None and self.correction not in CORRECTIONS:
+            raise ValueError(f"--correction must be one of {', '.join(CORRECTIONS)} (or unset for n-step "
                              f"returns), got {self.correction!r}")
         if self.loss_function not in ("smooth_l1", "l2"):
             raise ValueError(f"--loss-function must be smooth_l1 or l2, got {self.loss_function!r}")
@@ -288,7 +288,7 @@ def build(config: Config, seed: int):
     actor = EpsilonGreedyActor(n_actions, LinearSchedule(config.epsilon_start, config.epsilon_end, decay),
                                generator=generator)
     loss = DeepQLoss(network, gamma=config.gamma, n_steps=1 if config.correction else config.n_steps,
-                     correction=config.correction, lmbda=config.lmbda, double_dqn=config.double,
+                     correction=config.correction, lmbda=config.lmbda, double=config.double,
                      loss_function=config.loss_function)
     return make_agent_env, env, network, TensorDictSequential(network, actor), loss
 
@@ -452,15 +452,15 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
         if config.correction is None and config.n_steps > 1:
             sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
     out = loss(sample)
-    check_finite(step, loss=out["loss"], td_error=out["td_error"])
+    check_finite(step, loss=out["loss_td"], td_error=out["td_error"])
     optimizer.zero_grad()
-    out["loss"].backward()
+    out["loss_td"].backward()
     torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
     optimizer.step()
     target_updater.step()
     if config.prioritized:
         buffer.update_tensordict_priority(sample.reshape(-1))
-    return out["loss"].item()
+    return out["loss_td"].item()
 
 
 def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:

@@ -9,7 +9,7 @@ active feature shares the TD error (S&B §12.7, the book's Figure 12.10 on mount
     e ← γλ e + ∇_w Q(S, A)                         (--trace replacing: the active features' traces = 1)
     w ← w + α δ e
 
-The same TDControlLoss, ε-greedy actor and trace updater as the tabular SARSA(λ), over a LinearQ head
+The same ActionValueLoss, ε-greedy actor and trace updater as the tabular SARSA(λ), over a LinearQ head
 instead of a table (with one-hot features the two give identical numbers); the traces are kept only
 where they are non-zero (SparseTraceUpdater, the same numbers as the dense updater). Actions of
 continuous-action tasks are discretized, bounds included (--action-bins 3: {−1, 0, +1} per dimension).
@@ -40,7 +40,7 @@ from tensordict.nn import TensorDictSequential
 
 from components.envs import make_env, task_kind
 from components.modules import EpsilonGreedyActor
-from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
+from components.objectives import ActionValueLoss, EligibilityTraceUpdater, SparseTraceUpdater, control_trace_step
 from components.runtime import BaseConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import FEATURE_KINDS, TILE_GROUPS, linear_q_network, with_discrete_actions
 from components.runtime.evaluation import evaluate_policy
@@ -243,13 +243,13 @@ def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress |
                                      tiles=config.tiles, groups=config.tile_groups, init=config.init, **ranges)
     actor = EpsilonGreedyActor(n_actions, config.epsilon, [config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
-    loss = TDControlLoss(network, target=config.target, gamma=config.gamma)
+    loss = ActionValueLoss(network, bootstrap=config.target, gamma=config.gamma)
     step_size = config.alpha / (network[0].num_tilings if config.features == "tiles" else 1)  # α / active tiles
     if config.features == "tiles" and config.trace_storage == "sparse":
-        traces = SparseTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size,
+        traces = SparseTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, trace=config.trace, alpha=step_size,
                                     rows_key=head.feature_key)
     else:
-        traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, kind=config.trace, alpha=step_size)
+        traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, trace=config.trace, alpha=step_size)
     if tracker is not None:
         tracker.watch(head=head)
     stats = run_online_control(

@@ -34,12 +34,13 @@ from tensordict.nn import TensorDictSequential
 
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, QTable, TargetPolicy
-from components.objectives import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
+from components import objectives
+from components.objectives import ActionValueLoss
 from components.planning import policy_evaluation, q_value_iteration
 from components.runtime import FiniteTaskConfig, Preset, RunDir, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.tables import format_table
 
-CORRECTIONS = ("one-step", *OFF_POLICY_CORRECTIONS)
+CORRECTIONS = ("one-step", *objectives.CORRECTIONS)
 DIVERGED = 1e6  # |Q| beyond this: the run has diverged (the task's returns are orders of magnitude smaller)
 
 
@@ -123,8 +124,9 @@ def learn(config, correction: str, data, target_policy, q_pi, live, gamma, point
     ``{correction: curve}`` while the curve is filled, for a run that is stopped early."""
     n, S, A = config.runs, q_pi.shape[0], q_pi.shape[1]
     q = QTable(S, A, batch_shape=[n], dtype=torch.float64)
-    kind, lmbda = ("tree_backup", 0.0) if correction == "one-step" else (correction, config.lmbda)
-    loss_module = OffPolicyTDLoss(q, target_policy, correction=kind, gamma=gamma, lmbda=lmbda)
+    trace_correction, lmbda = ("tree_backup", 0.0) if correction == "one-step" else (correction, config.lmbda)
+    loss_module = ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=target_policy,
+                                  correction=trace_correction, gamma=gamma, lmbda=lmbda)
     optimizer = torch.optim.SGD(q.parameters(), lr=config.alpha)
     curve = torch.full((n, len(points)), float("nan"), dtype=torch.float64)
     diverged = torch.zeros(n, dtype=torch.bool)

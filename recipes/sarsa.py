@@ -27,8 +27,8 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from components.envs import make_env, task_kind
-from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
-from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
+from components.modules import EpsilonGreedyActor, QTable, TargetPolicy
+from components.objectives import BOOTSTRAPS, ActionValueLoss
 from components.runtime import Preset, RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import make_tabular_env
 from components.runtime.evaluation import evaluate_policy
@@ -88,8 +88,8 @@ class Config(TabularTaskConfig):
         from components.runtime.config import check_tables_fit
 
         super().__post_init__()
-        if self.target not in TD_CONTROL_TARGETS:
-            raise ValueError(f"--target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {self.target!r}")
+        if self.target not in BOOTSTRAPS:
+            raise ValueError(f"--target must be one of {', '.join(BOOTSTRAPS)}, got {self.target!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.engine == "fused" and (task_kind(self.task) != "finite" or self.n_steps != 1):
@@ -117,8 +117,9 @@ def train(config: Config, *, sparse_grad: bool = True):
     q_table = QTable(env.n_states, env.n_actions, batch_shape=[config.runs], init=config.init, sparse_grad=sparse_grad)
     actor = EpsilonGreedyActor(env.n_actions, config.epsilon, batch_shape=[config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
-    loss = TDControlLoss(q_table, target=config.target, gamma=gamma, n_steps=config.n_steps,
-                         target_policy=lambda q: epsilon_greedy_probabilities(q, actor.epsilon))
+    target_policy = TargetPolicy("epsilon_greedy", epsilon=config.epsilon) if config.target == "expected_sarsa" else None
+    loss = ActionValueLoss(q_table, bootstrap=config.target, gamma=gamma, n_steps=config.n_steps,
+                           target_policy=target_policy)
     optimizer = torch.optim.SGD(q_table.parameters(), lr=config.alpha)
     return env, q_table, actor, loss, optimizer
 
@@ -206,7 +207,7 @@ def report_control(run_dir, config, stats, q_table, label: str, *, env=None, act
     return summary
 
 
-def compare_targets(config: Config, recipe: str, targets=TD_CONTROL_TARGETS) -> dict:
+def compare_targets(config: Config, recipe: str, targets=BOOTSTRAPS) -> dict:
     """Train one batch of runs per target on the same task and seed; one figure with all curves
     (the book's Figure 6.4 comparison on cliff walking)."""
     seed_everything(config.seed)

@@ -8,7 +8,7 @@ Every step credits all recently visited pairs at once, in proportion to their tr
     Watkins's Q(λ) only: e ← 0 when A' is not greedy (the trace of the greedy policy is broken)
 
 Traces are an updater, not a loss (components.objectives.EligibilityTraceUpdater): the TD error
-comes from the same TDControlLoss as SARSA's::
+comes from the same ActionValueLoss as SARSA's::
 
     python -m recipes sarsa_lambda --task windy-gridworld --lmbda 0.9 --alpha 0.1
     python -m recipes sarsa_lambda --target q_learning          # Watkins's Q(λ)
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
     # are dense [runs, S, A] tensors, so a sparse gradient would only be densified again every step.
     env, q_table, actor, loss, _ = train(config, sparse_grad=False)
     gamma = loss.gamma
-    traces = EligibilityTraceUpdater(q_table, gamma=gamma, lmbda=config.lmbda, kind=config.trace, alpha=config.alpha)
+    traces = EligibilityTraceUpdater(q_table, gamma=gamma, lmbda=config.lmbda, trace=config.trace, alpha=config.alpha)
     watkins = config.target == "q_learning"
 
     def apply_traces(batch, output):

@@ -126,7 +126,7 @@ def _q(net, obs, params):
 def test_one_step_joint_targets_equal_torchrls_dqn_loss(double):
     torch.manual_seed(0)
     net = MLPQ(OBS, A, (16, 16))
-    ours = DeepQLoss(net, gamma=0.9, double_dqn=double)
+    ours = DeepQLoss(net, gamma=0.9, double=double)
     torchrl_net = QValueActor(nn.Sequential(net.trunk, net.advantage), in_keys=["observation"], spec=Categorical(A))
     theirs = DQNLoss(torchrl_net, action_space="categorical", double_dqn=double, delay_value=True)
     theirs.make_value_estimator(gamma=0.9)
@@ -150,7 +150,7 @@ def test_n_step_targets_match_a_loop_with_the_target_network():
     torch.manual_seed(1)
     net = MLPQ(OBS, A, (16,))
     gamma, n = 0.9, 3
-    loss = DeepQLoss(net, gamma=gamma, n_steps=n, double_dqn=True)
+    loss = DeepQLoss(net, gamma=gamma, n_steps=n, double=True)
     _perturbed_target(loss)
     batch = _batch(4, 6, seed=2)
     batch["next", "terminated"][0, 2] = batch["next", "done"][0, 2] = True  # termination mid-slice
@@ -180,7 +180,7 @@ def test_decoupled_targets_bootstrap_from_the_mean_of_per_dimension_values():
     torch.manual_seed(3)
     net = DecoupledQ(OBS, D, K, (16,))
     gamma = 0.95
-    loss = DeepQLoss(net, gamma=gamma, double_dqn=True)
+    loss = DeepQLoss(net, gamma=gamma, double=True)
     _perturbed_target(loss)
     batch = _batch(8, 1, decoupled=True, seed=4)
     target = loss.targets(batch)
@@ -198,7 +198,7 @@ def test_retrace_matches_its_definition_and_lambda_zero_is_one_step(decoupled):
     torch.manual_seed(5)
     net = DecoupledQ(OBS, D, K, (16,)) if decoupled else MLPQ(OBS, A, (16,))
     gamma, lmbda, T = 0.9, 0.8, 5
-    loss = DeepQLoss(net, gamma=gamma, correction="retrace", lmbda=lmbda, double_dqn=True)
+    loss = DeepQLoss(net, gamma=gamma, correction="retrace", lmbda=lmbda, double=True)
     _perturbed_target(loss)
     batch = _batch(3, T, decoupled=decoupled, seed=6)
     # make some actions greedy (c > 0) for the online network
@@ -239,7 +239,7 @@ def test_q_lambda_over_greedy_actions_is_the_max_bootstrapped_lambda_return():
     torch.manual_seed(7)
     net = MLPQ(OBS, A, (16,))
     gamma, lmbda, T = 0.9, 0.7, 6
-    loss = DeepQLoss(net, gamma=gamma, correction="q_lambda", lmbda=lmbda, double_dqn=False, delay_value=False)
+    loss = DeepQLoss(net, gamma=gamma, correction="q_lambda", lmbda=lmbda, double=False, delay_value=False)
     batch = _batch(2, T, seed=8)
     batch["next", "observation"][:, :-1] = batch["observation"][:, 1:]  # a real trajectory: s_{t+1} follows s_t
     with torch.no_grad():
@@ -258,7 +258,7 @@ def test_only_online_parameters_get_gradients_and_the_target_moves_only_when_the
     target_before = loss.target_value_network_params.clone()
     online_before = loss.value_network_params.clone()
     out = loss(_batch(8, 3))
-    out["loss"].backward()
+    out["loss_td"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.value_network_params.values(True, True))
     assert all(not p.requires_grad or p.grad is None for p in loss.target_value_network_params.values(True, True))
     optimizer.step()
@@ -284,21 +284,21 @@ def test_priorities_weights_and_masks():
     out = loss(batch)
     torch.testing.assert_close(batch["td_error"], out["td_error"].abs())
     per_step = 0.5 * out["td_error"] ** 2
-    torch.testing.assert_close(out["loss"], per_step.mean())
+    torch.testing.assert_close(out["loss_td"], per_step.mean())
     weighted = batch.clone()
     weighted["priority_weight"] = torch.arange(6.0)[:, None].expand(6, 2)  # importance weights of a prioritized sample
-    torch.testing.assert_close(loss(weighted)["loss"], (per_step * torch.arange(6.0)[:, None]).mean())
+    torch.testing.assert_close(loss(weighted)["loss_td"], (per_step * torch.arange(6.0)[:, None]).mean())
     masked = batch.clone()
     masked["update_mask"] = torch.tensor([[True, False]] * 6)
     out_masked = loss(masked)
-    torch.testing.assert_close(out_masked["loss"], per_step[:, 0].sum() / 6)
+    torch.testing.assert_close(out_masked["loss_td"], per_step[:, 0].sum() / 6)
     assert (out_masked["td_error"][:, 1] == 0).all()
     huber = DeepQLoss(MLPQ(OBS, A, (16,)), gamma=0.9, loss_function="smooth_l1")
     huber.value_network_params.update_(loss.value_network_params)
     huber.target_value_network_params.update_(loss.target_value_network_params)
     delta = out["td_error"]
     expected = torch.where(delta.abs() < 1, 0.5 * delta ** 2, delta.abs() - 0.5).mean()
-    torch.testing.assert_close(huber(batch.clone())["loss"], expected)
+    torch.testing.assert_close(huber(batch.clone())["loss_td"], expected)
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -123,7 +123,7 @@ def test_a_nan_stops_the_run_with_the_step_and_the_key(tmp_path, monkeypatch):
     def poisoned(self, tensordict):
         out = real_forward(self, tensordict)
         if getattr(self, "_calls", 0) == 4:
-            out["loss"] = out["loss"] * float("nan")
+            out["loss_td"] = out["loss_td"] * float("nan")
         self._calls = getattr(self, "_calls", 0) + 1
         return out
 

@@ -8,8 +8,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from components.envs import make_env
-from components.modules import EpsilonGreedyActor, LinearQ, LinearV, QTable, epsilon_greedy_probabilities
-from components.objectives import TDControlLoss
+from components.modules import EpsilonGreedyActor, LinearQ, LinearV, QTable, TargetPolicy
+from components.objectives import ActionValueLoss
 from components.runtime.online import run_online_control
 
 N_RUNS, F, A = 3, 5, 4
@@ -85,8 +85,8 @@ def test_linear_td_control_on_one_hot_features_gives_exactly_the_tabular_numbers
         network, weights = make_value_network(env)
         actor = EpsilonGreedyActor(env.n_actions, 0.1, [runs], generator=torch.Generator().manual_seed(7),
                                    probs_key="action_probs")
-        loss = TDControlLoss(network, target=target, gamma=1.0,
-                             target_policy=lambda q: epsilon_greedy_probabilities(q, 0.1))
+        target_policy = TargetPolicy("epsilon_greedy", epsilon=0.1) if target == "expected_sarsa" else None
+        loss = ActionValueLoss(network, bootstrap=target, gamma=1.0, target_policy=target_policy)
         optimizer = torch.optim.SGD(network.parameters(), lr=alpha)
         stats = run_online_control(env, network, actor, loss, optimizer, episodes=episodes)
         return stats, weights()
@@ -106,9 +106,9 @@ def test_linear_td_control_on_one_hot_features_gives_exactly_the_tabular_numbers
     assert table_q.abs().sum() > 0  # something was learned
 
 
-@pytest.mark.parametrize("kind", ["accumulating", "replacing"])
+@pytest.mark.parametrize("trace", ["accumulating", "replacing"])
 @pytest.mark.parametrize("target", ["sarsa", "q_learning"])
-def test_linear_sarsa_lambda_and_watkins_on_one_hot_features_give_exactly_the_tabular_numbers(kind, target):
+def test_linear_sarsa_lambda_and_watkins_on_one_hot_features_give_exactly_the_tabular_numbers(trace, target):
     from components.objectives import EligibilityTraceUpdater, control_trace_step
 
     runs, episodes = 3, 20
@@ -116,8 +116,8 @@ def test_linear_sarsa_lambda_and_watkins_on_one_hot_features_give_exactly_the_ta
     def learn(network, weights):
         env = make_env("gridworld-4x3", batch_size=[runs], seed=3)
         actor = EpsilonGreedyActor(env.n_actions, 0.1, [runs], generator=torch.Generator().manual_seed(3))
-        loss = TDControlLoss(network, target=target, gamma=1.0)
-        traces = EligibilityTraceUpdater(network, gamma=1.0, lmbda=0.9, kind=kind, alpha=0.2)
+        loss = ActionValueLoss(network, bootstrap=target, gamma=1.0)
+        traces = EligibilityTraceUpdater(network, gamma=1.0, lmbda=0.9, trace=trace, alpha=0.2)
         stats = run_online_control(env, network, actor, loss, None, episodes=episodes, choose_next_first=True,
                                    after_update=lambda batch, output: control_trace_step(
                                        traces, network, batch, output, watkins=target == "q_learning"))

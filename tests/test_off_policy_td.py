@@ -1,4 +1,4 @@
-"""Off-policy learning: the functional targets, the target policy and OffPolicyTDLoss.
+"""Off-policy learning: the functional targets, the target policy and ActionValueLoss's corrected λ-returns.
 
 * ``components/functional/off_policy.py`` against slow Python loops on random trajectories with
   terminations and truncations in the middle (NaN stored where a next state is terminal: it must be
@@ -8,7 +8,7 @@
   a greedy π is Watkins's Q(λ), which is the max-bootstrapped λ-return cut at the first exploratory
   action; and exact expectations over every action sequence of a small chain: importance sampling is
   unbiased, and ``Q^π`` is the fixed point of every correction;
-* the loss: its keys, λ = 0 against TDControlLoss, one SGD step on a QTable against the tabular update
+* the loss: its keys, λ = 0 against the one-step Expected SARSA target, one SGD step on a QTable against the tabular update
   by hand, a linear head and an MLP, batched runs, gradients, masks and errors.
 """
 
@@ -36,7 +36,7 @@ from components.functional import (
 )
 from components.functional.importance import log_importance_ratios
 from components.functional.off_policy import (
-    TRACE_KINDS,
+    CORRECTIONS,
     off_policy_lambda_returns,
     off_policy_n_step_sarsa_returns,
     off_policy_state_lambda_returns,
@@ -45,8 +45,7 @@ from components.functional.off_policy import (
 )
 from components.modules import QTable, epsilon_greedy_probabilities
 from components.modules.target_policy import TargetPolicy
-from components.objectives.off_policy_td import OffPolicyTDLoss
-from components.objectives.td_control import TDControlLoss
+from components.objectives import ActionValueLoss
 
 GAMMAS = [0.0, 0.6, 1.0]
 LAMBDAS = [0.0, 0.5, 1.0]
@@ -297,21 +296,21 @@ def random_policy_pair(shape, seed):
 
 
 @pytest.mark.parametrize("lmbda", LAMBDAS)
-def test_trace_coefficients_of_each_kind_match_their_formulas(lmbda):
+def test_trace_coefficients_of_each_correction_match_their_formulas(lmbda):
     target, behaviour, log_ratios = random_policy_pair((4, 11), seed_of("c", lmbda))
-    for t_prob, b_prob, kind_values in zip(target.view(-1).tolist(), behaviour.view(-1).tolist(),
-                                           zip(*(trace_coefficients(kind, lmbda, target_probs=target,
+    for t_prob, b_prob, correction_values in zip(target.view(-1).tolist(), behaviour.view(-1).tolist(),
+                                           zip(*(trace_coefficients(correction, lmbda, target_probs=target,
                                                                     log_ratios=log_ratios).view(-1).tolist()
-                                                 for kind in TRACE_KINDS))):
+                                                 for correction in CORRECTIONS))):
         rho = t_prob / b_prob
         expected = {"is": lmbda * rho, "tree_backup": lmbda * t_prob, "retrace": lmbda * min(1.0, rho),
                     "q_lambda": lmbda * (1.0 if t_prob > 0 else 0.0)}
-        for kind, value in zip(TRACE_KINDS, kind_values):
-            assert value == pytest.approx(expected[kind], rel=1e-12, abs=1e-15), kind
+        for correction, value in zip(CORRECTIONS, correction_values):
+            assert value == pytest.approx(expected[correction], rel=1e-12, abs=1e-15), correction
     # ratios and log-ratios give the same coefficients
-    for kind in ("is", "retrace"):
-        torch.testing.assert_close(trace_coefficients(kind, lmbda, ratios=log_ratios.exp()),
-                                   trace_coefficients(kind, lmbda, log_ratios=log_ratios))
+    for correction in ("is", "retrace"):
+        torch.testing.assert_close(trace_coefficients(correction, lmbda, ratios=log_ratios.exp()),
+                                   trace_coefficients(correction, lmbda, log_ratios=log_ratios))
 
 
 def test_retrace_coefficients_never_exceed_lambda_and_are_the_smallest_safe_choice():
@@ -336,8 +335,8 @@ def test_on_policy_importance_sampling_and_retrace_traces_are_lambda(lmbda):
     target, _, _ = random_policy_pair((3, 6), 1)
     target = target.clamp_min(0.1)
     log_ratios = log_importance_ratios(target.log(), target.log())  # π = μ
-    for kind in ("is", "retrace"):
-        torch.testing.assert_close(trace_coefficients(kind, lmbda, log_ratios=log_ratios),
+    for correction in ("is", "retrace"):
+        torch.testing.assert_close(trace_coefficients(correction, lmbda, log_ratios=log_ratios),
                                    torch.full_like(target, lmbda))
 
 
@@ -503,8 +502,8 @@ def test_greedy_behaviour_makes_every_correction_the_on_policy_return(gamma, lmb
     log_ratios = log_importance_ratios(pi_taken.log(), torch.zeros_like(pi_taken))  # μ(a|s) = 1
     next_max = next_q.amax(-1)
     on_policy = lambda_returns(d.rewards, next_max, d.terminated, d.done, gamma, lmbda)
-    for kind in TRACE_KINDS:
-        c = trace_coefficients(kind, lmbda, target_probs=pi_taken, log_ratios=log_ratios)
+    for correction in CORRECTIONS:
+        c = trace_coefficients(correction, lmbda, target_probs=pi_taken, log_ratios=log_ratios)
         torch.testing.assert_close(off_policy_lambda_returns(d.rewards, q_taken, next_max, c, d.terminated, d.done,
                                                              gamma), on_policy)
     if lmbda == 1.0:
@@ -573,17 +572,17 @@ def test_importance_sampling_return_is_unbiased_for_the_on_policy_return(lmbda, 
         assert (probability_of(mu, actions) * shifted[:, 0]).sum().item() != pytest.approx(expected_on.item(), rel=1e-6)
 
 
-@pytest.mark.parametrize("kind", TRACE_KINDS)
-def test_q_pi_is_the_fixed_point_of_every_correction(kind):
+@pytest.mark.parametrize("correction", CORRECTIONS)
+def test_q_pi_is_the_fixed_point_of_every_correction(correction):
     """Munos et al. 2016: for any traces c, E_μ[G_t | s_t, a_t] = Q^π(s_t, a_t) when Q = Q^π."""
-    rewards, q, pi, mu = chain(seed_of("fixed-point", kind), deterministic_target=(kind == "q_lambda"))
+    rewards, q, pi, mu = chain(seed_of("fixed-point", correction), deterministic_target=(correction == "q_lambda"))
     gamma, lmbda = 0.8, 0.9
     q_pi = q.clone()  # Q^π of the chain, by backward DP from the bootstrap values at s_T
     for t in reversed(range(CHAIN_T)):
         q_pi[t] = rewards[t] + gamma * (pi[t + 1] * q_pi[t + 1]).sum()
 
     def c_of(t, a):
-        return trace_coefficients(kind, lmbda, target_probs=pi[t, a], ratios=None if kind not in ("is", "retrace")
+        return trace_coefficients(correction, lmbda, target_probs=pi[t, a], ratios=None if correction not in ("is", "retrace")
                                   else pi[t, a] / mu[t, a])
 
     for a0 in (0, 1):
@@ -591,7 +590,7 @@ def test_q_pi_is_the_fixed_point_of_every_correction(kind):
         returns = chain_returns(rewards, q_pi, pi, actions, c_of, gamma, False)
         assert (probability_of(mu, actions) * returns[:, 0]).sum().item() == pytest.approx(q_pi[0, a0].item(), rel=1e-10)
         # with Q ≠ Q^π, tree backup and Retrace are biased for a one-sample target (not the fixed point)
-        if kind in ("tree_backup", "retrace"):
+        if correction in ("tree_backup", "retrace"):
             biased = chain_returns(rewards, q, pi, actions, c_of, gamma, False)
             on = chain_returns(rewards, q, pi, actions, lambda t, a: torch.full(a.shape, lmbda, dtype=torch.float64),
                                gamma, False)
@@ -652,7 +651,7 @@ _F = torch.zeros(2, 3, dtype=torch.bool)
     ("ratios must be finite and >= 0", lambda: off_policy_td_targets(_Z, _Z, _F, -torch.ones(2, 3), 0.9)),
     ("n must be an integer", lambda: off_policy_n_step_sarsa_returns(_Z, _Z, _Z, _F, _F, 0.9, 0)),
     ("next_ratios must be finite", lambda: off_policy_n_step_sarsa_returns(_Z, _Z, _Z + NAN, _F, _F, 0.9, 2)),
-    ("kind must be one of", lambda: trace_coefficients("vtrace", 0.9, ratios=_Z)),
+    ("correction must be one of", lambda: trace_coefficients("vtrace", 0.9, ratios=_Z)),
     ("exactly one of ratios= or log_ratios=", lambda: trace_coefficients("retrace", 0.9)),
     ("exactly one of ratios= or log_ratios=", lambda: trace_coefficients("is", 0.9, ratios=_Z, log_ratios=_Z)),
     ("needs target_probs", lambda: trace_coefficients("tree_backup", 0.9, ratios=_Z)),
@@ -745,9 +744,9 @@ def test_table_target_policy_reads_the_state_and_writes_its_key():
 
 
 @pytest.mark.parametrize("message, make", [
-    ("kind must be one of", lambda: TargetPolicy("boltzmann")),
+    ("family must be one of", lambda: TargetPolicy("boltzmann")),
     ("needs epsilon", lambda: TargetPolicy("epsilon_greedy")),
-    ("temperature applies to kind='softmax' only", lambda: TargetPolicy("greedy", temperature=1.0)),
+    ("temperature applies to family='softmax' only", lambda: TargetPolicy("greedy", temperature=1.0)),
     ("epsilon must", lambda: TargetPolicy("epsilon_greedy", epsilon=1.5)),
     ("temperature must be > 0", lambda: TargetPolicy("softmax", temperature=0.0)),
     ("needs table", lambda: TargetPolicy("table")),
@@ -766,7 +765,7 @@ def test_target_policy_errors_are_clear(message, make):
 
 
 # ---------------------------------------------------------------------------------------------------
-# OffPolicyTDLoss
+# ActionValueLoss with a correction
 # ---------------------------------------------------------------------------------------------------
 
 LOSS_S, LOSS_A = 4, 3
@@ -865,7 +864,7 @@ def test_one_sgd_step_on_a_q_table_is_the_offline_lambda_return_update(correctio
     td = loss_trajectory(seed=seed_of("sgd", correction, lmbda))
     q_table = random_q_table()
     before = q_table.values.clone()
-    loss = OffPolicyTDLoss(q_table, TargetPolicy("epsilon_greedy", epsilon=0.2), correction=correction,
+    loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("epsilon_greedy", epsilon=0.2), correction=correction,
                            gamma=0.9, lmbda=lmbda)
     sgd_step(q_table, loss, td, alpha=0.3)
     expected = hand_updated_table(before, td, correction, 0.2, 0.9, lmbda, 0.3)
@@ -878,7 +877,7 @@ def test_one_sgd_step_of_watkins_q_lambda_with_an_update_mask():
     before = q_table.values.clone()
     mask = torch.rand(2, 10, generator=torch.Generator().manual_seed(0)) < 0.6
     td["update_mask"] = mask
-    loss = OffPolicyTDLoss(q_table, TargetPolicy("greedy"), correction="q_lambda", gamma=0.95, lmbda=0.7)
+    loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="q_lambda", gamma=0.95, lmbda=0.7)
     out = sgd_step(q_table, loss, td, alpha=0.5)
     expected = hand_updated_table(before, td, "q_lambda", 0.0, 0.95, 0.7, 0.5, mask=mask.tolist())
     torch.testing.assert_close(q_table.values, expected, rtol=1e-5, atol=1e-5)
@@ -886,7 +885,7 @@ def test_one_sgd_step_of_watkins_q_lambda_with_an_update_mask():
 
 
 @pytest.mark.parametrize("correction, policy", [
-    (correction, policy) for correction in TRACE_KINDS for policy in ("greedy", "epsilon_greedy", "softmax")
+    (correction, policy) for correction in CORRECTIONS for policy in ("greedy", "epsilon_greedy", "softmax")
     if correction != "q_lambda" or policy == "greedy"  # Watkins's Q(λ) needs a deterministic target policy
 ])
 def test_lambda_zero_is_td_control_expected_sarsa(correction, policy):
@@ -894,29 +893,28 @@ def test_lambda_zero_is_td_control_expected_sarsa(correction, policy):
                      "softmax": TargetPolicy("softmax", temperature=0.7)}[policy]
     td = loss_trajectory(seed=seed_of("lambda0", correction, policy))
     q_table = random_q_table(seed=2)
-    out = OffPolicyTDLoss(q_table, target_policy, correction=correction, gamma=0.8, lmbda=0.0)(td.clone())
-    reference = TDControlLoss(q_table, target="expected_sarsa", gamma=0.8,
-                              target_policy=target_policy.probabilities)(td.clone())
+    out = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=target_policy, correction=correction, gamma=0.8, lmbda=0.0)(td.clone())
+    reference = ActionValueLoss(q_table, bootstrap="expected_sarsa", gamma=0.8, target_policy=target_policy)(td.clone())
     torch.testing.assert_close(out["td_error"], reference["td_error"])
     torch.testing.assert_close(out["loss_td"], reference["loss_td"])
     if policy == "greedy":
-        q_learning = TDControlLoss(q_table, target="q_learning", gamma=0.8)(td.clone())
+        q_learning = ActionValueLoss(q_table, bootstrap="q_learning", gamma=0.8)(td.clone())
         torch.testing.assert_close(out["loss_td"], q_learning["loss_td"])
 
 
 def test_loss_contract_keys_shapes_and_reduction():
     td = loss_trajectory()
     q_table = random_q_table()
-    loss = OffPolicyTDLoss(q_table, TargetPolicy("greedy"), gamma=0.9, lmbda=0.9)
+    loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace", gamma=0.9, lmbda=0.9)
     out = loss(td)
     assert set(out.keys()) == {"loss_td", "td_error"}
     assert out["loss_td"].shape == () and out["td_error"].shape == (2, 8)
     assert out["loss_td"].requires_grad and not out["td_error"].requires_grad
     torch.testing.assert_close(td["td_error"], out["td_error"].abs())  # priority written into the input
     torch.testing.assert_close(out["loss_td"], 0.5 * out["td_error"].pow(2).sum())
-    mean = OffPolicyTDLoss(q_table, TargetPolicy("greedy"), gamma=0.9, lmbda=0.9, reduction="mean")(td.clone())
+    mean = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace", gamma=0.9, lmbda=0.9, reduction="mean")(td.clone())
     torch.testing.assert_close(mean["loss_td"], out["loss_td"] / 16)
-    returns = loss.returns(td)
+    returns = loss.targets(td)
     torch.testing.assert_close(out["td_error"], returns - q_table(td.clone())["action_value"].gather(
         -1, td["action"].unsqueeze(-1)).squeeze(-1).detach())
     loss.set_keys(priority="priority")
@@ -928,7 +926,7 @@ def test_gradients_reach_only_the_updated_entries_and_targets_are_detached():
     td = loss_trajectory(T=10, seed=3)
     td["update_mask"] = torch.tensor([[True, False] * 5, [False, True] * 5])
     q_table = random_q_table(seed=4)
-    out = OffPolicyTDLoss(q_table, TargetPolicy("epsilon_greedy", epsilon=0.1), correction="retrace",
+    out = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("epsilon_greedy", epsilon=0.1), correction="retrace",
                           gamma=0.9, lmbda=1.0)(td)
     out["loss_td"].backward()
     grad = q_table.table.grad
@@ -944,15 +942,15 @@ def test_batched_runs_are_independent():
     td = loss_trajectory(n_runs=3, seed=8)
     q_table = QTable(LOSS_S, LOSS_A, batch_shape=[3], init=torch.randn(3, LOSS_S, LOSS_A))
     policy = TargetPolicy("softmax", temperature=0.5)
-    batched = OffPolicyTDLoss(q_table, policy, correction="is", gamma=0.9, lmbda=0.6)(td.clone())
+    batched = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=policy, correction="is", gamma=0.9, lmbda=0.6)(td.clone())
     for run in range(3):
         single = QTable(LOSS_S, LOSS_A, batch_shape=[1], init=q_table.values[run:run + 1])
-        alone = OffPolicyTDLoss(single, policy, correction="is", gamma=0.9, lmbda=0.6)(td[run:run + 1].clone())
+        alone = ActionValueLoss(single, bootstrap="expected_sarsa", target_policy=policy, correction="is", gamma=0.9, lmbda=0.6)(td[run:run + 1].clone())
         torch.testing.assert_close(batched["td_error"][run:run + 1], alone["td_error"])
     # changing run 2's rewards changes nothing in runs 0 and 1
     other = td.clone()
     other["next", "reward"][2] += 10
-    changed = OffPolicyTDLoss(q_table, policy, correction="is", gamma=0.9, lmbda=0.6)(other)
+    changed = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=policy, correction="is", gamma=0.9, lmbda=0.6)(other)
     torch.testing.assert_close(changed["td_error"][:2], batched["td_error"][:2])
     assert not torch.allclose(changed["td_error"][2], batched["td_error"][2])
 
@@ -964,7 +962,7 @@ def one_hot_inputs(td):
     return features
 
 
-@pytest.mark.parametrize("correction", TRACE_KINDS)
+@pytest.mark.parametrize("correction", CORRECTIONS)
 def test_a_linear_head_on_one_hot_features_is_the_table(correction):
     """Same loss, same update, for a linear head on one-hot features (S&B §9.3: tables are linear)."""
     td = loss_trajectory(seed=seed_of("linear", correction))
@@ -974,9 +972,9 @@ def test_a_linear_head_on_one_hot_features_is_the_table(correction):
         linear.weight.copy_(table.values.T)
     head = TensorDictModule(linear, in_keys=["observation"], out_keys=["action_value"])
     policy = TargetPolicy("greedy")
-    tabular_out = sgd_step(table, OffPolicyTDLoss(table, policy, correction=correction, gamma=0.9, lmbda=0.8),
+    tabular_out = sgd_step(table, ActionValueLoss(table, bootstrap="expected_sarsa", target_policy=policy, correction=correction, gamma=0.9, lmbda=0.8),
                            td.clone(), 0.4)
-    linear_out = sgd_step(head, OffPolicyTDLoss(head, policy, correction=correction, gamma=0.9, lmbda=0.8),
+    linear_out = sgd_step(head, ActionValueLoss(head, bootstrap="expected_sarsa", target_policy=policy, correction=correction, gamma=0.9, lmbda=0.8),
                           one_hot_inputs(td), 0.4)
     torch.testing.assert_close(linear_out["loss_td"], tabular_out["loss_td"])
     torch.testing.assert_close(linear_out["td_error"], tabular_out["td_error"])
@@ -989,7 +987,7 @@ def test_an_mlp_value_network_gets_the_semi_gradient_of_the_same_targets():
     mlp = nn.Sequential(nn.Linear(LOSS_S, 16), nn.Tanh(), nn.Linear(16, LOSS_A))
     network = TensorDictModule(mlp, in_keys=["observation"], out_keys=["action_value"])
     policy = TargetPolicy("epsilon_greedy", epsilon=0.2)
-    loss = OffPolicyTDLoss(network, policy, correction="retrace", gamma=0.9, lmbda=0.9)
+    loss = ActionValueLoss(network, bootstrap="expected_sarsa", target_policy=policy, correction="retrace", gamma=0.9, lmbda=0.9)
     out = loss(td.clone())
     out["loss_td"].backward()
     grads = [p.grad.clone() for p in mlp.parameters()]
@@ -1019,7 +1017,7 @@ def test_on_policy_data_makes_importance_sampling_and_retrace_agree():
     q_table = random_q_table(seed=13)
     policy = TargetPolicy("epsilon_greedy", epsilon=0.4)
     td["action_log_prob"] = policy.log_prob(td["action"], q_table(td.clone())["action_value"].detach())
-    outs = {c: OffPolicyTDLoss(q_table, policy, correction=c, gamma=0.9, lmbda=0.7)(td.clone())["td_error"]
+    outs = {c: ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=policy, correction=c, gamma=0.9, lmbda=0.7)(td.clone())["td_error"]
             for c in ("is", "retrace", "tree_backup")}
     torch.testing.assert_close(outs["is"], outs["retrace"])
     assert not torch.allclose(outs["is"], outs["tree_backup"])  # tree backup cuts traces even on-policy
@@ -1035,15 +1033,15 @@ def test_greedy_behaviour_makes_every_correction_sarsa_lambda():
     next_q = q_table(td["next"].clone())["action_value"].detach()
     on_policy = lambda_returns(td["next", "reward"].squeeze(-1), next_q.amax(-1), td["next", "terminated"].squeeze(-1),
                                td["next", "done"].squeeze(-1), 0.9, 0.8)
-    for correction in TRACE_KINDS:
-        loss = OffPolicyTDLoss(q_table, TargetPolicy("greedy"), correction=correction, gamma=0.9, lmbda=0.8)
-        torch.testing.assert_close(loss.returns(td.clone()), on_policy)
+    for correction in CORRECTIONS:
+        loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction=correction, gamma=0.9, lmbda=0.8)
+        torch.testing.assert_close(loss.targets(td.clone()), on_policy)
 
 
 def test_tree_backup_with_greedy_target_equals_watkins_in_the_loss():
     td = loss_trajectory(seed=16, T=12)
     q_table = random_q_table(seed=17)
-    outs = [OffPolicyTDLoss(q_table, TargetPolicy("greedy"), correction=c, gamma=0.9, lmbda=0.9)(td.clone())
+    outs = [ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction=c, gamma=0.9, lmbda=0.9)(td.clone())
             for c in ("tree_backup", "q_lambda")]
     torch.testing.assert_close(outs[0]["td_error"], outs[1]["td_error"])
 
@@ -1052,7 +1050,7 @@ def test_a_table_target_policy_evaluates_a_fixed_policy():
     td = loss_trajectory(seed=18)
     q_table = random_q_table(seed=19)
     table = torch.softmax(torch.randn(LOSS_S, LOSS_A), -1)
-    loss = OffPolicyTDLoss(q_table, TargetPolicy("table", table=table), correction="retrace", gamma=0.9, lmbda=0.0)
+    loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("table", table=table), correction="retrace", gamma=0.9, lmbda=0.0)
     out = loss(td.clone())
     next_q = q_table(td["next"].clone())["action_value"].detach()
     expected = expected_sarsa_targets(td["next", "reward"].squeeze(-1), next_q, table[td["next", "observation"]],
@@ -1065,25 +1063,25 @@ def test_behaviour_probability_zero_is_reported_through_the_loss():
     td = loss_trajectory(seed=20, mu_zero_at=(1, 3))
     q_table = random_q_table()
     for correction in ("is", "retrace"):
-        loss = OffPolicyTDLoss(q_table, TargetPolicy("epsilon_greedy", epsilon=0.1), correction=correction, lmbda=0.9)
+        loss = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("epsilon_greedy", epsilon=0.1), correction=correction, lmbda=0.9)
         with pytest.raises(ValueError, match=r"behaviour probability 0.*\[1, 3\].*coverage"):
             loss(td.clone())
     # tree backup and Q(λ) never divide by μ: they need no action_log_prob at all
     del td["action_log_prob"]
-    out = OffPolicyTDLoss(q_table, TargetPolicy("epsilon_greedy", epsilon=0.1), correction="tree_backup")(td.clone())
+    out = ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("epsilon_greedy", epsilon=0.1), correction="tree_backup")(td.clone())
     assert torch.isfinite(out["loss_td"])
     with pytest.raises(KeyError, match="action_log_prob"):
-        OffPolicyTDLoss(q_table, TargetPolicy("greedy"), correction="retrace")(td.clone())
+        ActionValueLoss(q_table, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace")(td.clone())
 
 
 @pytest.mark.parametrize("message, make", [
-    ("correction must be one of", lambda q: OffPolicyTDLoss(q, TargetPolicy("greedy"), correction="vtrace")),
-    ("gamma", lambda q: OffPolicyTDLoss(q, TargetPolicy("greedy"), gamma=1.1)),
-    ("lmbda", lambda q: OffPolicyTDLoss(q, TargetPolicy("greedy"), lmbda=-0.5)),
-    ("reduction", lambda q: OffPolicyTDLoss(q, TargetPolicy("greedy"), reduction="max")),
-    ("deterministic target policy", lambda q: OffPolicyTDLoss(q, TargetPolicy("epsilon_greedy", epsilon=0.1),
+    ("correction must be one of", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="vtrace")),
+    ("gamma", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace", gamma=1.1)),
+    ("lmbda", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace", lmbda=-0.5)),
+    ("reduction", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace", reduction="max")),
+    ("deterministic target policy", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=TargetPolicy("epsilon_greedy", epsilon=0.1),
                                                               correction="q_lambda")),
-    ("must be a components.modules.TargetPolicy", lambda q: OffPolicyTDLoss(q, greedy_probabilities)),
+    ("must be a components.modules.TargetPolicy", lambda q: ActionValueLoss(q, bootstrap="expected_sarsa", target_policy=greedy_probabilities)),
 ])
 def test_loss_errors_name_the_argument(message, make):
     with pytest.raises(ValueError, match=message):
@@ -1093,4 +1091,4 @@ def test_loss_errors_name_the_argument(message, make):
 def test_loss_needs_a_time_dimension():
     td = loss_trajectory()[0, 0]
     with pytest.raises(ValueError, match="time dimension"):
-        OffPolicyTDLoss(random_q_table(), TargetPolicy("greedy"))(td)
+        ActionValueLoss(random_q_table(), bootstrap="expected_sarsa", target_policy=TargetPolicy("greedy"), correction="retrace")(td)

@@ -600,7 +600,7 @@ def test_dutch_trace_with_per_run_alpha_matches_the_functional_one():
     from components.functional import dutch_trace
 
     V = VTable(5, batch_shape=[2], dtype=F64)
-    updater = EligibilityTraceUpdater(V, gamma=0.9, lmbda=0.8, kind="dutch", alpha=torch.tensor([0.1, 0.5]))
+    updater = EligibilityTraceUpdater(V, gamma=0.9, lmbda=0.8, trace="dutch", alpha=torch.tensor([0.1, 0.5]))
     states = [[1, 2], [1, 1], [3, 1]]
     reference = torch.zeros(2, 5, dtype=F64)
     for s in states:
@@ -613,7 +613,7 @@ def test_dutch_trace_with_per_run_alpha_matches_the_functional_one():
 
 def test_replacing_traces_reset_and_cut():
     V = VTable(4, batch_shape=[2], dtype=F64)
-    updater = EligibilityTraceUpdater(V, gamma=1.0, lmbda=0.5, kind="replacing", alpha=1.0)
+    updater = EligibilityTraceUpdater(V, gamma=1.0, lmbda=0.5, trace="replacing", alpha=1.0)
     for s in ([1, 2], [1, 3], [1, 3]):
         updater.accumulate(V(TensorDict(observation=torch.tensor(s), batch_size=[2]))["state_value"])
     assert updater.traces["table"].tolist() == [[0, 1, 0, 0], [0, 0, 0.25, 1]]
@@ -643,8 +643,8 @@ def test_trace_updater_errors_name_the_parameters():
         EligibilityTraceUpdater({"a": nn.Parameter(torch.zeros(3, 5)), "b": nn.Parameter(torch.zeros(4, 5))}, 1.0, 0.5)
     with pytest.raises(ValueError, match="'frozen'"):
         EligibilityTraceUpdater({"frozen": torch.zeros(3, 5)}, 1.0, 0.5)
-    with pytest.raises(ValueError, match="kind"):
-        EligibilityTraceUpdater(VTable(5, batch_shape=[3]), 1.0, 0.5, kind="forward")
+    with pytest.raises(ValueError, match="trace"):
+        EligibilityTraceUpdater(VTable(5, batch_shape=[3]), 1.0, 0.5, trace="forward")
     with pytest.raises(ValueError, match="lmbda"):
         EligibilityTraceUpdater(VTable(5, batch_shape=[3]), 1.0, 1.5)
     with pytest.raises(ValueError, match="alpha"):

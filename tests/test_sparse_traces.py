@@ -8,19 +8,19 @@ from tensordict import TensorDict
 
 from components.envs import make_env
 from components.modules import EpsilonGreedyActor, LinearQ, QTable
-from components.objectives import EligibilityTraceUpdater, SparseTraceUpdater, TDControlLoss, control_trace_step
+from components.objectives import ActionValueLoss, EligibilityTraceUpdater, SparseTraceUpdater, control_trace_step
 from components.runtime.online import run_online_control
 
 RUNS, F, A, K = 3, 40, 3, 4
 
 
-def drive_both(kind, steps=60, capacity=None, gamma=0.95, lmbda=0.9, alpha=0.1, seed=0):
+def drive_both(trace, steps=60, capacity=None, gamma=0.95, lmbda=0.9, alpha=0.1, seed=0):
     """The same random visits, TD errors, resets and cuts through a dense and a sparse updater."""
     generator = torch.Generator().manual_seed(seed)
     dense_head = LinearQ(F, A, batch_shape=[RUNS], sparse=True)
     sparse_head = LinearQ(F, A, batch_shape=[RUNS], sparse=True)
-    dense = EligibilityTraceUpdater(dense_head, gamma=gamma, lmbda=lmbda, kind=kind, alpha=alpha)
-    sparse = SparseTraceUpdater(sparse_head, gamma=gamma, lmbda=lmbda, kind=kind, alpha=alpha, capacity=capacity)
+    dense = EligibilityTraceUpdater(dense_head, gamma=gamma, lmbda=lmbda, trace=trace, alpha=alpha)
+    sparse = SparseTraceUpdater(sparse_head, gamma=gamma, lmbda=lmbda, trace=trace, alpha=alpha, capacity=capacity)
     for t in range(steps):
         # Distinct tiles per step, as one tile per tiling without collisions.
         rows = torch.stack([torch.randperm(F, generator=generator)[:K] for _ in range(RUNS)])
@@ -40,9 +40,9 @@ def drive_both(kind, steps=60, capacity=None, gamma=0.95, lmbda=0.9, alpha=0.1, 
     return dense, dense_head, sparse, sparse_head
 
 
-@pytest.mark.parametrize("kind", ["accumulating", "replacing"])
-def test_with_room_for_every_trace_the_weights_and_traces_equal_the_dense_updaters(kind):
-    dense, dense_head, sparse, sparse_head = drive_both(kind, capacity=F * A)
+@pytest.mark.parametrize("trace", ["accumulating", "replacing"])
+def test_with_room_for_every_trace_the_weights_and_traces_equal_the_dense_updaters(trace):
+    dense, dense_head, sparse, sparse_head = drive_both(trace, capacity=F * A)
     assert torch.allclose(sparse.dense_traces(), dense.traces["weight"], atol=1e-6)
     assert torch.allclose(sparse_head.weight, dense_head.weight, atol=1e-5)
     assert dense_head.weight.abs().sum() > 1.0  # the updates did something
@@ -89,14 +89,14 @@ def test_sparse_traces_give_the_tabular_sarsa_lambda_numbers_on_a_q_table():
         env = make_env("gridworld-4x3", batch_size=[runs], seed=3)
         table = QTable(env.n_states, env.n_actions, batch_shape=[runs])
         actor = EpsilonGreedyActor(env.n_actions, 0.1, [runs], generator=torch.Generator().manual_seed(3))
-        loss = TDControlLoss(table, target="sarsa", gamma=1.0)
+        loss = ActionValueLoss(table, bootstrap="sarsa", gamma=1.0)
         traces = make_traces(table)
         stats = run_online_control(env, table, actor, loss, None, episodes=episodes, choose_next_first=True,
                                    after_update=lambda batch, output: control_trace_step(traces, table, batch, output))
         return stats, table.table.detach().clone()
 
-    dense_stats, dense_q = learn(lambda q: EligibilityTraceUpdater(q, gamma=1.0, lmbda=0.9, kind="replacing", alpha=0.2))
-    sparse_stats, sparse_q = learn(lambda q: SparseTraceUpdater(q, gamma=1.0, lmbda=0.9, kind="replacing", alpha=0.2,
+    dense_stats, dense_q = learn(lambda q: EligibilityTraceUpdater(q, gamma=1.0, lmbda=0.9, trace="replacing", alpha=0.2))
+    sparse_stats, sparse_q = learn(lambda q: SparseTraceUpdater(q, gamma=1.0, lmbda=0.9, trace="replacing", alpha=0.2,
                                                                 rows_key="observation"))
     assert torch.equal(dense_stats.lengths, sparse_stats.lengths)
     assert torch.allclose(dense_q, sparse_q, atol=1e-6) and dense_q.abs().sum() > 0
@@ -117,7 +117,7 @@ def test_linear_sarsa_lambda_recipe_gives_the_same_numbers_with_sparse_and_dense
 def test_bad_arguments_are_named():
     head = LinearQ(F, A, batch_shape=[RUNS], sparse=True)
     with pytest.raises(ValueError, match="dutch"):
-        SparseTraceUpdater(head, gamma=1.0, lmbda=0.9, kind="dutch")
+        SparseTraceUpdater(head, gamma=1.0, lmbda=0.9, trace="dutch")
     with pytest.raises(ValueError, match="capacity"):
         SparseTraceUpdater(head, gamma=1.0, lmbda=0.9, capacity=0)
     with pytest.raises(ValueError, match="tolerance"):
@@ -149,12 +149,12 @@ def test_a_tile_read_twice_in_one_step_gets_a_replacing_trace_of_one(storage):
     head = LinearQ(10, 2, batch_shape=[1], sparse=True)
     rows = torch.tensor([[3, 3, 5]])
     if storage == "dense":
-        updater = EligibilityTraceUpdater(head, gamma=1.0, lmbda=0.9, kind="replacing", alpha=0.1)
+        updater = EligibilityTraceUpdater(head, gamma=1.0, lmbda=0.9, trace="replacing", alpha=0.1)
         q = head(TensorDict(features=rows, batch_size=[1]))["action_value"]
         updater.step(q[:, 0], torch.ones(1))
         traces = updater.traces["weight"]
     else:
-        updater = SparseTraceUpdater(head, gamma=1.0, lmbda=0.9, kind="replacing", alpha=0.1)
+        updater = SparseTraceUpdater(head, gamma=1.0, lmbda=0.9, trace="replacing", alpha=0.1)
         updater.step_rows(rows, torch.tensor([0]), torch.ones(1))
         traces = updater.dense_traces()
     assert traces[0, 3, 0] == 1.0 and traces[0, 5, 0] == 1.0 and traces.sum() == 2.0

@@ -1,4 +1,4 @@
-"""TD control: the loss equals the lecture's tabular updates, the n-step window, the online loop."""
+"""TD control with ActionValueLoss: the lecture's tabular updates, the n-step window, the online loop."""
 
 import pytest
 import torch
@@ -6,9 +6,8 @@ from tensordict import TensorDict
 
 from components.data.window import NStepWindow
 from components.envs import FiniteMDP, make_env
-from components.functional import greedy_probabilities
-from components.modules import EpsilonGreedyActor, QTable
-from components.objectives.td_control import TDControlLoss
+from components.modules import EpsilonGreedyActor, QTable, TargetPolicy
+from components.objectives import ActionValueLoss
 from components.runtime.online import run_online_control
 
 S, A = 4, 3
@@ -46,16 +45,16 @@ def sgd_step(q_table, loss_module, td, alpha):
     optimizer.step()
 
 
-@pytest.mark.parametrize("target", ["sarsa", "expected_sarsa", "q_learning"])
+@pytest.mark.parametrize("bootstrap", ["sarsa", "expected_sarsa", "q_learning"])
 @pytest.mark.parametrize("terminal", [False, True])
-def test_one_sgd_step_is_the_lecture_update(target, terminal):
+def test_one_sgd_step_is_the_lecture_update(bootstrap, terminal):
     q_table = random_table()
     before = q_table.values.clone()
     td = transitions(terminated_at=(1, 0) if terminal else None)
     probs = torch.softmax(torch.randn(2, 1, A), -1)
     td["next", "action_probs"] = probs
     gamma, alpha = 0.9, 0.3
-    sgd_step(q_table, TDControlLoss(q_table, target=target, gamma=gamma), td, alpha)
+    sgd_step(q_table, ActionValueLoss(q_table, bootstrap=bootstrap, gamma=gamma), td, alpha)
 
     expected = before.clone()
     for run in range(2):
@@ -63,22 +62,22 @@ def test_one_sgd_step_is_the_lecture_update(target, terminal):
         s2, a2 = td["next", "observation"][run, 0].item(), td["next", "action"][run, 0].item()
         r = td["next", "reward"][run, 0, 0].item()
         if td["next", "terminated"][run, 0, 0]:
-            bootstrap = 0.0
-        elif target == "sarsa":
-            bootstrap = before[run, s2, a2].item()
-        elif target == "q_learning":
-            bootstrap = before[run, s2].max().item()
+            value = 0.0
+        elif bootstrap == "sarsa":
+            value = before[run, s2, a2].item()
+        elif bootstrap == "q_learning":
+            value = before[run, s2].max().item()
         else:
-            bootstrap = (probs[run, 0] * before[run, s2]).sum().item()
-        expected[run, s, a] += alpha * (r + gamma * bootstrap - before[run, s, a])
+            value = (probs[run, 0] * before[run, s2]).sum().item()
+        expected[run, s, a] += alpha * (r + gamma * value - before[run, s, a])
     torch.testing.assert_close(q_table.values, expected)
 
 
 def test_expected_sarsa_with_greedy_target_is_q_learning():
     td = transitions(T=5, seed=3)
     q_table = random_table(seed=4)
-    greedy = TDControlLoss(q_table, target="expected_sarsa", gamma=0.8, target_policy=greedy_probabilities)(td.clone())
-    q_learning = TDControlLoss(q_table, target="q_learning", gamma=0.8)(td.clone())
+    greedy = ActionValueLoss(q_table, bootstrap="expected_sarsa", gamma=0.8, target_policy=TargetPolicy("greedy"))(td.clone())
+    q_learning = ActionValueLoss(q_table, bootstrap="q_learning", gamma=0.8)(td.clone())
     torch.testing.assert_close(greedy["loss_td"], q_learning["loss_td"])
 
 
@@ -87,7 +86,7 @@ def test_update_mask_and_runs_are_independent():
     before = q_table.values.clone()
     td = transitions()
     td["update_mask"] = torch.tensor([[True], [False]])
-    sgd_step(q_table, TDControlLoss(q_table, target="q_learning", gamma=1.0), td, 0.5)
+    sgd_step(q_table, ActionValueLoss(q_table, bootstrap="q_learning", gamma=1.0), td, 0.5)
     assert torch.equal(q_table.values[1], before[1])  # masked run untouched
     changed = (q_table.values[0] != before[0]).nonzero().tolist()
     assert changed == [[td["observation"][0, 0].item(), td["action"][0, 0].item()]]  # only (s, a) of run 0
@@ -97,7 +96,7 @@ def test_n_step_target_is_the_books_n_step_return():
     q_table = random_table()
     td = transitions(T=3, seed=5)
     td["update_mask"] = torch.tensor([[True, False, False], [True, False, False]])
-    out = TDControlLoss(q_table, target="sarsa", gamma=0.9, n_steps=3)(td)
+    out = ActionValueLoss(q_table, bootstrap="sarsa", gamma=0.9, n_steps=3)(td)
     q = q_table.values
     for run in range(2):
         r = td["next", "reward"][run, :, 0]
@@ -110,18 +109,18 @@ def test_n_step_target_is_the_books_n_step_return():
 
 def test_errors_name_the_parameter():
     q_table = random_table()
-    with pytest.raises(ValueError, match="target"):
-        TDControlLoss(q_table, target="watkins")
+    with pytest.raises(ValueError, match="bootstrap"):
+        ActionValueLoss(q_table, bootstrap="watkins")
     with pytest.raises(ValueError, match="n_steps"):
-        TDControlLoss(q_table, n_steps=0)
+        ActionValueLoss(q_table, n_steps=0)
     with pytest.raises(ValueError, match="gamma"):
-        TDControlLoss(q_table, gamma=2.0)
+        ActionValueLoss(q_table, gamma=2.0)
     td = transitions()
     del td["next", "action"]
     with pytest.raises(KeyError, match="next action"):
-        TDControlLoss(q_table, target="sarsa")(td)
+        ActionValueLoss(q_table, bootstrap="sarsa")(td)
     with pytest.raises(KeyError, match="target-policy"):
-        TDControlLoss(q_table, target="expected_sarsa")(transitions())
+        ActionValueLoss(q_table, bootstrap="expected_sarsa")(transitions())
 
 
 # --------------------------------------------------------------------------- the n-step window
@@ -191,7 +190,7 @@ def test_online_loop_matches_the_plain_python_algorithm(target, sparse_grad):
     env = FiniteMDP.from_tensors(*corridor(), batch_size=[3])
     q_table = QTable(4, 2, batch_shape=[3], init=torch.tensor(init).expand(3, 4, 2), sparse_grad=sparse_grad)
     actor = EpsilonGreedyActor(2, 0.0, batch_shape=[3])
-    loss = TDControlLoss(q_table, target=target, gamma=0.9)
+    loss = ActionValueLoss(q_table, bootstrap=target, gamma=0.9)
     optimizer = torch.optim.SGD(q_table.parameters(), lr=0.5)
     stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=6)
     expected = torch.tensor(plain_td_control(init, 0.5, 0.9, 6, target))
@@ -209,8 +208,8 @@ def test_a_sparse_gradient_table_learns_exactly_what_a_dense_one_does(target, n_
         env = make_env("cliff-walking", batch_size=[6], seed=1)
         q_table = QTable(env.n_states, env.n_actions, batch_shape=[6], sparse_grad=sparse_grad)
         actor = EpsilonGreedyActor(env.n_actions, 0.2, batch_shape=[6], generator=torch.Generator().manual_seed(2))
-        loss = TDControlLoss(q_table, target=target, gamma=0.95, n_steps=n_steps,
-                             target_policy=lambda q: torch.softmax(q, -1))
+        softmax = TargetPolicy("softmax", temperature=1.0) if target == "expected_sarsa" else None
+        loss = ActionValueLoss(q_table, bootstrap=target, gamma=0.95, n_steps=n_steps, target_policy=softmax)
         stats = run_online_control(env, q_table, actor, loss, torch.optim.SGD(q_table.parameters(), lr=0.4),
                                    episodes=4, n_steps=n_steps)
         tables.append((q_table.values, stats.lengths))
@@ -223,7 +222,7 @@ def test_online_loop_counts_episodes_per_run_and_stops_learning_after_budget():
     env = make_env("cliff-walking", batch_size=[4], seed=0)
     q_table = QTable(env.n_states, env.n_actions, batch_shape=[4])
     actor = EpsilonGreedyActor(env.n_actions, 0.1, batch_shape=[4], generator=torch.Generator().manual_seed(0))
-    loss = TDControlLoss(q_table, target="sarsa", gamma=1.0)
+    loss = ActionValueLoss(q_table, bootstrap="sarsa", gamma=1.0)
     stats = run_online_control(env, q_table, actor, loss, torch.optim.SGD(q_table.parameters(), lr=0.5), episodes=5)
     assert (stats.finished >= 5).all() and stats.returns.shape == (4, 5)
     assert not torch.isnan(stats.returns).any()

@@ -31,7 +31,7 @@ from components.envs.discretize import (
 )
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.grid_world import GridLayout, GridWorld, build_grid_model
-from components.envs.model import FiniteModel, check_discount
+from components.envs.model import FiniteModel
 from components.envs.mountain_car import MountainCar
 from components.envs.dm_control import DMControl
 from components.envs.gym_classic import GYM_CLASSIC_TASKS, GymClassic
@@ -69,7 +69,6 @@ __all__ = [
     "GridWorld",
     "GridLayout",
     "build_grid_model",
-    "check_discount",
     "make_env",
     "list_tasks",
     "TASKS",

@@ -17,16 +17,12 @@ from collections.abc import Sequence
 
 import torch
 
-from components.checks import check_unit_interval
+from components.checks import check_discount
 
-__all__ = ["FiniteModel", "check_discount"]
+__all__ = ["FiniteModel"]
 
 _ATOL = 1e-5
 
-
-def check_discount(gamma: float, name: str = "gamma") -> float:
-    """Return ``gamma`` as a float after checking that it lies in [0, 1]."""
-    return check_unit_interval(gamma, name)
 
 @dataclasses.dataclass(frozen=True)
 class FiniteModel:

@@ -73,7 +73,7 @@ from components.functional.importance_sampling import (
     weighted_importance_sampling,
 )
 from components.functional.off_policy import (
-    TRACE_KINDS,
+    CORRECTIONS,
     off_policy_lambda_returns,
     off_policy_n_step_sarsa_returns,
     off_policy_state_lambda_returns,
@@ -125,7 +125,7 @@ __all__ = [
     "per_decision_returns",
     "ordinary_importance_sampling",
     "weighted_importance_sampling",
-    "TRACE_KINDS",
+    "CORRECTIONS",
     "off_policy_td_targets",
     "off_policy_n_step_sarsa_returns",
     "trace_coefficients",

@@ -14,7 +14,7 @@ multi-step methods here combine the two:
   the four classic choices of ``c``:
 
   ===============  ==============================  ================================================
-  ``kind``         ``c_t``                         method
+  correction       ``c_t``                         method
   ===============  ==============================  ================================================
   ``is``           ``λ ρ_t``                       per-decision importance sampling (S&B §12.9 eq. 12.26)
   ``tree_backup``  ``λ π(a_t|s_t)``                Tree-Backup(λ) (Precup et al. 2000; S&B §12.10)
@@ -69,7 +69,7 @@ from components.functional.td import (
 )
 
 __all__ = [
-    "TRACE_KINDS",
+    "CORRECTIONS",
     "off_policy_td_targets",
     "off_policy_n_step_sarsa_returns",
     "trace_coefficients",
@@ -77,7 +77,8 @@ __all__ = [
     "off_policy_state_lambda_returns",
 ]
 
-TRACE_KINDS = ("is", "tree_backup", "retrace", "q_lambda")
+CORRECTIONS = ("is", "tree_backup", "retrace", "q_lambda")
+"""The off-policy corrections: the trace coefficient ``c`` of :func:`trace_coefficients`."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -196,11 +197,11 @@ def off_policy_n_step_sarsa_returns(
 # ---------------------------------------------------------------------------------------------------
 
 
-def trace_coefficients(kind: str, lmbda, *, target_probs=None, ratios=None, log_ratios=None) -> torch.Tensor:
+def trace_coefficients(correction: str, lmbda, *, target_probs=None, ratios=None, log_ratios=None) -> torch.Tensor:
     """Per-step trace coefficients ``c_t`` of the classic off-policy λ-returns (Munos et al. 2016, Table 1).
 
     =================  ===========================  ================================================
-    ``kind``           ``c_t``                      needs
+    ``correction``     ``c_t``                      needs
     =================  ===========================  ================================================
     ``"is"``           ``λ ρ_t``                    ``ratios`` or ``log_ratios``
     ``"tree_backup"``  ``λ π(a_t|s_t)``             ``target_probs``
@@ -224,7 +225,7 @@ def trace_coefficients(kind: str, lmbda, *, target_probs=None, ratios=None, log_
     step ``t`` uses ``c_{t+1}`` (see :func:`off_policy_lambda_returns`).
 
     Args:
-        kind: one of ``"is"``, ``"tree_backup"``, ``"retrace"``, ``"q_lambda"``.
+        correction: one of :data:`CORRECTIONS`: ``"is"``, ``"tree_backup"``, ``"retrace"``, ``"q_lambda"``.
         lmbda: λ in [0, 1], a number or a tensor of the shape of the per-step input (one λ per step).
         target_probs: ``π(a_t|s_t)`` of the actions taken, in [0, 1], shape ``[*B, T]``.
         ratios: ``ρ_t``, finite and >= 0, shape ``[*B, T]``.
@@ -236,37 +237,37 @@ def trace_coefficients(kind: str, lmbda, *, target_probs=None, ratios=None, log_
         ``c``, the shape of the input used, >= 0.
 
     Raises:
-        ValueError: unknown ``kind``; the input the kind needs is missing; ``ratios`` and ``log_ratios``
+        ValueError: unknown ``correction``; the input the correction needs is missing; ``ratios`` and ``log_ratios``
             both given; λ outside [0, 1]; probabilities outside [0, 1]; negative, NaN or infinite ratios.
     """
-    if kind not in TRACE_KINDS:
-        raise ValueError(f"kind must be one of {', '.join(map(repr, TRACE_KINDS))}, got {kind!r}")
-    if kind in ("is", "retrace"):
+    if correction not in CORRECTIONS:
+        raise ValueError(f"correction must be one of {', '.join(map(repr, CORRECTIONS))}, got {correction!r}")
+    if correction in ("is", "retrace"):
         if (ratios is None) == (log_ratios is None):
             raise ValueError(
-                f"kind={kind!r} needs the importance ratios: give exactly one of ratios= or log_ratios= "
+                f"correction={correction!r} needs the importance ratios: give exactly one of ratios= or log_ratios= "
                 f"(got {'both' if ratios is not None else 'neither'})"
             )
         if log_ratios is not None:
             log_ratios = _as_float_tensor(log_ratios, "log_ratios")
             if log_ratios.isnan().any() or (log_ratios == float("inf")).any():
                 raise ValueError("log_ratios must be finite or −inf (π = 0), got NaN or +inf")
-            base = log_ratios.clamp(max=0.0).exp() if kind == "retrace" else log_ratios.exp()
+            base = log_ratios.clamp(max=0.0).exp() if correction == "retrace" else log_ratios.exp()
             if not torch.isfinite(base).all():
-                raise ValueError("log_ratios too large: exp(log ρ) overflows; use kind='retrace' or clip the ratios")
+                raise ValueError("log_ratios too large: exp(log ρ) overflows; use correction='retrace' or clip the ratios")
         else:
             ratios = _check_ratios(ratios, "ratios", None)
-            base = ratios.clamp(max=1.0) if kind == "retrace" else ratios
+            base = ratios.clamp(max=1.0) if correction == "retrace" else ratios
     else:
         if target_probs is None:
-            raise ValueError(f"kind={kind!r} needs target_probs= (π(a_t|s_t) of the actions taken)")
+            raise ValueError(f"correction={correction!r} needs target_probs= (π(a_t|s_t) of the actions taken)")
         target_probs = _as_float_tensor(target_probs, "target_probs")
         if not ((target_probs >= 0) & (target_probs <= 1 + 1e-6)).all():  # also rejects NaN
             raise ValueError(
                 f"target_probs must be probabilities in [0, 1], got values from "
                 f"{target_probs.nan_to_num(nan=float('inf')).min().item():.6g} to {target_probs.max().item():.6g}"
             )
-        base = target_probs.clamp(max=1.0) if kind == "tree_backup" else (target_probs > 0).to(target_probs.dtype)
+        base = target_probs.clamp(max=1.0) if correction == "tree_backup" else (target_probs > 0).to(target_probs.dtype)
     lmbda = _check_step_lambda(lmbda, base)
     return lmbda * base
 

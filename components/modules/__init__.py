@@ -28,7 +28,7 @@ from components.modules.schedules import (
 from components.modules.linear import LinearQ, LinearV
 from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.tables import QTable, VTable
-from components.modules.target_policy import TARGET_POLICY_KINDS, TargetPolicy
+from components.modules.target_policy import TARGET_POLICY_FAMILIES, TargetPolicy
 
 __all__ = [
     "QTable",
@@ -47,5 +47,5 @@ __all__ = [
     "GlieSchedule",
     "StateVisitSchedule",
     "TargetPolicy",
-    "TARGET_POLICY_KINDS",
+    "TARGET_POLICY_FAMILIES",
 ]

@@ -73,7 +73,7 @@ def joint_action_value(action_values: torch.Tensor, action: torch.Tensor, *, dec
 class _QHead(TensorDictModuleBase):
     """MLP trunk + (dueling) linear output, reading ``observation`` and writing ``action_value``."""
 
-    decoupled = False  # read by DeepQLoss: how Q(s, a) is formed from the output
+    decoupled = False  # read by ActionValueLoss: how Q(s, a) is formed from the output
 
     def __init__(self, observation_dim: int, out_shape: tuple[int, ...], hidden: Sequence[int], activation: str,
                  dueling: bool, observation_key: NestedKey, action_value_key: NestedKey):

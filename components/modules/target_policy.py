@@ -5,10 +5,10 @@ Off-policy learning evaluates a *target* policy π while a *behaviour* policy μ
 (:class:`~components.modules.EpsilonGreedyActor`) and leaves ``log μ(a_t|s_t)`` in the data; the target
 policy is never sampled from, only *evaluated*: its distribution ``π(·|s)`` gives the expected value
 ``Σ_a π(a|s') Q(s', a)`` of Expected SARSA and Tree-Backup, and ``log π(a_t|s_t)`` gives the importance
-ratios ``ρ_t = π(a_t|s_t) / μ(a_t|s_t)``. :class:`TargetPolicy` is that distribution, of four kinds:
+ratios ``ρ_t = π(a_t|s_t) / μ(a_t|s_t)``. :class:`TargetPolicy` is that distribution, of four families:
 
 ==================  ======================================================  ==================
-``kind``            ``π(a|s)``                                              reads
+``family``          ``π(a|s)``                                              reads
 ==================  ======================================================  ==================
 ``greedy``          ``1[a ∈ argmax Q(s, ·)] / |argmax|`` (ties share)       ``action_value``
 ``epsilon_greedy``  ``ε/A + (1 − ε) 1[a ∈ argmax] / |argmax|``              ``action_value``
@@ -17,7 +17,7 @@ ratios ``ρ_t = π(a_t|s_t) / μ(a_t|s_t)``. :class:`TargetPolicy` is that distr
 ==================  ======================================================  ==================
 
 (Sutton & Barto, 2nd ed.: greedy and ε-greedy §2.2, §5.4, §6.5-6.6; softmax / Boltzmann §2.8, §13.1.)
-The greedy and ε-greedy kinds reuse :func:`~components.functional.greedy_probabilities` and
+The greedy and ε-greedy families reuse :func:`~components.functional.greedy_probabilities` and
 :func:`~components.modules.epsilon_greedy_probabilities`, so the target policy of Q-learning is exactly
 the one the kit's Expected SARSA with a greedy policy uses.
 """
@@ -35,22 +35,23 @@ from components.functional.td import greedy_probabilities
 from components.modules.epsilon_greedy import epsilon_greedy_probabilities
 from components.modules.schedules import _check_in_range
 
-__all__ = ["TargetPolicy", "TARGET_POLICY_KINDS"]
+__all__ = ["TargetPolicy", "TARGET_POLICY_FAMILIES"]
 
-TARGET_POLICY_KINDS = ("greedy", "epsilon_greedy", "softmax", "table")
+TARGET_POLICY_FAMILIES = ("greedy", "epsilon_greedy", "softmax", "table")
+"""The values of ``family=``: how π(·|s) is computed (from action values, or a table of probabilities)."""
 _PROBABILITY_ATOL = 1e-5  # the slack FiniteModel, the planners and the functional layer allow on rows
 
 
 class TargetPolicy(TensorDictModuleBase):
     """The distribution ``π(·|s)`` of a target policy, from action values or a probability table.
 
-    As a TensorDict module it reads ``action_value`` ``[..., A]`` (or ``observation`` for ``kind="table"``)
+    As a TensorDict module it reads ``action_value`` ``[..., A]`` (or ``observation`` for ``family="table"``)
     and writes ``out_key`` (default ``"target_action_probs"``) ``[..., A]``. Outside TensorDicts use
     :meth:`probabilities` and :meth:`log_prob`. Nothing here is sampled and nothing is differentiated
     (outputs of ``"softmax"`` would carry a gradient of ``Q``; the losses compute targets under ``no_grad``).
 
     Args:
-        kind: ``"greedy"``, ``"epsilon_greedy"``, ``"softmax"`` or ``"table"``.
+        family: ``"greedy"``, ``"epsilon_greedy"``, ``"softmax"`` or ``"table"``.
         epsilon: ε in [0, 1] for ``"epsilon_greedy"`` only: a number, or a tensor lined up with the leading
             (run) dims of the action values, as :func:`~components.modules.epsilon_greedy_probabilities`
             takes it. An attribute: assign a new value to follow a schedule.
@@ -58,18 +59,18 @@ class TargetPolicy(TensorDictModuleBase):
         table: for ``"table"`` only: ``π[s, a]`` of shape ``[S, A]``, or ``[*runs, S, A]`` for one policy
             per independent run (observations then start with the run dims, as for
             :class:`~components.modules.QTable`). Every row non-negative, finite, summing to 1 (within 1e-5).
-        action_value_key: key of ``Q(s, ·)`` read by the value-based kinds.
+        action_value_key: key of ``Q(s, ·)`` read by the value-based families.
         observation_key: key of the integer state read by ``"table"``.
         out_key: key of the probabilities written by :meth:`forward`.
 
     Raises:
-        ValueError: unknown kind; a parameter missing for its kind or given to a kind that does not use it;
+        ValueError: unknown family; a parameter missing for its family or given to a family that does not use it;
             ε outside [0, 1]; τ <= 0; a bad table (the message names the first bad row).
     """
 
     def __init__(
         self,
-        kind: str,
+        family: str,
         *,
         epsilon: float | torch.Tensor | None = None,
         temperature: float | None = None,
@@ -79,19 +80,19 @@ class TargetPolicy(TensorDictModuleBase):
         out_key: NestedKey = "target_action_probs",
     ):
         super().__init__()
-        if kind not in TARGET_POLICY_KINDS:
-            raise ValueError(f"kind must be one of {', '.join(map(repr, TARGET_POLICY_KINDS))}, got {kind!r}")
+        if family not in TARGET_POLICY_FAMILIES:
+            raise ValueError(f"family must be one of {', '.join(map(repr, TARGET_POLICY_FAMILIES))}, got {family!r}")
         for name, value, owner in (("epsilon", epsilon, "epsilon_greedy"), ("temperature", temperature, "softmax"),
                                    ("table", table, "table")):
-            if kind == owner and value is None:
-                raise ValueError(f"kind={kind!r} needs {name}=")
-            if kind != owner and value is not None:
-                raise ValueError(f"{name} applies to kind={owner!r} only, got it with kind={kind!r}")
-        self.kind = kind
+            if family == owner and value is None:
+                raise ValueError(f"family={family!r} needs {name}=")
+            if family != owner and value is not None:
+                raise ValueError(f"{name} applies to family={owner!r} only, got it with family={family!r}")
+        self.family = family
         self.action_value_key = action_value_key
         self.observation_key = observation_key
         self.out_key = out_key
-        self.in_keys = [observation_key if kind == "table" else action_value_key]
+        self.in_keys = [observation_key if family == "table" else action_value_key]
         self.out_keys = [out_key]
         self.epsilon = epsilon  # checked by the property setter
         self.temperature = None if temperature is None else check_positive(temperature, "temperature")
@@ -109,15 +110,15 @@ class TargetPolicy(TensorDictModuleBase):
     @epsilon.setter
     def epsilon(self, value) -> None:
         if value is not None:
-            if self.kind != "epsilon_greedy":
-                raise ValueError(f"epsilon applies to kind='epsilon_greedy' only, this policy is {self.kind!r}")
+            if self.family != "epsilon_greedy":
+                raise ValueError(f"epsilon applies to family='epsilon_greedy' only, this policy is {self.family!r}")
             checked = _check_in_range(value, "epsilon", 0.0, 1.0)
             value = float(checked) if checked.ndim == 0 else checked
         self._epsilon = value
 
     @property
     def n_actions(self) -> int | None:
-        """``A`` for a table policy; ``None`` for the value-based kinds (they take ``A`` from ``Q``)."""
+        """``A`` for a table policy; ``None`` for the value-based families (they take ``A`` from ``Q``)."""
         return None if self.table is None else self.table.shape[-1]
 
     @property
@@ -125,11 +126,11 @@ class TargetPolicy(TensorDictModuleBase):
         """True if π puts all its mass on the greedy set (``"greedy"``, ``"epsilon_greedy"`` with ε = 0) or
         on one action per state (a 0/1 ``"table"``): then ``π(a|s) > 0`` means "π takes a", the indicator
         Watkins's Q(λ) cuts its traces with."""
-        if self.kind == "greedy":
+        if self.family == "greedy":
             return True
-        if self.kind == "epsilon_greedy":
+        if self.family == "epsilon_greedy":
             return bool((torch.as_tensor(self.epsilon) == 0).all())
-        if self.kind == "table":
+        if self.family == "table":
             return bool(((self.table == 0) | (self.table == 1)).all())
         return False
 
@@ -137,11 +138,9 @@ class TargetPolicy(TensorDictModuleBase):
     def probabilities(self, q_values: torch.Tensor | None = None, observation: torch.Tensor | None = None) -> torch.Tensor:
         """``π(·|s)`` ``[..., A]``: from ``q_values`` ``Q(s, ·)`` ``[..., A]``, or for ``"table"`` from the integer
         ``observation`` ``[..., ]`` (``[*runs, ...]`` for a per-run table).
-
-        Called with one positional argument it maps action values to probabilities, so
-        ``TDControlLoss(..., target="expected_sarsa", target_policy=policy.probabilities)`` works.
+        :class:`~components.objectives.ActionValueLoss` calls it for ``bootstrap="expected_sarsa"``.
         """
-        if self.kind == "table":
+        if self.family == "table":
             if observation is None:
                 raise ValueError("a 'table' target policy reads the state: pass observation= (integer indices)")
             probabilities = self._lookup(observation)
@@ -150,15 +149,15 @@ class TargetPolicy(TensorDictModuleBase):
                                  f"{probabilities.shape[-1]}")
             return probabilities
         if q_values is None:
-            raise ValueError(f"a {self.kind!r} target policy is computed from action values: pass q_values= [..., A]")
+            raise ValueError(f"a {self.family!r} target policy is computed from action values: pass q_values= [..., A]")
         q_values = torch.as_tensor(q_values)
         if q_values.ndim == 0:
             raise ValueError("q_values must have a trailing action dimension, shape [..., A]; got a scalar")
         if not q_values.is_floating_point():
             q_values = q_values.to(torch.get_default_dtype())
-        if self.kind == "greedy":
+        if self.family == "greedy":
             return greedy_probabilities(q_values)
-        if self.kind == "epsilon_greedy":
+        if self.family == "epsilon_greedy":
             return epsilon_greedy_probabilities(q_values, self.epsilon)
         return torch.softmax(q_values / self.temperature, dim=-1)
 
@@ -170,7 +169,7 @@ class TargetPolicy(TensorDictModuleBase):
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.kind == "table":
+        if self.family == "table":
             probabilities = self.probabilities(observation=tensordict.get(self.observation_key))
         else:
             probabilities = self.probabilities(tensordict.get(self.action_value_key))
@@ -198,8 +197,8 @@ class TargetPolicy(TensorDictModuleBase):
 
     def __repr__(self) -> str:
         detail = {"epsilon_greedy": f", epsilon={self.epsilon}", "softmax": f", temperature={self.temperature}",
-                  "table": f", table_shape={list(self.table.shape) if self.table is not None else None}"}.get(self.kind, "")
-        return f"{type(self).__name__}(kind={self.kind!r}{detail}, in_keys={self.in_keys}, out_keys={self.out_keys})"
+                  "table": f", table_shape={list(self.table.shape) if self.table is not None else None}"}.get(self.family, "")
+        return f"{type(self).__name__}(family={self.family!r}{detail}, in_keys={self.in_keys}, out_keys={self.out_keys})"
 
 
 def _check_table(table) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Losses and updaters: prediction, MC and TD control, eligibility traces, off-policy MC and TD(λ), deep Q-learning.
+"""Losses and updaters: prediction, MC control, action-value TD losses, eligibility traces, off-policy MC.
 
 TorchRL ``LossModule`` subclasses that read TensorDict keys and call :mod:`components.functional` for the math.
 
@@ -9,26 +9,25 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
 * :mod:`~components.objectives.prediction` -- MC prediction (first/every visit, 1/N or constant α),
   TD(0), n-step TD and offline λ-return prediction.
 * :mod:`~components.objectives.mc_control` -- GLIE Monte-Carlo control (and MC with exploring starts).
-* :mod:`~components.objectives.td_control` -- SARSA, Expected SARSA and Q-learning, one-step or n-step.
+* :mod:`~components.objectives.action_value` -- the one action-value loss: SARSA, Expected SARSA,
+  Q-learning and double Q, one-step, n-step or an off-policy λ-return (importance sampling, tree backup,
+  Retrace, Watkins's Q(λ)), with an optional target network, for tables, linear heads and networks.
+* :mod:`~components.objectives.deep_q` -- :class:`DeepQLoss`, the action-value loss with deep
+  Q-learning's defaults (target network, double DQN, mean over a mini-batch), joint or decoupled (DecQN).
 * :mod:`~components.objectives.traces` -- backward-view traces (accumulating, replacing, dutch) and
   true online TD(λ), for TD(λ), SARSA(λ) and Watkins's Q(λ).
 * :mod:`~components.objectives.sparse_traces` -- the same accumulating and replacing traces kept only
   where they are non-zero, for linear heads over tile coding (and large Q-tables).
 * :mod:`~components.objectives.off_policy_mc` -- off-policy Monte-Carlo prediction and control by ordinary
   or weighted importance sampling, in the book's incremental form (cumulative weights).
-* :mod:`~components.objectives.off_policy_td` -- off-policy TD(λ) for action values with the correction
-  chosen among importance sampling, tree backup, Retrace and Watkins's Q(λ).
-* :mod:`~components.objectives.deep_q` -- deep Q-learning with a target network: (double) DQN, n-step,
-  Q(λ) and Retrace targets over replayed slices, for joint and decoupled (DecQN) heads.
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
 from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss, n_step_transitions
-from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
-from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
-from components.objectives.off_policy_td import OFF_POLICY_CORRECTIONS, OffPolicyTDLoss
+from components.objectives.action_value import BOOTSTRAPS, CORRECTIONS, ActionValueLoss
 from components.objectives.deep_q import DeepQLoss
-from components.objectives.traces import EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
+from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
+from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
 from components.objectives.sparse_traces import SparseTraceUpdater
 
 __all__ = [
@@ -38,15 +37,15 @@ __all__ = [
     "MCControlLoss",
     "first_visit_mask",
     "sample_average_weights",
-    "TDControlLoss",
-    "TD_CONTROL_TARGETS",
+    "ActionValueLoss",
+    "BOOTSTRAPS",
+    "CORRECTIONS",
+    "DeepQLoss",
     "EligibilityTraceUpdater",
     "TrueOnlineTDLambda",
     "control_trace_step",
+    "TRACES",
     "SparseTraceUpdater",
     "OffPolicyMCLoss",
     "IS_WEIGHTINGS",
-    "OffPolicyTDLoss",
-    "OFF_POLICY_CORRECTIONS",
-    "DeepQLoss",
 ]

@@ -36,7 +36,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from components.envs import check_discount
+from components.checks import check_discount
 from components.functional import discounted_returns
 
 __all__ = ["MCControlLoss", "first_visit_mask", "sample_average_weights"]
@@ -163,7 +163,7 @@ class MCControlLoss(LossModule):
     ``weight`` [``"mc_weight"``] = ``w_t`` (0 at steps that are not updated), for inspection.
 
     Returns a tensordict (no batch dims) with ``loss_mc`` (the scalar to differentiate; TorchRL's
-    ``loss_*`` naming, like :class:`~components.objectives.TDControlLoss`'s ``loss_td``) and ``updates``
+    ``loss_*`` naming, like :class:`~components.objectives.ActionValueLoss`'s ``loss_td``) and ``updates``
     (how many returns entered the update, over all runs, detached).
 
     Args:

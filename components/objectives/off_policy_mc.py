@@ -42,7 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from components.envs import check_discount
+from components.checks import check_discount
 from components.functional import discounted_returns
 from components.functional.importance import log_importance_ratios, log_probabilities_of_actions
 from components.functional.importance_sampling import log_cumulative_ratios

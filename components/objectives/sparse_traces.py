@@ -40,7 +40,8 @@ from components.objectives.traces import EligibilityTraceUpdater, _to_param
 
 __all__ = ["SparseTraceUpdater"]
 
-SPARSE_KINDS = ("accumulating", "replacing")
+SPARSE_TRACES = ("accumulating", "replacing")
+"""The traces a sparse updater keeps (a dutch trace needs ``eᵀx`` over every entry)."""
 
 
 class SparseTraceUpdater(EligibilityTraceUpdater):
@@ -51,7 +52,7 @@ class SparseTraceUpdater(EligibilityTraceUpdater):
             module with exactly one parameter of that shape.
         gamma, lmbda, alpha: as for :class:`~components.objectives.EligibilityTraceUpdater` (numbers or
             one value per run).
-        kind: ``"accumulating"`` or ``"replacing"`` (dutch traces need ``eᵀx`` over all entries: use the
+        trace: ``"accumulating"`` or ``"replacing"`` (dutch traces need ``eᵀx`` over all entries: use the
             dense updater).
         rows_key: the key of the value network's output that holds the active rows, ``[n_runs, k]``
             integers (``"features"`` for a sparse ``LinearQ`` after a tile coder; ``"observation"`` for a
@@ -66,12 +67,12 @@ class SparseTraceUpdater(EligibilityTraceUpdater):
             before the first step). value: their traces ``e``, same shape (0 for unused slots).
     """
 
-    def __init__(self, weight, gamma, lmbda, kind: str = "replacing", alpha=0.1, *, rows_key: NestedKey = "features",
+    def __init__(self, weight, gamma, lmbda, trace: str = "replacing", alpha=0.1, *, rows_key: NestedKey = "features",
                  capacity: int | None = None, tolerance: float = 1e-4, check_finite: bool = True):
-        if kind not in SPARSE_KINDS:
-            raise ValueError(f"kind must be one of {', '.join(map(repr, SPARSE_KINDS))} for sparse traces, got {kind!r} "
+        if trace not in SPARSE_TRACES:
+            raise ValueError(f"trace must be one of {', '.join(map(repr, SPARSE_TRACES))} for sparse traces, got {trace!r} "
                              "(dutch traces: use EligibilityTraceUpdater)")
-        super().__init__(weight, gamma, lmbda, kind=kind, alpha=alpha, batch_dims=1, check_finite=check_finite)
+        super().__init__(weight, gamma, lmbda, trace=trace, alpha=alpha, batch_dims=1, check_finite=check_finite)
         if len(self.params) != 1:
             raise ValueError(f"sparse traces need exactly one weight [n_runs, F, A], got parameters {list(self.params)}")
         self.name, self.weight = next(iter(self.params.items()))
@@ -203,7 +204,7 @@ class SparseTraceUpdater(EligibilityTraceUpdater):
         union_index = torch.zeros_like(index).scatter_(1, slot, index)
         union_old = torch.zeros_like(old).scatter_add_(1, slot, old)
         union_x = torch.zeros_like(visits).scatter_add_(1, slot, visits)
-        if self.kind == "accumulating":
+        if self.trace == "accumulating":
             traces = accumulating_trace(union_old, union_x, gamma, lmbda)
         else:
             # A row read twice in one step (two tilings hashed onto one feature) is still just active: e = 1.
@@ -224,6 +225,6 @@ class SparseTraceUpdater(EligibilityTraceUpdater):
                                      "(step size too large?)")
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(kind={self.kind!r}, weight={list(self.weight.shape)}, rows_key={self.rows_key!r}, "
+        return (f"{type(self).__name__}(trace={self.trace!r}, weight={list(self.weight.shape)}, rows_key={self.rows_key!r}, "
                 f"capacity={None if self.index is None else self.index.shape[1]}, gamma={self.gamma}, "
                 f"lmbda={self.lmbda}, alpha={self.alpha})")

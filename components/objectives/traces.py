@@ -55,9 +55,10 @@ from torch import nn
 
 from components.functional import accumulating_trace, dutch_trace, replacing_trace, reset_traces
 
-__all__ = ["EligibilityTraceUpdater", "TrueOnlineTDLambda", "control_trace_step"]
+__all__ = ["EligibilityTraceUpdater", "TrueOnlineTDLambda", "control_trace_step", "TRACES"]
 
-KINDS = ("accumulating", "replacing", "dutch")
+TRACES = ("accumulating", "replacing", "dutch")
+"""The values of ``trace=``: the eligibility-trace recursions of Sutton & Barto, 2nd ed., §12.2, §12.5-12.6."""
 
 
 class EligibilityTraceUpdater:
@@ -68,7 +69,7 @@ class EligibilityTraceUpdater:
             ``name -> tensor``, or an iterable of tensors (named ``param0``, ``param1``, ...). Updated in place.
         gamma: discount γ in [0, 1], a number or a tensor broadcastable to the run shape.
         lmbda: trace decay λ in [0, 1], same.
-        kind: ``"accumulating"``, ``"replacing"`` or ``"dutch"``.
+        trace: ``"accumulating"``, ``"replacing"`` or ``"dutch"``.
         alpha: step size α >= 0, a number or a tensor broadcastable to the run shape.
         batch_dims: number of leading run dims of every parameter.
         clear_other_actions: replacing traces only: on a visit to ``(s, a)`` also zero the traces of the
@@ -81,7 +82,7 @@ class EligibilityTraceUpdater:
         run_shape: the leading ``batch_dims`` dims shared by all parameters.
 
     Raises:
-        ValueError: a bad ``kind``, γ or λ outside [0, 1], α < 0, a parameter without the run dims or with
+        ValueError: a bad ``trace``, γ or λ outside [0, 1], α < 0, a parameter without the run dims or with
             different run dims than the others (the message names it), hyperparameter tensors that do not
             broadcast to the run shape.
     """
@@ -91,20 +92,20 @@ class EligibilityTraceUpdater:
         params,
         gamma,
         lmbda,
-        kind: str = "accumulating",
+        trace: str = "accumulating",
         alpha=0.1,
         batch_dims: int = 1,
         *,
         clear_other_actions: bool = False,
         check_finite: bool = True,
     ):
-        if kind not in KINDS:
-            raise ValueError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
-        if clear_other_actions and kind != "replacing":
-            raise ValueError("clear_other_actions applies to replacing traces only (kind='replacing')")
+        if trace not in TRACES:
+            raise ValueError(f"trace must be one of {', '.join(map(repr, TRACES))}, got {trace!r}")
+        if clear_other_actions and trace != "replacing":
+            raise ValueError("clear_other_actions applies to replacing traces only (trace='replacing')")
         if isinstance(batch_dims, bool) or not isinstance(batch_dims, int) or batch_dims < 0:
             raise ValueError(f"batch_dims must be an integer >= 0, got {batch_dims!r}")
-        self.kind = kind
+        self.trace = trace
         self.batch_dims = batch_dims
         self.clear_other_actions = bool(clear_other_actions)
         self.check_finite = bool(check_finite)
@@ -184,9 +185,9 @@ class EligibilityTraceUpdater:
         # A per-run γλ is applied here; the functional traces then run with γ = λ = 1.
         gamma, lmbda = (1.0, 1.0) if per_run_decay else (self.gamma, self.lmbda)
         decayed = {n: (_to_param(decay, t, self.batch_dims) * t if per_run_decay else t) for n, t in self.traces.items()}
-        if self.kind == "accumulating":
+        if self.trace == "accumulating":
             self.traces = {n: accumulating_trace(decayed[n], features[n], gamma, lmbda) for n in decayed}
-        elif self.kind == "replacing":
+        elif self.trace == "replacing":
             # A row read twice in one estimate (two tilings hashed onto one feature) has gradient 2 but is
             # just active: its trace is replaced by 1 as well.
             features = {n: torch.where(x > 1, torch.ones((), dtype=x.dtype), x) for n, x in features.items()}
@@ -306,7 +307,7 @@ class EligibilityTraceUpdater:
                 )
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(kind={self.kind!r}, params={list(self.params)}, run_shape={list(self.run_shape)}, "
+        return (f"{type(self).__name__}(trace={self.trace!r}, params={list(self.params)}, run_shape={list(self.run_shape)}, "
                 f"gamma={self.gamma}, lmbda={self.lmbda}, alpha={self.alpha})")
 
 
@@ -325,11 +326,11 @@ class TrueOnlineTDLambda(EligibilityTraceUpdater):
     of the episode with the λ-returns truncated at the current time. :meth:`reset` also sets
     ``V_old ← 0`` for the runs whose episode starts.
 
-    The arguments are those of :class:`EligibilityTraceUpdater`, with ``kind`` fixed to ``"dutch"``.
+    The arguments are those of :class:`EligibilityTraceUpdater`, with ``trace`` fixed to ``"dutch"``.
     """
 
     def __init__(self, params, gamma, lmbda, alpha=0.1, batch_dims: int = 1, *, check_finite: bool = True):
-        super().__init__(params, gamma, lmbda, kind="dutch", alpha=alpha, batch_dims=batch_dims,
+        super().__init__(params, gamma, lmbda, trace="dutch", alpha=alpha, batch_dims=batch_dims,
                          check_finite=check_finite)
         first = next(iter(self.params.values()))
         self.value_old = torch.zeros(self.run_shape, dtype=first.dtype, device=first.device)

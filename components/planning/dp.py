@@ -40,7 +40,8 @@ import torch
 from components.checks import check_count as _check_count
 from components.checks import check_non_negative as _check_non_negative
 from components.checks import check_positive as _check_positive
-from components.envs.model import FiniteModel, check_discount
+from components.checks import check_discount
+from components.envs.model import FiniteModel
 
 __all__ = [
     "PlanningResult",

@@ -157,7 +157,8 @@ class FiniteTaskConfig(BaseConfig):
     """Discount factor in [0, 1]. Default: the task's own (1 for the 4x3 grid, 0.9 for its exit variant)."""
 
     def __post_init__(self):
-        from components.envs import TASKS, check_discount
+        from components.checks import check_discount
+        from components.envs import TASKS
 
         super().__post_init__()
         if self.task not in TASKS:
@@ -185,7 +186,8 @@ class TabularTaskConfig(FiniteTaskConfig):
     """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
 
     def __post_init__(self):
-        from components.envs import check_discount, task_kind
+        from components.checks import check_discount
+        from components.envs import task_kind
 
         BaseConfig.__post_init__(self)  # not FiniteTaskConfig's: these tasks need not be finite MDPs
         try:

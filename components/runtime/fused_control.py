@@ -2,7 +2,7 @@
 
 The same algorithm as :func:`~components.runtime.online.run_online_control` with a
 :class:`~components.modules.QTable`, an :class:`~components.modules.EpsilonGreedyActor` (constant ε) and
-a one-step :class:`~components.objectives.TDControlLoss` (Sutton & Barto, 2nd ed., §6.4-6.6)::
+a one-step :class:`~components.objectives.ActionValueLoss` (Sutton & Barto, 2nd ed., §6.4-6.6)::
 
     Q(S, A) ← Q(S, A) + α [R + γ B − Q(S, A)]
     B = Q(S', A')                    SARSA (A' ~ ε-greedy(Q(S', ·)), chosen before the update)
@@ -35,7 +35,7 @@ from components.envs.finite_mdp import FiniteMDP
 from components.functional.sampling import sample_from_cdf, spawn_seeds
 from components.functional.td import _bootstrap_values
 from components.modules.epsilon_greedy import _epsilon_greedy_formula
-from components.objectives.td_control import TD_CONTROL_TARGETS
+from components.objectives.action_value import BOOTSTRAPS
 from components.runtime.episodes import EpisodeStats
 from components.runtime.threads import single_thread
 
@@ -79,8 +79,8 @@ class FusedTabularControl:
         if not isinstance(env, FiniteMDP):
             raise TypeError(f"env must be a FiniteMDP (a tabular task), got {type(env).__name__}; "
                             "use run_online_control for other environments")
-        if target not in TD_CONTROL_TARGETS:
-            raise ValueError(f"target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {target!r}")
+        if target not in BOOTSTRAPS:
+            raise ValueError(f"target must be one of {', '.join(BOOTSTRAPS)}, got {target!r}")
         alpha = check_unit_interval(alpha, "alpha")
         if alpha == 0.0:
             raise ValueError("alpha must lie in (0, 1], got 0.0")

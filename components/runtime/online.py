@@ -177,7 +177,7 @@ def run_online_control(env, value_network, actor, loss_module, optimizer, *, epi
         value_network: writes ``action_value`` from ``observation`` (QTable, linear head, ...).
         actor: reads ``action_value``, writes ``action`` (e.g. :class:`~components.modules.EpsilonGreedyActor`);
             its ``step()`` and ``episode_done(mask)`` are called to advance its ε schedule.
-        loss_module: a :class:`~components.objectives.TDControlLoss` (or any loss with the same keys and a
+        loss_module: a :class:`~components.objectives.ActionValueLoss` (or any loss with the same keys and a
             ``needs_next_action`` attribute) whose ``loss_td`` is minimised.
         optimizer: a torch optimizer over the value network's parameters; SGD with ``lr = α`` gives
             the lecture's update. Ignored if ``after_update`` takes over the update.

@@ -25,7 +25,7 @@ parts, runs SARSA on the windy gridworld and compares all three on cliff walking
 # * **Expected SARSA**: :math:`b(S') = \sum_a \pi(a \mid S')\, Q(S', a)`, the average under the policy.
 #
 # The update is one gradient step on :math:`\tfrac12(\text{target} - Q(S,A))^2` with step size α (the
-# target held fixed), so the kit writes it as a loss, :class:`~components.objectives.TDControlLoss`,
+# target held fixed), so the kit writes it as a loss, :class:`~components.objectives.ActionValueLoss`,
 # and lets ``torch.optim.SGD(lr=α)`` take the step. The same loss will later train linear and deep
 # Q-functions. Here is one update, checked against the formula by hand:
 
@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict
 
 from components.modules import QTable
-from components.objectives import TDControlLoss
+from components.objectives import ActionValueLoss
 
 q_table = QTable(n_states=3, n_actions=2, init=torch.tensor([[0.0, 1.0], [2.0, 4.0], [0.0, 0.0]]))
 transition = TensorDict({
@@ -45,7 +45,7 @@ transition = TensorDict({
 
 for target in ("sarsa", "q_learning"):
     table = QTable(3, 2, init=q_table.values)
-    loss = TDControlLoss(table, target=target, gamma=1.0)
+    loss = ActionValueLoss(table, bootstrap=target, gamma=1.0)
     optimizer = torch.optim.SGD(table.parameters(), lr=0.5)
     optimizer.zero_grad()
     loss(transition.clone())["loss_td"].backward()   # ½ (R + γ b(S') − Q(S, A))²
@@ -153,7 +153,7 @@ plt.show()
 # bootstraps, :math:`q_t^{(n)} = R_{t+1} + \gamma R_{t+2} + \dots + \gamma^{n-1} R_{t+n} + \gamma^n Q(S_{t+n},
 # A_{t+n})`. The pair ``(S_t, A_t)`` is updated n steps after it was visited, when those rewards are
 # known; the kit keeps the last n transitions of every run in an :class:`~components.data.NStepWindow`
-# and the same loss computes the n-step return (``TDControlLoss(..., n_steps=n)``).
+# and the same loss computes the n-step return (``ActionValueLoss(..., n_steps=n)``).
 #
 # Thousands of runs: the fused engine
 # -----------------------------------

@@ -25,7 +25,7 @@ pairs at once, each in proportion to its *eligibility trace*.
 # ======================================================  =====================================================
 # backward-view SARSA(λ) (lecture 000)                    the kit
 # ======================================================  =====================================================
-# :math:`\delta = R + \gamma Q(S', A') - Q(S, A)`          ``TDControlLoss(q_table, target="sarsa")``'s ``td_error``
+# :math:`\delta = R + \gamma Q(S', A') - Q(S, A)`          ``ActionValueLoss(q_table, bootstrap="sarsa")``'s ``td_error``
 # :math:`E(S, A) \leftarrow E(S, A) + 1`                  ``EligibilityTraceUpdater.accumulate``: ``e ← γλe + ∇Q(S, A)``
 # :math:`Q \leftarrow Q + \alpha \delta E` for all pairs  ``EligibilityTraceUpdater.apply(δ)``: ``θ ← θ + αδe``
 # :math:`E \leftarrow \gamma\lambda E`                    (the decay happens at the next ``accumulate``)

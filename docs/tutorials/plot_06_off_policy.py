@@ -208,12 +208,12 @@ from components.functional import trace_coefficients
 
 pi_taken = torch.tensor([0.925, 0.025])                  # π(a|s) of a greedy and a non-greedy action
 rho = pi_taken / 0.25
-for kind in ("is", "tree_backup", "retrace"):
-    c = trace_coefficients(kind, 0.9, target_probs=pi_taken, ratios=rho)
-    print(f"{kind:>12}: c(greedy) = {c[0]:.3f}, c(other) = {c[1]:.4f}")
+for correction in ("is", "tree_backup", "retrace"):
+    c = trace_coefficients(correction, 0.9, target_probs=pi_taken, ratios=rho)
+    print(f"{correction:>12}: c(greedy) = {c[0]:.3f}, c(other) = {c[1]:.4f}")
 
 # %%
-# :class:`~components.objectives.OffPolicyTDLoss` computes these targets for a whole trajectory and
+# :class:`~components.objectives.ActionValueLoss` with ``bootstrap="expected_sarsa"`` and ``correction=`` computes these targets for a whole trajectory and
 # trains any head that writes ``action_value`` -- a Q-table here, a linear head or a network elsewhere.
 # The ``off_policy_td`` recipe learns :math:`Q^\pi` on the 4x3 grid world from uniformly random
 # behaviour, for π = 0.1-greedy with respect to :math:`Q^*`. Every correction learns from the *same*

@@ -33,14 +33,14 @@ from tensordict.nn import TensorDictSequential
 
 from components.envs import OneHotFeatures, make_env
 from components.modules import EpsilonGreedyActor, LinearQ, QTable
-from components.objectives import TDControlLoss
+from components.objectives import ActionValueLoss
 from components.runtime.online import run_online_control
 
 
 def sarsa(value_network, runs=4, episodes=100):
     env = make_env("gridworld-4x3", batch_size=[runs], seed=0)
     actor = EpsilonGreedyActor(env.n_actions, 0.1, [runs], generator=torch.Generator().manual_seed(0))
-    loss = TDControlLoss(value_network, target="sarsa", gamma=1.0)
+    loss = ActionValueLoss(value_network, bootstrap="sarsa", gamma=1.0)
     optimizer = torch.optim.SGD(value_network.parameters(), lr=0.2)
     return run_online_control(env, value_network, actor, loss, optimizer, episodes=episodes)
 
@@ -158,7 +158,7 @@ cartpole = make_tabular_env("cartpole-balance", [2], seed=0, state_bins=6)
 print(f"cartpole as a table: {cartpole.n_states} states, {cartpole.n_actions} actions, γ = {cartpole.gamma}")
 cartpole_q = QTable(cartpole.n_states, cartpole.n_actions, batch_shape=[2])
 actor = EpsilonGreedyActor(cartpole.n_actions, 0.1, [2], generator=torch.Generator().manual_seed(0))
-loss = TDControlLoss(cartpole_q, target="q_learning", gamma=cartpole.gamma)
+loss = ActionValueLoss(cartpole_q, bootstrap="q_learning", gamma=cartpole.gamma)
 stats = run_online_control(cartpole, cartpole_q, actor, loss, torch.optim.SGD(cartpole_q.parameters(), lr=0.5),
                            episodes=2)
 print("returns of the first two episodes (2 runs):", stats.returns.round().tolist())

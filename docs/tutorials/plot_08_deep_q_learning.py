@@ -101,7 +101,7 @@ policy = TensorDictSequential(network, actor)
 
 buffer = make_replay_buffer(capacity=100_000, batch_size=255, slice_len=5, prioritized=True, alpha=0.6, beta=0.4,
                             generator=torch.Generator().manual_seed(spawn_seeds(0, 1, stream="replay")[0]))
-loss = DeepQLoss(network, gamma=0.99, n_steps=3, double_dqn=True, loss_function="smooth_l1")
+loss = DeepQLoss(network, gamma=0.99, n_steps=3, double=True, loss_function="smooth_l1")
 target_updater = SoftUpdate(loss, tau=0.005)   # TorchRL's Polyak update of w⁻
 optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
 
@@ -133,7 +133,7 @@ for batch in collector:
             sample["update_mask"] = complete_returns_mask(sample["next", "done"], 3)
             out = loss(sample)
             optimizer.zero_grad()
-            out["loss"].backward()
+            out["loss_td"].backward()
             torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
             optimizer.step()
             target_updater.step()
