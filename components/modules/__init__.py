@@ -32,7 +32,7 @@ from components.modules.features import (FEATURE_KINDS, TILE_GROUPS, OneHotFeatu
                                          linear_q_network, tile_groups)
 from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.tables import QTable, VTable
-from components.modules.target_policy import TARGET_POLICY_KINDS, TargetPolicy
+from components.modules.target_policy import TARGET_POLICY_FAMILIES, TargetPolicy
 
 __all__ = [
     "QTable",
@@ -59,5 +59,5 @@ __all__ = [
     "GlieSchedule",
     "StateVisitSchedule",
     "TargetPolicy",
-    "TARGET_POLICY_KINDS",
+    "TARGET_POLICY_FAMILIES",
 ]
