@@ -32,15 +32,9 @@ seed gives the same episodes for the same actions, copy 0 of a batch behaves as 
 that seed, and ``set_seed`` takes effect at the next reset. Random actions (``env.rollout`` without a
 policy) come from torch's global generator, as in TorchRL: seed it with ``torch.manual_seed``.
 
-Speed. On the project's machine a raw loop ``timestep = env.step(action)`` costs 25-150 µs per
-step (cheetah-run ~28 µs, cartpole-swingup ~80 µs, walker-walk ~120 µs). TorchRL's
-:class:`torchrl.envs.DMControlEnv` adds 200-300 µs to every step of ``rollout`` (0.12-0.34x the
-raw loop's steps per second). Profiled (py-spy, cheetah-run), the dm_control step is only 26% of
-its rollout; the rest is ``rand_action`` (21%: ``Composite.rand`` -> ``Bounded.rand`` -> a
-TensorDict built with ``from_dict``), spec ``encode`` of every numpy output (12%),
-``GymLikeEnv.read_obs`` / ``read_reward`` / ``read_done`` (21%), ``EnvBase._step_proc_data`` with
-``_complete_done`` walking the done specs (10%), ``maybe_reset`` / ``any_done`` (5%) and
-``step_mdp`` (3%). What this class does instead:
+Why not TorchRL's :class:`torchrl.envs.DMControlEnv`: its per-step work costs several times the physics step
+of the cheap tasks (measured and profiled in :doc:`/continuous`, "Throughput of the dm-control bridge").
+What this class does instead:
 
 * the observation is written straight into a float32 numpy buffer (one slice assignment per
   entry, the cast happens in the copy) and handed to torch with ``torch.from_numpy`` (no copy, no
@@ -61,15 +55,8 @@ TensorDict built with ``from_dict``), spec ``encode`` of every numpy output (12%
   Anything else (a policy, a callback, ``tensordict=``, ``out=``, ...) goes through TorchRL's
   rollout, which then uses the cheaper ``step_and_maybe_reset``.
 
-Measured (``benchmarks/dm_control_throughput.py``, same process, best of interleaved repeats):
-the fast rollout reaches 0.93-0.97x the raw loop on cartpole-swingup, cheetah-run and walker-walk;
-the per-step API (``fast_rand_action`` + ``step_and_maybe_reset``) 0.26-0.56x (0.57-0.82x with
-``batch_size=[8]``, 0.45-0.77x with ``action_repeat=4``); TorchRL's ``Collector`` on this env
-0.13-0.37x (its own per-step work dominates); TorchRL's ``DMControlEnv`` 0.11-0.34x.
-Per step, the TensorDict work left costs 20-40 µs, and the interleaving itself slows the dm_control
-step down (cheetah: 28 µs in a tight loop, 40-50 µs between TensorDict operations -- caches), so a
-per-step API cannot reach the raw loop on the cheap tasks; batch collection should use ``rollout``
-or a batch of copies (``batch_size=[8]`` pays the per-step TensorDict work once for 8 env steps).
+A per-step API cannot reach the raw loop on the cheap tasks (some TensorDict work per step remains);
+batch collection should use ``rollout`` or a batch of copies, which pays that work once for all of them.
 
 Import order: import the kit (or tensordict / torchrl; torch alone is not enough) *before* dm_control.
 dm_control with ``MUJOCO_GL=egl`` loads Mesa's LLVM; importing triton (which tensordict does) after that

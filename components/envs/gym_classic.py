@@ -9,12 +9,9 @@ discrete action, like the finite MDPs), float32 ``("next", "reward")`` ``[*batch
 ``truncated`` from gymnasium's ``TimeLimit`` (500 / 200 / 500 steps, or ``max_steps``), and the
 ``episode_reward`` / ``step_count`` bookkeeping of ``DMControl``.
 
-Why not TorchRL's :class:`~torchrl.envs.GymEnv`: its rollout costs ~160 µs per step on top of a raw
-``env.step`` of 6-30 µs (0.03-0.15x the raw loop's steps per second: spec-driven numpy->torch
-conversion, info-dict reading, ``EnvBase.step`` post-processing, ``step_mdp``); this wrapper writes
-into float32 numpy buffers and has the fast random/given-action
-:meth:`~components.envs.dm_control.LoopedEnv.rollout` (0.77-0.93x the raw loop,
-``benchmarks/dm_control_throughput.py``).
+Why not TorchRL's :class:`~torchrl.envs.GymEnv`: its per-step conversions cost many times a classic-control
+step; this wrapper writes into numpy buffers and has the fast
+:meth:`~components.envs.dm_control.LoopedEnv.rollout` (measured in :doc:`/continuous`).
 
 Seeding: copy ``i``'s first reset after ``set_seed(seed)`` is ``reset(seed=s_i)``
 (``s_i = SeedSequence(seed).generate_state(n)[i]``), later resets continue that generator.

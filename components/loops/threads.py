@@ -1,10 +1,8 @@
 """Run small-tensor loops on one CPU thread.
 
 Tabular and linear agents step through thousands of tiny tensor operations (a few thousand numbers
-each). Splitting such an operation over two threads costs more in synchronisation than it saves:
-measured on this project's 2-core machine, batched Q-learning with 1000 runs took 2.4 ms per step on one
-thread and 8.7 ms on two while the machine was busy. Deep-learning recipes with big matrices should
-keep the default.
+each). Splitting such an operation over two threads costs more in synchronisation than it saves
+(:doc:`/benchmarks`). Deep-learning recipes with big matrices should keep the default.
 """
 
 from __future__ import annotations
