@@ -11,27 +11,9 @@ episode returns their episodes -- one row per run, time last, zero-padded, with 
 valid steps and False everywhere in the rows of runs that did not finish -- then starts those runs
 afresh. Nothing loops over runs in Python: one step is one indexed write for all runs.
 
-What was reused from TorchRL, and why the rest is here
-------------------------------------------------------
-
-The transitions are TorchRL's (``env.step`` output: ``observation``, ``action``, ``action_log_prob``,
-``("next", "reward")``, ``("next", "done")``, ...), the storage is a :class:`~tensordict.TensorDict`, and
-the output has the layout of TorchRL's padded trajectories (:func:`torchrl.collectors.utils.split_trajectories`:
-zero padding along time plus a boolean mask), so :class:`~components.objectives.MCControlLoss` also
-accepts the ``("collector", "mask")`` batches of a TorchRL collector. What TorchRL has does not fit
-the batched-runs layout:
-
-* ``TensorDictReplayBuffer`` + ``SliceSampler`` store transitions and *sample random* slices for replay;
-  an on-policy Monte-Carlo update needs *the episode that just ended*, once, for the run that played it.
-  TorchRL's storages also write all envs of a batch at one shared cursor, while each run here needs its
-  own write index (runs are at different steps of their episodes).
-* ``Collector(..., trajs_per_batch=n)`` yields ``n`` complete trajectories, but its rows are
-  trajectories in order of completion, not runs: which run played a row is lost, so run ``i``'s table
-  (``QTable(batch_shape=[n_runs])``) cannot be updated from it, and a fast run contributes several
-  episodes to a batch while a slow run's episode is held back -- per-run GLIE (``ε_k = 1/k`` counted in
-  that run's episodes) and "update after every episode" both need one row per run. It also resets the
-  env itself, so exploring starts (``env.set_state``) cannot be injected at episode starts.
-* ``split_trajectories`` pads one rollout chunk; episodes that span two chunks stay split.
+The transitions, the TensorDict storage and the padded layout (zero padding plus a ``mask``, as
+:func:`torchrl.collectors.utils.split_trajectories`) are TorchRL's; why its replay buffers and collectors do
+not fit one row per run is in :doc:`/design` ("Where the kit does not use TorchRL's part").
 """
 
 from __future__ import annotations

@@ -30,33 +30,10 @@ varies fastest), as :func:`~components.functional.ravel_index` and ``numpy.ravel
 Batching. Every function and transform works on any leading dims ``[..., d]`` at once; nothing loops over
 batch elements (loops run over the ``d`` dimensions or the tilings only where shapes are ragged).
 
-What TorchRL has, and why not only that
----------------------------------------
-
-TorchRL 0.15's :class:`torchrl.envs.transforms.ActionDiscretizer` (``torchrl/envs/transforms/_action.py``)
-bins each action dimension, but:
-
-1. its bin values never include both bounds: for bin ``k`` of ``n`` its ``MEDIAN`` strategy (the
-   default) sends ``low + (k + ½)/n · (high − low)``, the interval midpoints, ``LOW`` sends
-   ``low + k/n · (high − low)`` (never ``high``) and ``HIGH`` ``low + (k + 1)/n · (high − low)``
-   (never ``low``). With 3 bins on ``[−1, 1]`` that is ``{−⅔, 0, ⅔}``, ``{−1, −⅓, ⅓}`` or
-   ``{−⅓, ⅓, 1}``, so full throttle (±1), which bang-off-bang control needs, is unreachable;
-2. for a 1-D action it produces ``MultiCategorical`` of shape ``[1]``, which
-   :class:`torchrl.modules.QValueActor` / ``QValueModule`` reject (``_find_action_space`` maps
-   ``MultiCategorical`` to ``"multi_categorical"``, not one of ``one_hot``, ``mult_one_hot``, ``binary``,
-   ``categorical``: "action_space must be one of [...], got multi_categorical");
-3. it has no joint (all-combinations) action set, so a Q-network with one output per action cannot be
-   used for ``d > 1``.
-
-The kit's action transforms reuse TorchRL's :class:`~torchrl.envs.transforms.Transform` inverse path
-(``in_keys_inv``/``out_keys_inv``, ``transform_input_spec``, so ``check_env_specs``, rollouts, collectors
-and replay-buffer ``inv`` work as for ``ActionDiscretizer``) and its specs, and fix the three points:
-bins include the bounds, the joint transform writes ``Categorical(n)`` and the factorized one
-``Categorical(n, shape=[*batch, d])`` when every dimension has the same number of bins (both accepted by
-``QValueActor(..., spec=env.action_spec_unbatched)``; for the factorized one, with ``strict_shape=False``,
-it takes the argmax per dimension of an ``action_value`` of shape ``[*batch, d, n]``), and the joint set
-exists. TorchRL has no observation binning, tile coding, RBF or
-one-hot feature modules; those are the kit's own.
+Why not TorchRL's :class:`~torchrl.envs.transforms.ActionDiscretizer`: its bins never include both bounds,
+a 1-D action becomes a ``MultiCategorical`` that ``QValueActor`` rejects, and it has no joint action set
+(:doc:`/continuous`, "Why the kit has its own action discretizers"); the kit's transforms reuse its
+inverse path and specs.
 """
 
 from __future__ import annotations
