@@ -22,6 +22,7 @@ __all__ = [
     "check_positive",
     "check_finite_number",
     "check_interval",
+    "check_all_in_interval",
     "check_count",
     "check_seed",
     "check_allocation",
@@ -102,6 +103,17 @@ def check_interval(value, name: str, low: float, high: float, *, open_low: bool 
     if not (above and below):  # also rejects NaN
         raise ValueError(f"{name} must lie in {text}, got {number}")
     return number
+
+
+def check_all_in_interval(values, name: str, low: float, high: float):
+    """``values`` (a tensor or array) after checking that every entry is a finite number in [``low``, ``high``]
+    (per-run step sizes, per-step λ). NaN and infinities are refused; works without importing torch."""
+    inside = (values >= low) & (values <= high) & (abs(values) != math.inf)  # NaN fails every comparison
+    if not bool(inside.all()):
+        text = f"[{low:g}, {high:g}]" if math.isfinite(high) else f"[{low:g}, inf)"
+        raise ValueError(f"{name} must hold finite numbers in {text}, got values from {float(values.min()):g} to "
+                         f"{float(values.max()):g}")
+    return values
 
 
 def check_count(value, name: str, minimum: int = 1) -> int:

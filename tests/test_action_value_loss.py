@@ -200,6 +200,19 @@ def perturb_target(loss):
             p.add_(0.3 * torch.randn(p.shape, generator=g, dtype=p.dtype))
 
 
+def picking_and_evaluating_values(loss, net, td):
+    """``Q(s_t, ·)``, ``Q(s'_t, ·)`` of the online network and of the one that evaluates: a perturbed target
+    copy ``w⁻`` if the loss keeps one (so the test can tell them apart), else the online one."""
+    online, online_next = q_values(net, td["observation"]), q_values(net, td["next", "observation"])
+    if not loss.delay_value:
+        return online, online_next, online, online_next
+    perturb_target(loss)
+    evaluated = q_values(net, td["observation"], loss.target_value_network_params)
+    evaluated_next = q_values(net, td["next", "observation"], loss.target_value_network_params)
+    assert not torch.allclose(evaluated_next, online_next)
+    return online, online_next, evaluated, evaluated_next
+
+
 # ---------------------------------------------------------------------------------------------- the contract
 @pytest.mark.parametrize("name", HEADS)
 def test_keys_shapes_and_the_priority_written_into_the_input(name):
@@ -279,16 +292,7 @@ def test_each_bootstrap_gives_the_target_by_hand(name, bootstrap, double, n_step
     net, draw = make_head(name)
     td = trajectory(name, net, draw)
     loss = make_loss(name, net, bootstrap=bootstrap, double=double, n_steps=n_steps)
-    online = q_values(net, td["observation"])
-    online_next = q_values(net, td["next", "observation"])
-    if double:
-        perturb_target(loss)
-        evaluated = q_values(net, td["observation"], loss.target_value_network_params)
-        evaluated_next = q_values(net, td["next", "observation"], loss.target_value_network_params)
-        assert not torch.allclose(evaluated_next, online_next)
-    else:
-        evaluated, evaluated_next = online, online_next
-    expected = hand_targets(td, online, online_next, evaluated, evaluated_next, bootstrap=bootstrap,
+    expected = hand_targets(td, *picking_and_evaluating_values(loss, net, td), bootstrap=bootstrap,
                             decoupled=is_decoupled(name), n_steps=n_steps)
     torch.testing.assert_close(loss.targets(td.clone()).double(), expected, rtol=1e-5, atol=1e-5)
 
@@ -300,16 +304,8 @@ def test_each_correction_gives_the_lambda_return_by_hand(name, correction, boots
     net, draw = make_head(name)
     td = trajectory(name, net, draw)
     loss = make_loss(name, net, bootstrap=bootstrap, double=double, correction=correction)
-    online = q_values(net, td["observation"])
-    online_next = q_values(net, td["next", "observation"])
-    if double:
-        perturb_target(loss)
-        evaluated = q_values(net, td["observation"], loss.target_value_network_params)
-        evaluated_next = q_values(net, td["next", "observation"], loss.target_value_network_params)
-    else:
-        evaluated, evaluated_next = online, online_next
     epsilon = 0.0 if correction == "q_lambda" else EPSILON  # Watkins's Q(λ): the greedy target policy
-    expected = hand_targets(td, online, online_next, evaluated, evaluated_next, bootstrap=bootstrap,
+    expected = hand_targets(td, *picking_and_evaluating_values(loss, net, td), bootstrap=bootstrap,
                             decoupled=is_decoupled(name), correction=correction, epsilon=epsilon)
     torch.testing.assert_close(loss.targets(td.clone()).double(), expected, rtol=1e-5, atol=1e-5)
 

@@ -29,11 +29,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
-from components.checks import check_positive
+from components.checks import check_all_in_interval, check_positive, check_unit_interval
 from components.functional.importance import log_probabilities_of_actions
 from components.functional.td import greedy_probabilities
 from components.modules.epsilon_greedy import epsilon_greedy_probabilities
-from components.modules.schedules import _check_in_range
 
 __all__ = ["TargetPolicy", "TARGET_POLICY_FAMILIES"]
 
@@ -112,8 +111,12 @@ class TargetPolicy(TensorDictModuleBase):
         if value is not None:
             if self.family != "epsilon_greedy":
                 raise ValueError(f"epsilon applies to family='epsilon_greedy' only, this policy is {self.family!r}")
-            checked = _check_in_range(value, "epsilon", 0.0, 1.0)
-            value = float(checked) if checked.ndim == 0 else checked
+            if isinstance(value, torch.Tensor) and value.ndim > 0:  # one ε per run
+                if not value.is_floating_point():
+                    value = value.to(torch.get_default_dtype())
+                value = check_all_in_interval(value, "epsilon", 0.0, 1.0)
+            else:
+                value = check_unit_interval(value, "epsilon")
         self._epsilon = value
 
     @property

@@ -44,12 +44,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import AUTO_LOSS_MASK_KEYS, LossModule
 
+from components.checks import check_all_in_interval, check_count, check_discount, check_unit_interval
 from components.functional import discounted_returns, lambda_returns, n_step_returns, td_targets
 from components.objectives.mc_control import first_visit_mask, sample_average_weights
 
@@ -72,14 +75,13 @@ class _PredictionLoss(LossModule):
                 f"writing 'state_value'), got {type(value_network).__name__}"
             )
         self.value_network = value_network
-        self.gamma = _check_unit(gamma, "gamma")
+        self.gamma = check_discount(gamma)
         self.reduction = "sum"
         if step_size is None:
             self.step_size = None
         else:
-            step_size = torch.as_tensor(step_size, dtype=torch.get_default_dtype())
-            if not torch.isfinite(step_size).all() or (step_size < 0).any():
-                raise ValueError(f"step_size must be finite and >= 0, got {step_size}")
+            step_size = check_all_in_interval(torch.as_tensor(step_size, dtype=torch.get_default_dtype()),
+                                              "step_size", 0.0, math.inf)
             self.register_buffer("step_size", step_size)
 
     # TorchRL calls this from set_keys(); the prediction losses have no value estimator to forward to.
@@ -409,18 +411,16 @@ class TDPredictionLoss(_PredictionLoss):
     ):
         super().__init__(value_network, gamma, step_size)
         self.precomputed_targets = bool(precomputed_targets)
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"n must be an integer >= 1, got {n!r}")
+        n = check_count(n, "n")
         if lmbda is not None and n != 1:
             raise ValueError(f"choose n-step targets (n={n}) or λ-returns (lmbda), not both")
         if self.precomputed_targets and (lmbda is not None or n != 1):
             raise ValueError("precomputed_targets=True reads the targets from value_target: n and lmbda do not apply")
         self.n = n
         if lmbda is None or not isinstance(lmbda, torch.Tensor):
-            self.lmbda = None if lmbda is None else _check_unit(lmbda, "lmbda")
+            self.lmbda = None if lmbda is None else check_unit_interval(lmbda, "lmbda")
         else:
-            if not ((lmbda >= 0) & (lmbda <= 1)).all():
-                raise ValueError(f"lmbda must lie in [0, 1], got {lmbda}")
+            check_all_in_interval(lmbda, "lmbda", 0.0, 1.0)
             self.register_buffer("lmbda", lmbda.to(torch.get_default_dtype()))
 
     @property
@@ -519,10 +519,8 @@ def n_step_transitions(trajectory: TensorDictBase, n, gamma: float) -> TensorDic
     """
     several = not isinstance(n, int)
     ns = list(n) if several else [n]
-    for value in ns:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"n must be an integer >= 1 (or a sequence of them), got {value!r}")
-    gamma = _check_unit(gamma, "gamma")
+    ns = [check_count(value, "n") for value in ns]
+    gamma = check_discount(gamma)
     batch_shape = trajectory.batch_size
     if len(batch_shape) == 0:
         raise ValueError("the trajectory must have a time dim (batch_size [*B, T])")
@@ -598,12 +596,3 @@ def _expand_index(index: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def _as_tuple(key) -> tuple:
     return key if isinstance(key, tuple) else (key,)
 
-
-def _check_unit(value, name: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}") from None
-    if not 0.0 <= number <= 1.0:
-        raise ValueError(f"{name} must lie in [0, 1], got {number}")
-    return number
