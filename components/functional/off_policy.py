@@ -48,9 +48,8 @@ A ratio of 0 (``π(a|s) = 0``) is allowed and cuts what follows; ``μ(a|s) = 0``
 never reach these functions as a ratio: :func:`~components.functional.importance.log_importance_ratios`
 reports it.
 
-Why not TorchRL: TorchRL has no importance-weighted TD targets; its ``ReinforceLoss``/``A2CLoss`` are
-on-policy, and its ``VTrace`` estimator is for state values with a policy-gradient actor (IMPALA), with
-time at dim -2; there is no Retrace, Tree-Backup or Watkins Q(λ) target for action values.
+Why not TorchRL: it has no importance-weighted TD target and no Retrace, Tree-Backup or Watkins Q(λ)
+return for action values (its ``VTrace`` is IMPALA's, for state values).
 """
 
 from __future__ import annotations

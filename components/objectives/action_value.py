@@ -160,6 +160,7 @@ class ActionValueLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    out_keys = ["loss_td", "td_error"]
     # convert_to_functional() expects these names declared on the class, as TorchRL's losses do
     value_network: TensorDictModuleBase
     value_network_params: TensorDictParams

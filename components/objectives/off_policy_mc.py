@@ -28,9 +28,8 @@ of ``W G`` instead: ``N(S_t, A_t) ← N + 1``, ``Q ← Q + (1/N)(W G − Q)``, a
 those with ``W = 0`` (their target is 0), so ``Q(s, a) = Σ W G / n``. For control the target is 0 at the
 steps earlier in the episode than the cut-off.
 
-Why not TorchRL: its off-policy corrections (the V-trace value estimator, PPO's clipped ratio) are
-truncated per-step corrections of TD targets; it has no Monte-Carlo estimator with cumulative weights ``C``,
-no greedy cut-off, and its losses average over the batch (which would change every run's step size).
+Why not TorchRL: its off-policy corrections (V-trace, PPO's clipped ratio) are per-step corrections of TD
+targets averaged over the batch, not Monte-Carlo estimates with cumulative weights ``C`` and a greedy cut-off.
 """
 
 from __future__ import annotations

@@ -31,12 +31,9 @@ multiplies each run's terms of the loss: with ``SGD(lr=1)`` run ``b`` then takes
 A sweep over α is one batch, e.g. tables of batch shape ``[n_alphas, n_runs]`` with
 ``step_size=alphas[:, None]``.
 
-Why not TorchRL's pieces: TorchRL's value losses (``A2CLoss``'s critic, ``DQNLoss``) average over the
-batch, which changes the per-run step size; it has no Monte-Carlo prediction loss with first-visit
-masks or ``1/N`` step sizes; and its ``MultiStep`` post-processor keeps ``("next", "terminated")``
-of the first step when it moves ``("next", "observation")`` to a terminal state ``n`` steps ahead, so a
-target built from it bootstraps from the terminal state's value (and it costs
-``O(episodes · T · n)``): :func:`n_step_transitions` is the replacement.
+Why not TorchRL's pieces: its value losses average over the batch (which changes each run's step size),
+it has no first-visit or ``1/N`` Monte-Carlo loss, and its ``MultiStep`` bootstraps from a terminal state
+``n`` steps ahead, which :func:`n_step_transitions` does not.
 """
 
 from __future__ import annotations
