@@ -33,9 +33,10 @@ S&B §6.7), ``Σ_a π_Q(a|s') Q⁻(s', a)`` with π computed from the online val
   correction (:func:`~components.functional.off_policy.trace_coefficients`): ``"is"`` ``λρ``,
   ``"tree_backup"`` ``λπ(a|s)``, ``"retrace"`` ``λ min(1, ρ)``, ``"q_lambda"`` ``λ 1[π(a|s) > 0]``
   (Watkins's Q(λ) with the greedy π), ``ρ = π(a|s) / μ(a|s)`` from the stored ``action_log_prob`` of the
-  behaviour policy μ. The bootstrap is then ``expected_sarsa`` (π a :class:`~components.modules.TargetPolicy`)
-  or ``q_learning`` (π greedy: ``π(a|s) = 1`` for ``argmax_a Q(s, a)``). With λ = 0 every correction is the
-  one-step target.
+  behaviour policy μ. The bootstrap is then ``expected_sarsa`` (π a :class:`~components.modules.TargetPolicy`
+  or probabilities in the input) or ``q_learning`` (π the deterministic greedy policy: ``π(a|s) = 1`` for
+  the action ``argmax`` picks, the first of tied maxima; ``TargetPolicy("greedy")`` shares ties instead).
+  With λ = 0 every correction is the one-step target.
 
 Every return stops at a ``done``, bootstraps at a truncation and at the trajectory's end, never after a
 termination (the functional layer's one rule).
