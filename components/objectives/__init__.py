@@ -1,4 +1,4 @@
-"""Losses and updaters: prediction, MC control, one action-value loss (TD control, off-policy TD(λ), deep Q-learning), traces, off-policy MC.
+"""Losses and updaters: prediction, MC control, one action-value loss (TD to deep Q-learning), traces, off-policy MC.
 
 TorchRL ``LossModule`` subclasses that read TensorDict keys and call :mod:`components.functional` for the math.
 
