@@ -5,7 +5,7 @@ them (note 001 "Approximate Q-learning", note 004 "Function approximation"); wit
 active feature shares the TD error (S&B §12.7, the book's Figure 12.10 on mountain car)::
 
     Q(s, a) = w_aᵀ φ(s)                            φ: the active tiles of several tilings of the observation
-    δ ← R + γ Q(S', A') − Q(S, A)                  (--target q_learning: R + γ max_a Q(S', a) − Q(S, A))
+    δ ← R + γ Q(S', A') − Q(S, A)                  (--bootstrap q_learning: R + γ max_a Q(S', a) − Q(S, A))
     e ← γλ e + ∇_w Q(S, A)                         (--trace replacing: the active features' traces = 1)
     w ← w + α δ e
 
@@ -28,12 +28,23 @@ are small by default; the full-size runs are presets::
     python -m recipes linear_sarsa_lambda --task mountain-car               # λ = 0 and 0.9, 4 x 10 episodes
     python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50 --lmbda 0 0.68 0.84 0.92 0.96  # Fig. 12.10
     python -m recipes linear_sarsa_lambda --task mountain-car --lmbda 0 --episodes 500 --runs 100          # Fig. 10.2
+
+The lectures' approximate Q-learning (note 001 "Approximate Q-Learning", note 003 "Feature-based
+representations") is this recipe with the Q-learning bootstrap and λ = 0, where the trace is the
+gradient f(S, A) and the update the plain w ← w + α δ f::
+
+    Q(s, a) = Σ_i w_i f_i(s, a)
+    δ ← R + γ max_a' Q(S', a') − Q(S, A)
+    w_i ← w_i + α δ f_i(S, A)
+
+    python -m recipes linear_sarsa_lambda --preset approx_q_learning                          # cartpole-balance
+    python -m recipes linear_sarsa_lambda --preset approx_q_learning --task mountain-car --features rbf --alpha 0.2
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -89,6 +100,9 @@ class Config(BaseConfig):
                        "S&B Example 10.1 on mountain car: semi-gradient SARSA and SARSA(0.9), 10 runs x 30 episodes"),
         "benchmark": Preset(("--task", "cartpole-balance", "--episodes", "500", "--runs", "4", "--eval-episodes", "5"),
                             "the linear agent above 900 on cartpole-balance, 4 runs x 500 episodes (docs/continuous.rst)"),
+        "approx_q_learning": Preset(("--bootstrap", "q_learning", "--lmbda", "0", "--trace", "accumulating"),
+                                    "the lectures' approximate Q-learning (notes 001, 003): one-step Q-learning on "
+                                    "features, w ← w + α δ f"),
     }
 
     task: str = "cartpole-balance"
@@ -99,8 +113,9 @@ class Config(BaseConfig):
     """Trace decays λ to compare (0: one-step semi-gradient SARSA, the book's Figure 10.2). Task default: 0 and
     0.9 on mountain car, 0.9 elsewhere."""
 
-    target: str = "sarsa"
-    """sarsa (SARSA(λ)) or q_learning (Watkins's Q(λ): traces cut after exploratory actions)."""
+    bootstrap: str = "sarsa"
+    """Bootstrap of the TD target: sarsa (SARSA(λ)) or q_learning (Watkins's Q(λ): traces cut after exploratory
+    actions; with λ = 0 the lectures' approximate Q-learning, --preset approx_q_learning)."""
 
     trace: str = "replacing"
     """Eligibility trace: replacing (the book's choice for Figure 12.10) or accumulating."""
@@ -192,8 +207,8 @@ class Config(BaseConfig):
                      ("--tiles", self.tiles), ("--max-steps", self.max_steps), ("--action-repeat", self.action_repeat))
         if not self.lmbda or any(not 0.0 <= x <= 1.0 for x in self.lmbda):
             raise ValueError(f"--lmbda must be values in [0, 1], got {list(self.lmbda)}")
-        if self.target not in ("sarsa", "q_learning"):
-            raise ValueError(f"--target must be sarsa or q_learning, got {self.target!r}")
+        if self.bootstrap not in ("sarsa", "q_learning"):
+            raise ValueError(f"--bootstrap must be sarsa or q_learning, got {self.bootstrap!r}")
         if self.trace not in ("replacing", "accumulating"):
             raise ValueError(f"--trace must be replacing or accumulating, got {self.trace!r}")
         if self.tile_groups not in TILE_GROUPS:
@@ -228,9 +243,20 @@ class Config(BaseConfig):
             raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
 
 
-def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress | None = None):
-    """One batch of ``config.runs`` agents with trace decay ``lmbda``; returns ``(stats, head, env, policy)``.
-    A ``tracker`` follows the training in the run folder (progress, checkpoints of the weights)."""
+class LinearControl(NamedTuple):
+    """One batch of linear agents with one trace decay λ: the env, the features-and-head network, the head
+    (the weights), the ε-greedy actor, the TD loss and the trace updater that replaces an optimizer."""
+
+    env: object
+    network: TensorDictSequential
+    head: object
+    actor: EpsilonGreedyActor
+    loss: ActionValueLoss
+    traces: object
+
+
+def build(config: Config, lmbda: float) -> LinearControl:
+    """``config.runs`` agents with trace decay ``lmbda`` on ``config.task``'s discretized actions and features."""
     repeat = {"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}
     env = make_env(config.task, batch_size=[config.runs], seed=config.seed, max_steps=config.max_steps, **repeat)
     env, n_actions = with_discrete_actions(env, config.action_bins)
@@ -248,21 +274,26 @@ def train(config: Config, lmbda: float, progress=None, tracker: OnlineProgress |
                                      init=config.init)
     actor = EpsilonGreedyActor(n_actions, config.epsilon, [config.runs],
                                generator=torch.Generator().manual_seed(config.seed))
-    loss = ActionValueLoss(network, bootstrap=config.target, gamma=config.gamma)
+    loss = ActionValueLoss(network, bootstrap=config.bootstrap, gamma=config.gamma)
     step_size = config.alpha / (network[0].num_tilings if config.features == "tiles" else 1)  # α / active tiles
     if config.features == "tiles" and config.trace_storage == "sparse":
         traces = SparseTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, trace=config.trace, alpha=step_size,
                                     rows_key=head.feature_key)
     else:
         traces = EligibilityTraceUpdater(head, gamma=config.gamma, lmbda=lmbda, trace=config.trace, alpha=step_size)
+    return LinearControl(env, network, head, actor, loss, traces)
+
+
+def train(config: Config, agent: LinearControl, progress=None, tracker: OnlineProgress | None = None):
+    """``config.episodes`` episodes per run, the traces updating the weights after every step; returns the
+    episode statistics. A ``tracker`` follows the training in the run folder (progress, checkpoints of the weights)."""
     if tracker is not None:
-        tracker.watch(head=head)
-    stats = run_online_control(
-        env, network, actor, loss, None, episodes=config.episodes, progress=progress, choose_next_first=True,
-        after_update=lambda batch, output: control_trace_step(traces, network, batch, output,
-                                                              watkins=config.target == "q_learning"),
-        on_episode_end=tracker)
-    return stats, head, env, TensorDictSequential(network, actor)
+        tracker.watch(head=agent.head)
+    watkins = config.bootstrap == "q_learning"
+    return run_online_control(
+        agent.env, agent.network, agent.actor, agent.loss, None, episodes=config.episodes, progress=progress,
+        choose_next_first=True, on_episode_end=tracker,
+        after_update=lambda batch, output: control_trace_step(agent.traces, agent.network, batch, output, watkins=watkins))
 
 
 def unfinished_note(label: str, count: int, runs: int, max_steps: int | None) -> str:
@@ -276,71 +307,86 @@ def unfinished_note(label: str, count: int, runs: int, max_steps: int | None) ->
             f"{cap}; the greedy return counts their cut episodes")
 
 
-def main(argv: list[str] | None = None, *, config_class=None, recipe: str = "linear_sarsa_lambda") -> dict:
-    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary.
-    ``config_class`` and ``recipe`` let approx_q_learning reuse it with its own defaults."""
-    config = parse_config(config_class or Config, argv)
+def evaluate(config: Config, agent: LinearControl):
+    """The greedy policy's returns after training, ``config.eval_episodes`` episodes per run ``[runs, episodes]``,
+    and whether each episode ended in a terminal state."""
+    return evaluate_policy(agent.env, TensorDictSequential(agent.network, agent.actor), episodes=config.eval_episodes,
+                           max_steps=config.max_steps or 100_000, with_terminated=True)
+
+
+def report(config: Config, run: RunDir, trained: dict, last: LinearControl) -> dict:
+    """The curves of every λ (metrics rows, figures), the weights, the table of steps and greedy returns, and
+    the summary numbers (returned, not yet written). ``trained``: label -> ``(lmbda, stats, head, greedy_returns,
+    reached)``; ``last``: the agent of the last λ (its greedy policy is filmed with --video)."""
+    lengths, returns, results, weights, greedy, unfinished, env_steps = {}, {}, {}, {}, {}, {}, 0
+    for label, (lmbda, stats, head, greedy_returns, reached) in trained.items():
+        lengths[label] = stats.lengths[:, :config.episodes].double()
+        returns[label] = stats.completed_returns()
+        weights[label] = head.weight.detach().clone()
+        env_steps += stats.steps * config.runs
+        per_run_mean = lengths[label].mean(1)  # steps per episode over all episodes, per run
+        results[f"mean_steps_per_episode_lambda_{lmbda:g}"] = per_run_mean.mean().item()
+        results[f"mean_steps_per_episode_lambda_{lmbda:g}_se"] = standard_error(per_run_mean)
+        final = returns[label][:, -min(10, returns[label].shape[1]):].mean(1)
+        results[f"final_mean_return_lambda_{lmbda:g}"] = final.mean().item()
+        results[f"final_mean_return_lambda_{lmbda:g}_se"] = standard_error(final)
+        greedy[label] = greedy_returns.mean(1)
+        if task_kind(config.task) != "dm_control":  # dm-control tasks have no terminal state, only a time limit
+            unfinished[label] = int((~reached.all(1)).sum())
+            results[f"greedy_runs_not_terminated_lambda_{lmbda:g}"] = unfinished[label]
+        results[f"greedy_return_lambda_{lmbda:g}"] = greedy[label].mean().item()
+        results[f"greedy_return_lambda_{lmbda:g}_se"] = standard_error(greedy[label])
+
+    for k in range(config.episodes):
+        run.log(episode=k + 1, **{f"steps_{label}": v[:, k].mean().item() for label, v in lengths.items()},
+                **{f"return_{label}": v[:, k].mean().item() for label, v in returns.items() if k < v.shape[1]})
+    run.save_figure(plot_curves(None, returns, "episode", "return of the episode", f"linear {config.bootstrap}(λ): "
+                                f"{config.task}"), "returns.png")
+    fig = plot_curves(torch.arange(1, config.episodes + 1), lengths, "episode", "steps per episode",
+                      f"linear {config.bootstrap}(λ), {config.features}, α = {config.alpha:g}/{config.tilings}: {config.task}")
+    fig.axes[0].set_yscale("log")
+    run.save_figure(fig, "steps_per_episode.png")
+    run.save_checkpoint({"weights": weights, "lengths": lengths})
+    if config.video:
+        policy = TensorDictSequential(last.network, last.actor)
+        print(f"video: {record_episode(last.env, policy, run.path / 'greedy_policy.gif', max_steps=config.max_steps or 1000)}")
+
+    rows = [[label, f"{v.mean(1).mean():.1f} ± {standard_error(v.mean(1)):.1f}", f"{v[:, -1].mean():.1f}",
+             f"{greedy[label].mean():.1f} ± {standard_error(greedy[label]):.1f}"] for label, v in lengths.items()]
+    print(f"\nsteps per episode and greedy return, mean ± s.e. over {config.runs} runs ({config.task})")
+    print(format_table(rows, ["λ", f"steps, averaged over {config.episodes} episodes", "steps, last episode",
+                              f"greedy return ({config.eval_episodes} episode(s) per run)"]))
+    for label, count in unfinished.items():
+        if count:
+            print(unfinished_note(label, count, config.runs, config.max_steps))
+    print(f"(outputs in {run.path})")
+    # env steps count the simulator's control steps (dm-control's convention: an action repeated 4
+    # times is 4 env steps); agent steps count decisions.
+    return dict(env_steps=env_steps * config.action_repeat, agent_steps=env_steps, action_repeat=config.action_repeat,
+                episodes=config.episodes * config.runs * len(config.lmbda), runs=config.runs,
+                lmbda=list(config.lmbda), alpha=config.alpha, **results)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
     seed_everything(config.seed)
-    with RunDir.create(recipe, config) as run:
-        lengths, returns, results, weights, greedy, unfinished, env_steps = {}, {}, {}, {}, {}, {}, 0
+    with RunDir.create("linear_sarsa_lambda", config) as run:
+        trained, env_steps, agent = {}, 0, None
         for lmbda in config.lmbda:
             bar = run.progress(total=config.episodes, desc=f"λ = {lmbda:g} episodes", unit="ep")
             # Progress and each λ's weights and episode statistics as the runs go: a stopped run keeps them.
             tracker = OnlineProgress(run, env_steps_per_step=config.runs * config.action_repeat, curve=False,
                                      env_steps_before=env_steps * config.action_repeat,
-                                     episodes_before=len(lengths) * config.episodes * config.runs,
+                                     episodes_before=len(trained) * config.episodes * config.runs,
                                      checkpoint=f"checkpoint_lambda_{lmbda:g}.pt")
-            stats, head, env, policy = train(config, lmbda, bar, tracker)
+            agent = build(config, lmbda)
+            stats = train(config, agent, bar, tracker)
             tracker.save()
             bar.close()
-            label = f"λ = {lmbda:g}"
-            lengths[label] = stats.lengths[:, :config.episodes].double()
-            returns[label] = stats.completed_returns()
-            weights[label] = head.weight.detach().clone()
             env_steps += stats.steps * config.runs
-            per_run_mean = lengths[label].mean(1)  # steps per episode over all episodes, per run
-            results[f"mean_steps_per_episode_lambda_{lmbda:g}"] = per_run_mean.mean().item()
-            results[f"mean_steps_per_episode_lambda_{lmbda:g}_se"] = standard_error(per_run_mean)
-            last = returns[label][:, -min(10, returns[label].shape[1]):].mean(1)
-            results[f"final_mean_return_lambda_{lmbda:g}"] = last.mean().item()
-            results[f"final_mean_return_lambda_{lmbda:g}_se"] = standard_error(last)
-            greedy_returns, reached = evaluate_policy(env, policy, episodes=config.eval_episodes,
-                                                      max_steps=config.max_steps or 100_000, with_terminated=True)
-            greedy[label] = greedy_returns.mean(1)
-            if task_kind(config.task) != "dm_control":  # dm-control tasks have no terminal state, only a time limit
-                unfinished[label] = int((~reached.all(1)).sum())
-                results[f"greedy_runs_not_terminated_lambda_{lmbda:g}"] = unfinished[label]
-            results[f"greedy_return_lambda_{lmbda:g}"] = greedy[label].mean().item()
-            results[f"greedy_return_lambda_{lmbda:g}_se"] = standard_error(greedy[label])
-
-        for k in range(config.episodes):
-            run.log(episode=k + 1, **{f"steps_{label}": v[:, k].mean().item() for label, v in lengths.items()},
-                    **{f"return_{label}": v[:, k].mean().item() for label, v in returns.items() if k < v.shape[1]})
-        run.save_figure(plot_curves(None, returns, "episode", "return of the episode", f"linear {config.target}(λ): "
-                                    f"{config.task}"), "returns.png")
-        fig = plot_curves(torch.arange(1, config.episodes + 1), lengths, "episode", "steps per episode",
-                          f"linear {config.target}(λ), {config.features}, α = {config.alpha:g}/{config.tilings}: {config.task}")
-        fig.axes[0].set_yscale("log")
-        run.save_figure(fig, "steps_per_episode.png")
-        run.save_checkpoint({"weights": weights, "lengths": lengths})
-        if config.video:
-            print(f"video: {record_episode(env, policy, run.path / 'greedy_policy.gif', max_steps=config.max_steps or 1000)}")
-
-        rows = [[label, f"{v.mean(1).mean():.1f} ± {standard_error(v.mean(1)):.1f}", f"{v[:, -1].mean():.1f}",
-                 f"{greedy[label].mean():.1f} ± {standard_error(greedy[label]):.1f}"] for label, v in lengths.items()]
-        print(f"\nsteps per episode and greedy return, mean ± s.e. over {config.runs} runs ({config.task})")
-        print(format_table(rows, ["λ", f"steps, averaged over {config.episodes} episodes", "steps, last episode",
-                                  f"greedy return ({config.eval_episodes} episode(s) per run)"]))
-        for label, count in unfinished.items():
-            if count:
-                print(unfinished_note(label, count, config.runs, config.max_steps))
-        print(f"(outputs in {run.path})")
-        # env steps count the simulator's control steps (dm-control's convention: an action repeated 4
-        # times is 4 env steps); agent steps count decisions.
-        return run.write_summary(env_steps=env_steps * config.action_repeat, agent_steps=env_steps,
-                                 action_repeat=config.action_repeat, episodes=config.episodes * config.runs * len(config.lmbda),
-                                 runs=config.runs, lmbda=list(config.lmbda), alpha=config.alpha, **results)
-
+            trained[f"λ = {lmbda:g}"] = (lmbda, stats, agent.head, *evaluate(config, agent))
+        return run.write_summary(**report(config, run, trained, agent))
 
 if __name__ == "__main__":
     main()

@@ -41,10 +41,10 @@ from components.objectives.prediction import MCPredictionLoss, TDPredictionLoss,
 from components.objectives.traces import TrueOnlineTDLambda
 from components.io import FiniteTaskConfig, RunDir, parse_config, plot_curves
 from components.loops import seed_everything
-from components.functional import standard_error
+from components.functional import rms_error, standard_error
+from components.planning import random_policy_task
 from components.loops.collection import NO_POLICY_TRANSFORMS
 from components.loops.threads import single_thread
-from recipes.mc_prediction import random_policy_task, rms_error
 
 DEFAULTS = {"td-vs-mc": ("random-walk-5", 100, 100, 0.5), "nstep": ("random-walk-19", 10, 100, 0.0),
             "lambda": ("random-walk-19", 10, 50, 0.0)}  # task, episodes, runs, initial value
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env, gamma, policy, true_values = random_policy_task(config)
+    env, gamma, policy, true_values = random_policy_task(config.task, config.runs, seed=config.seed, gamma=config.gamma)
     model, S, true_values = env.model, env.n_states, true_values.float()
     errors_of = lambda table: rms_error(table.detach(), true_values, ~model.terminal)  # noqa: E731  RMS per run
     with single_thread(), RunDir.create("td_prediction", config) as run:  # small tensors: one thread is faster

@@ -33,11 +33,12 @@ def test_linear_sarsa_lambda_smoke_on_mountain_car(tmp_path, capsys):
     assert weights["λ = 0.9"].abs().sum() > 0
 
 
-def test_approx_q_learning_is_the_q_learning_target_with_rbf_features(tmp_path):
-    summary = run_recipe("approx_q_learning", TINY + ["--task", "mountain-car", "--features", "rbf", "--alpha", "0.1",
-                                                      "--out", str(tmp_path)])
+def test_approx_q_learning_is_the_q_learning_bootstrap_with_rbf_features(tmp_path):
+    summary = run_recipe("linear_sarsa_lambda", ["--preset", "approx_q_learning", *TINY, "--task", "mountain-car",
+                                                 "--features", "rbf", "--alpha", "0.1", "--out", str(tmp_path)])
     config = json.loads((tmp_path / "config.json").read_text())
-    assert summary["recipe"] == "approx_q_learning" and config["target"] == "q_learning"
+    assert summary["recipe"] == "linear_sarsa_lambda" and config["preset"] == "approx_q_learning"
+    assert config["bootstrap"] == "q_learning" and config["trace"] == "accumulating"
     assert summary["lmbda"] == [0.0]
 
 
@@ -55,7 +56,7 @@ def test_linear_recipes_run_on_dm_control_and_gymnasium_tasks(tmp_path, task):
 
 
 @pytest.mark.parametrize("flags, name", [(["--lmbda", "1.5"], "--lmbda"), (["--features", "fourier"], "--features"),
-                                         (["--target", "expected_sarsa"], "--target"), (["--alpha", "0"], "--alpha"),
+                                         (["--bootstrap", "expected_sarsa"], "--bootstrap"), (["--alpha", "0"], "--alpha"),
                                          (["--features", "rbf"], "--trace accumulating")])
 def test_bad_flags_are_named(tmp_path, capsys, flags, name):
     with pytest.raises(SystemExit) as exit_info:
@@ -179,8 +180,8 @@ def test_task_settings_fill_what_the_command_line_leaves_unset():
     with pytest.raises(ValueError, match="go together"):  # half a pair does not take the other half from the preset
         Config(task="cartpole-balance", observation_low=(0.0,) * 5)
     with pytest.raises(ValueError, match="5 values"):
-        from recipes.linear_sarsa_lambda import train
-        train(Config(task="cartpole-balance", observation_low=(0.0,), observation_high=(1.0,), episodes=1, runs=1), 0.9)
+        from recipes.linear_sarsa_lambda import build
+        build(Config(task="cartpole-balance", observation_low=(0.0,), observation_high=(1.0,), episodes=1, runs=1), 0.9)
 
 
 @pytest.mark.slow

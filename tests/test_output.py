@@ -143,10 +143,10 @@ def test_progress_signal_shows_values_at_most_once_per_interval():
 def test_online_control_bar_postfix_receives_the_latest_return(monkeypatch):
     from components.loops import online
     from components.loops.online import last_episode_return, run_online_control
-    from recipes.sarsa import Config, train
+    from components.loops.tabular_control import build_tabular_control
 
     monkeypatch.setattr(online, "POSTFIX_EVERY_S", 0.0)
-    env, q_table, actor, loss, optimizer = train(Config(task="cliff-walking", runs=3, episodes=4))
+    env, q_table, actor, loss, optimizer = build_tabular_control("cliff-walking", runs=3)
     bar = FakeBar()
     stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=4, progress=bar)
     assert bar.n == 4 and len(bar.postfixes) >= 4

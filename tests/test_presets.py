@@ -76,8 +76,12 @@ def test_presets_are_not_inherited(capsys):
     with pytest.raises(SystemExit):
         parse_config(Variant, ["--preset", "book"])
     assert "this recipe has no presets" in capsys.readouterr().err
+    from components.io import TDControlConfig
+
+    # the TD-control family: one config class, each recipe's presets its own
     sarsa, nstep = load_recipe("sarsa").Config, load_recipe("nstep_sarsa").Config
-    assert "book" in presets_of(sarsa) and issubclass(nstep, sarsa) and presets_of(nstep) == {}
+    assert issubclass(sarsa, TDControlConfig) and issubclass(nstep, TDControlConfig)
+    assert "book" in presets_of(sarsa) and presets_of(TDControlConfig) == {} and presets_of(nstep) == {}
 
 
 def test_a_resume_compares_the_values_a_preset_set_not_its_name():

@@ -117,7 +117,7 @@ def test_td_control_recipes_smoke(recipe, extra, tmp_path):
 
 
 def test_td_control_flags_are_checked(tmp_path, capsys):
-    for argv, flag in ((["--target", "watkins"], "--target"), (["--alpha", "0"], "--alpha"),
+    for argv, flag in ((["--bootstrap", "watkins"], "--bootstrap"), (["--alpha", "0"], "--alpha"),
                        (["--epsilon", "1.5"], "--epsilon"), (["--n-steps", "0"], "--n-steps"),
                        (["--engine", "turbo"], "--engine must be one of"),
                        (["--engine", "fused", "--n-steps", "2"], "--engine fused runs"),

@@ -28,7 +28,7 @@ def test_lambda_zero_is_one_step_sarsa(tmp_path):
 def test_watkins_with_a_greedy_policy_is_sarsa_lambda(tmp_path):
     """With ε = 0 every A' is greedy: no trace is ever cut and max Q(S', ·) = Q(S', A')."""
     greedy = COMMON + ["--epsilon", "0", "--lmbda", "0.8", "--max-steps", "3000"]
-    _, watkins, _ = final_table(tmp_path / "w", "sarsa_lambda", greedy + ["--target", "q_learning"])
+    _, watkins, _ = final_table(tmp_path / "w", "sarsa_lambda", greedy + ["--bootstrap", "q_learning"])
     _, sarsa_lambda, _ = final_table(tmp_path / "s", "sarsa_lambda", greedy)
     torch.testing.assert_close(watkins, sarsa_lambda)
 
@@ -44,7 +44,7 @@ def test_traces_speed_up_learning_on_windy_gridworld(tmp_path):
 
 def test_bad_flags(tmp_path, capsys):
     for argv, flag in ((["--lmbda", "1.5"], "--lmbda"), (["--trace", "dutch"], "--trace"),
-                       (["--target", "expected_sarsa"], "--target")):
+                       (["--bootstrap", "expected_sarsa"], "--bootstrap")):
         with pytest.raises(SystemExit) as exit_info:
             run_recipe("sarsa_lambda", argv + ["--out", str(tmp_path / "x")])
         assert exit_info.value.code == 2 and flag in capsys.readouterr().err

@@ -103,13 +103,14 @@ def test_sparse_traces_give_the_tabular_sarsa_lambda_numbers_on_a_q_table():
 
 
 def test_linear_sarsa_lambda_recipe_gives_the_same_numbers_with_sparse_and_dense_traces():
-    from recipes.linear_sarsa_lambda import Config, train
+    from recipes.linear_sarsa_lambda import Config, build, train
 
     results = {}
     for storage in ("sparse", "dense"):
         config = Config(task="mountain-car", episodes=2, runs=2, trace_storage=storage)
-        stats, head, _, _ = train(config, 0.9)
-        results[storage] = (stats.lengths[:, :2].clone(), head.weight.detach().clone())
+        agent = build(config, 0.9)
+        stats = train(config, agent)
+        results[storage] = (stats.lengths[:, :2].clone(), agent.head.weight.detach().clone())
     assert torch.equal(results["sparse"][0], results["dense"][0])
     assert torch.allclose(results["sparse"][1], results["dense"][1], atol=1e-5)
 

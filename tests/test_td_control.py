@@ -243,11 +243,10 @@ def test_sarsa_windy_gridworld_episodes_in_8000_steps_match_figure_6_3():
     (100 runs: mean 160.9, σ 9.8, min 130, max 183). A single run lies within 2σ of the mean 95% of the
     time, so the book's 170 must lie within 2σ of our mean over runs.
     """
-    from recipes.sarsa import Config, train
+    from components.loops.tabular_control import build_tabular_control
 
-    config = Config(task="windy-gridworld", target="sarsa", alpha=0.5, epsilon=0.1, runs=40, episodes=200, seed=3)
-    env, q_table, actor, loss, optimizer = train(config)
-    stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes)
+    agent = build_tabular_control("windy-gridworld", runs=40, seed=3, bootstrap="sarsa", alpha=0.5, epsilon=0.1)
+    stats = run_online_control(*agent, episodes=200)
     episodes_by_8000 = (stats.lengths.cumsum(1) <= 8000).sum(1)
     mean, sigma, se = per_run_statistics(episodes_by_8000)
     assert abs(mean - 170) <= 2 * sigma, (mean, sigma)
@@ -265,14 +264,13 @@ def test_cliff_walking_sarsa_vs_q_learning_vs_expected_sarsa():
     The book's curves are single smoothed runs, so each must lie within 2σ of our mean; Expected SARSA
     must beat both by more than 2 standard errors of the difference.
     """
-    from recipes.sarsa import Config, train
+    from components.loops.tabular_control import build_tabular_control
 
     results = {}
-    for target in ("sarsa", "q_learning", "expected_sarsa"):
-        config = Config(task="cliff-walking", target=target, alpha=0.5, epsilon=0.1, runs=12, episodes=300, seed=11)
-        env, q_table, actor, loss, optimizer = train(config)
-        stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes)
-        results[target] = per_run_statistics(stats.returns[:, -100:].mean(1))
+    for bootstrap in ("sarsa", "q_learning", "expected_sarsa"):
+        agent = build_tabular_control("cliff-walking", runs=12, seed=11, bootstrap=bootstrap, alpha=0.5, epsilon=0.1)
+        stats = run_online_control(*agent, episodes=300)
+        results[bootstrap] = per_run_statistics(stats.returns[:, -100:].mean(1))
     (sarsa, sarsa_sigma, sarsa_se), (q, q_sigma, q_se), (expected, _, expected_se) = (
         results["sarsa"], results["q_learning"], results["expected_sarsa"])
     assert abs(sarsa - (-25)) <= 2 * sarsa_sigma, results

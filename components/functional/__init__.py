@@ -16,7 +16,8 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
   Retrace, Watkins's Q(λ)).
 * :mod:`~components.functional.features` -- row-major index arithmetic, tile coding and radial basis
   functions (the math of :mod:`components.modules.features`).
-* :mod:`~components.functional.statistics` -- the standard error over independent runs.
+* :mod:`~components.functional.statistics` -- the standard error over independent runs, the RMS error
+  of value estimates, the moving average of learning curves.
 * :mod:`~components.functional.sampling` -- seeded inverse-CDF draws from categorical distributions
   (the finite MDPs' and the ε-greedy actor's sampler), and the derived seeds that keep components'
   random streams apart.
@@ -96,7 +97,7 @@ from components.functional.off_policy import (
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
 from components.functional.sampling import sample_categorical, sample_from_cdf, spawn_seeds
-from components.functional.statistics import standard_error
+from components.functional.statistics import moving_average, rms_error, standard_error
 from components.functional.td import (
     expected_sarsa_targets,
     expected_values,
@@ -120,6 +121,8 @@ __all__ = [
     "tile_offsets",
     "unravel_index",
     # statistics
+    "moving_average",
+    "rms_error",
     "standard_error",
     # td
     "td_targets",

@@ -23,9 +23,11 @@ Modules:
 * :mod:`.rundir` -- :class:`RunDir` (``config.json``, ``metrics.csv``, ``summary.json``, figures),
   :class:`Timer`, :func:`to_jsonable`.
 * :mod:`.loggers` -- ``--logger tensorboard|wandb``: :class:`RunLogger` (TorchRL's loggers fed by the run).
-* :mod:`.plots` -- :func:`plot_curves` (mean ± standard error over runs), :func:`use_agg_backend`.
+* :mod:`.plots` -- :func:`plot_curves` (mean ± standard error over runs), :func:`episodes_vs_steps` (Figure 6.3),
+  :func:`use_agg_backend`.
 * :mod:`.video` -- :func:`record_episode` (``--video``).
-* :mod:`.reporting` -- what the tabular recipes print and draw about a learned solution.
+* :mod:`.reporting` -- what the tabular recipes print and draw about a learned solution, and the tabular
+  control recipes' report (:func:`~.reporting.report_control`, :func:`~.reporting.compare_bootstraps`).
 * :mod:`.checkpoint` -- :func:`save_training` / :func:`load_training` (``--resume``).
 """
 
@@ -34,10 +36,10 @@ from components._import_guard import check_import_order
 
 check_import_order("components.io")
 
-from .config import (BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, check_counts, parse_config,
-                     preset_argv, presets_of)
+from .config import (ENGINES, BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, TDControlConfig,
+                     check_counts, parse_config, preset_argv, presets_of)
 from .loggers import LOGGERS, RunLogger, check_loggers
-from .plots import plot_curves, use_agg_backend
+from .plots import episodes_vs_steps, plot_curves, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
 
 __all__ = [
@@ -47,6 +49,8 @@ __all__ = [
     "PlanningConfig",
     "Preset",
     "TabularTaskConfig",
+    "TDControlConfig",
+    "ENGINES",
     "RunLogger",
     "RUNS_ROOT",
     "RunDir",
@@ -58,6 +62,7 @@ __all__ = [
     "parse_config",
     "preset_argv",
     "presets_of",
+    "episodes_vs_steps",
     "plot_curves",
     "use_agg_backend",
 ]

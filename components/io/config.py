@@ -50,8 +50,8 @@ from components.checks import check_allocation, check_positive, check_seed
 
 from .loggers import LoggerName, check_loggers
 
-__all__ = ["BaseConfig", "FiniteTaskConfig", "PlanningConfig", "Preset", "check_tables_fit", "parse_config",
-           "preset_argv", "presets_of"]
+__all__ = ["BaseConfig", "ENGINES", "FiniteTaskConfig", "PlanningConfig", "Preset", "TDControlConfig", "TabularTaskConfig",
+           "check_tables_fit", "parse_config", "preset_argv", "presets_of"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +205,69 @@ class TabularTaskConfig(FiniteTaskConfig):
         check_counts(("--action-repeat", self.action_repeat))
         if self.action_repeat != 1 and kind != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
+
+
+ENGINES = ("composed", "fused")
+"""The engines of tabular TD control: the kit's modules stepped by run_online_control, or one compiled step."""
+
+
+@dataclasses.dataclass
+class TDControlConfig(TabularTaskConfig):
+    """Fields of the tabular TD-control recipes (sarsa, expected_sarsa, q_learning, nstep_sarsa, sarsa_lambda):
+    :func:`components.loops.build_tabular_control`'s settings, the budget and the engine. Each recipe
+    subclasses it with its own defaults and presets."""
+
+    task: str = "windy-gridworld"
+    """Task: a finite MDP (windy-gridworld, Example 6.5; cliff-walking, Example 6.6; ...), or a continuous one
+    (mountain-car, CartPole-v1, cartpole-balance, ...) through state and action discretization."""
+
+    bootstrap: str = "sarsa"
+    """Bootstrap of the TD target: sarsa (Q(S', A')), expected_sarsa (Σ π(a|S') Q(S', a)) or q_learning (max_a Q(S', a))."""
+
+    n_steps: int = 1
+    """n of the n-step return (1 = one-step TD)."""
+
+    episodes: int = 50
+    """Budget: episodes per run."""
+
+    runs: int = 10
+    """Independent runs (agents), stepped as one batch."""
+
+    alpha: float = 0.5
+    """Step size α."""
+
+    epsilon: float = 0.1
+    """Exploration rate ε of the ε-greedy behaviour policy."""
+
+    init: float = 0.0
+    """Initial value of every Q(s, a) (positive values explore optimistically)."""
+
+    max_steps: int = 1_000_000
+    """Safety cap on batched env steps (a policy that never reaches the goal stops here)."""
+
+    engine: str = "composed"
+    """composed: the kit's modules and losses stepped by run_online_control (any task, n-step); fused: one
+    compiled step on bare tensors (finite MDPs, one-step targets; compiling takes about a minute)."""
+
+    def __post_init__(self):
+        from components.checks import check_finite_number, check_interval, check_unit_interval
+        from components.envs import task_kind
+        from components.objectives import BOOTSTRAPS
+
+        super().__post_init__()
+        if self.bootstrap not in BOOTSTRAPS:
+            raise ValueError(f"--bootstrap must be one of {', '.join(BOOTSTRAPS)}, got {self.bootstrap!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.engine == "fused" and (task_kind(self.task) != "finite" or self.n_steps != 1):
+            raise ValueError(f"--engine fused runs one-step targets on finite MDPs; got --task {self.task} "
+                             f"--n-steps {self.n_steps} (use --engine composed)")
+        check_interval(self.alpha, "--alpha", 0, 1, open_low=True)
+        check_unit_interval(self.epsilon, "--epsilon")
+        check_finite_number(self.init, "--init")
+        check_counts(("--n-steps", self.n_steps), ("--episodes", self.episodes), ("--runs", self.runs),
+                     ("--max-steps", self.max_steps))
+        check_tables_fit("--runs", self.runs, self.task, "S, A")
 
 
 @dataclasses.dataclass

@@ -1,4 +1,4 @@
-"""Plots every recipe shares: learning curves averaged over independent runs.
+"""Plots every recipe shares: learning curves averaged over independent runs, episodes against time steps.
 
 Recipes run without a screen and save PNGs, so :func:`use_agg_backend` (called by
 ``RunDir.create``) picks matplotlib's non-interactive "Agg" backend unless a backend was
@@ -13,7 +13,7 @@ import matplotlib
 import numpy as np
 import torch
 
-__all__ = ["plot_curves", "use_agg_backend"]
+__all__ = ["episodes_vs_steps", "plot_curves", "use_agg_backend"]
 
 
 def use_agg_backend() -> None:
@@ -103,4 +103,23 @@ def plot_curves(
         ax.text(0.99, 0.01, f"mean ± 1 standard error{over}", transform=ax.transAxes,
                 ha="right", va="bottom", fontsize="small", color="0.4")
     ax.grid(alpha=0.3)
+    return fig
+
+
+def episodes_vs_steps(steps_so_far: torch.Tensor, label: str, task: str):
+    """S&B Figure 6.3: episodes completed (y) against time steps (x), mean over runs.
+
+    ``steps_so_far`` ``[runs, K]``: the time step at which each run's k-th episode ended.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    episodes = torch.arange(1, steps_so_far.shape[1] + 1)
+    ax.plot(steps_so_far.mean(0).numpy(), episodes.numpy(), label=label)
+    ax.set_xlabel("time steps")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"{label} on {task}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
     return fig

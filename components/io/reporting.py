@@ -1,4 +1,6 @@
-"""What planning and tabular recipes show at the end: the solution as text, as a picture, as JSON."""
+"""What planning and tabular recipes show at the end: the solution as text, as a picture, as JSON; the tabular
+control recipes' curves, greedy policies and summary numbers (:func:`report_control`), and their comparison
+of bootstraps on one task (:func:`compare_bootstraps`, the book's Figure 6.4)."""
 
 from __future__ import annotations
 
@@ -6,7 +8,8 @@ import torch
 
 from components.envs.drawing import most_likely_path, path_caption
 
-__all__ = ["greedy_trajectory", "report_solution", "plot_convergence", "OptimalPolicyCheck", "learned_states"]
+__all__ = ["greedy_trajectory", "report_solution", "plot_convergence", "OptimalPolicyCheck", "learned_states",
+           "report_control", "compare_bootstraps"]
 
 
 def greedy_trajectory(env, policy, max_steps: int = 100) -> torch.Tensor:
@@ -134,3 +137,118 @@ def learned_states(q_values: torch.Tensor, init: float) -> torch.Tensor:
     than as a bright ``init``. (A visited state's values move in the kit's grid tasks: every step costs.)
     """
     return (q_values.detach() != init).any(-1)
+
+
+def report_control(run_dir, stats, q_table, label: str, *, task: str, alpha: float, epsilon: float, seed: int = 0,
+                   init: float = 0.0, action_repeat: int = 1, env=None, actor=None, curve=None,
+                   video: bool = False) -> dict:
+    """What every tabular control recipe shows at the end: one metrics row per episode index (those the
+    :class:`~components.loops.episodes.EpisodeCurveLog` ``curve`` has not written yet), the return curve
+    and Figure 6.3's episodes-vs-steps, run 0's greedy policy, and the summary numbers (returned, not yet
+    written). On a continuous task (which has a time limit) with ``env`` and ``actor`` given, also the
+    greedy policy's return, one episode per run; with ``video``, a film of run 0's greedy policy.
+
+    ``stats`` and ``q_table`` are the training's (:func:`~components.loops.train_tabular_control`); ``task``,
+    ``alpha``, ``epsilon``, ``seed``, ``init`` and ``action_repeat`` are the settings it ran with (for titles,
+    the greedy policy's picture and the env-step count)."""
+    from tensordict.nn import TensorDictSequential
+
+    from components.envs import make_env, task_kind
+    from components.functional import standard_error
+    from components.loops.episodes import EpisodeCurveLog, final_returns
+    from components.loops.evaluation import evaluate_policy
+
+    from .plots import episodes_vs_steps, plot_curves
+    from .video import record_episode
+
+    (curve or EpisodeCurveLog(run_dir.log)).update(stats)
+    returns = stats.completed_returns()
+    runs = returns.shape[0]
+    lengths = stats.lengths[:, : returns.shape[1]]
+    steps_so_far = lengths.cumsum(1).double()  # [runs, K] time step at which each episode ended
+    run_dir.save_figure(plot_curves(None, {label: returns}, "episode", "sum of rewards during episode",
+                                    f"{label} on {task}: α={alpha}, ε={epsilon}"), "returns")
+    run_dir.save_figure(episodes_vs_steps(steps_so_far, label, task), "episodes_vs_steps")
+
+    if task_kind(task) == "finite":  # a finite MDP can print and draw the greedy policy
+        greedy_values, greedy_policy = q_table.values[0].max(-1)
+        single = make_env(task, seed=seed)
+        print(f"{label} on {task}, run 0's greedy policy after {returns.shape[1]} episodes:")
+        report_solution(run_dir, single, greedy_values, greedy_policy, title=f"{label} (run 0): greedy policy",
+                        visited=learned_states(q_table.values[0], init))
+
+    last, window = final_returns(returns)
+    total_steps = steps_so_far[:, -1]  # per run: time steps its budgeted episodes took
+    summary = dict(
+        # env steps: the simulator's control steps (with --action-repeat k, k per agent step)
+        env_steps=stats.steps * runs * action_repeat, agent_steps=stats.steps * runs,
+        episodes=stats.total_episodes, runs=runs,
+        final_mean_return=last.mean().item(), final_mean_return_se=standard_error(last),
+        time_steps_mean=total_steps.mean().item(), time_steps_se=standard_error(total_steps),
+        episodes_in_first_8000_steps=(steps_so_far <= 8000).sum(1).double().mean().item(),
+    )
+    if env is not None and task_kind(task) != "finite":
+        greedy = evaluate_policy(env, TensorDictSequential(q_table, actor), max_steps=100_000).mean(1)
+        summary.update(greedy_return=greedy.mean().item(), greedy_return_se=standard_error(greedy))
+        print(f"greedy policy's return (one episode per run): {summary['greedy_return']:.1f} "
+              f"± {summary['greedy_return_se']:.1f}")
+    print(f"mean return {window}: {summary['final_mean_return']:.2f} "
+          f"± {summary['final_mean_return_se']:.2f}; episodes completed in the first 8000 steps: "
+          f"{summary['episodes_in_first_8000_steps']:.1f}")
+    if video:
+        print(f"video: {record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / 'greedy_policy.gif')}")
+    return summary
+
+
+def compare_bootstraps(run_dir, learn, bootstraps, *, task: str, runs: int, episodes: int, alpha: float,
+                       epsilon: float, seed: int = 0, init: float = 0.0, video: bool = False) -> dict:
+    """Train one batch of ``runs`` runs per bootstrap on the same task and seed; one figure with all curves
+    (the book's Figure 6.4 comparison on cliff walking), each bootstrap's greedy policy, and the summary
+    numbers per bootstrap (returned, not yet written).
+
+    ``learn(bootstrap, progress, tracker)`` trains one batch and returns ``(stats, q_table, env, actor)``;
+    the other arguments are the settings it runs with."""
+    from tensordict.nn import TensorDictSequential
+
+    from components.envs import make_env, task_kind
+    from components.functional import moving_average, standard_error
+    from components.loops.episodes import final_returns
+    from components.loops.online import OnlineProgress
+
+    from .plots import plot_curves
+    from .video import record_episode
+
+    curves, results, before = {}, {}, {"env_steps": 0, "episodes": 0}
+    for bootstrap in bootstraps:
+        bar = run_dir.progress(total=episodes, desc=f"{bootstrap} episodes", unit="ep")
+        tracker = OnlineProgress(run_dir, env_steps_per_step=runs, curve=False, checkpoint=f"checkpoint_{bootstrap}.pt",
+                                 env_steps_before=before["env_steps"], episodes_before=before["episodes"])
+        stats, q_table, env, actor = learn(bootstrap, bar, tracker)
+        before = tracker.progress()
+        returns = stats.completed_returns()
+        curves[bootstrap] = returns
+        if video:
+            record_episode(env, TensorDictSequential(q_table, actor), run_dir.path / f"greedy_policy_{bootstrap}.gif")
+        last, window = final_returns(returns)
+        results[f"{bootstrap}_final_mean_return"] = last.mean().item()
+        results[f"{bootstrap}_final_mean_return_se"] = standard_error(last)
+        results[f"{bootstrap}_env_steps"] = stats.steps * runs
+        if task_kind(task) == "finite":
+            single = make_env(task, seed=seed)
+            greedy_values, greedy_policy = q_table.values[0].max(-1)
+            grid = {"visited": learned_states(q_table.values[0], init)} if hasattr(single, "layout") else {}
+            run_dir.save_figure(single.render(values=greedy_values, policy=greedy_policy, **grid,
+                                              title=f"{bootstrap} (run 0): greedy policy"), f"policy_{bootstrap}")
+        print(f"{bootstrap:>15}: mean return {window} "
+              f"{results[f'{bootstrap}_final_mean_return']:.2f} ± {results[f'{bootstrap}_final_mean_return_se']:.2f}")
+    k = min(c.shape[1] for c in curves.values())
+    for episode in range(k):
+        run_dir.log(episode=episode + 1, **{f"{b}_mean_return": c[:, episode].mean().item() for b, c in curves.items()})
+    fig = plot_curves(None, {b: moving_average(c[:, :k]) for b, c in curves.items()}, "episode",
+                      "sum of rewards during episode (10-episode moving average)",
+                      f"{task}: α={alpha}, ε={epsilon}, {runs} runs")
+    if task_kind(task) == "finite":  # the book's window for cliff walking's returns
+        fig.axes[0].set_ylim(-100, 0)
+    run_dir.save_figure(fig, "comparison")
+    env_steps = sum(v for key, v in results.items() if key.endswith("_env_steps"))
+    return dict(env_steps=env_steps, episodes=episodes * runs * len(bootstraps), runs=runs, **results)

@@ -8,6 +8,8 @@ measured; none writes files: progress and metrics go to the objects the caller p
   step by step on batched envs, with :class:`OnlineProgress` feeding a run folder.
 * :mod:`.fused_control` -- :class:`FusedTabularControl`: one-step tabular TD control on a finite MDP,
   many runs at once, as one compiled step.
+* :mod:`.tabular_control` -- :func:`build_tabular_control` (env, Q-table, ε-greedy actor, loss, optimizer
+  from plain settings) and :func:`train_tabular_control` (either engine).
 * :mod:`.evaluation` -- :func:`evaluate_policy`: greedy returns of complete episodes.
 * :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
 * :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
@@ -23,6 +25,7 @@ from .episodes import FINAL_WINDOW, EpisodeCurveLog, EpisodeStats, final_returns
 from .evaluation import evaluate_policy
 from .fused_control import FusedTabularControl
 from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_finished, run_online_control
+from .tabular_control import TabularControl, build_fused_control, build_tabular_control, train_tabular_control
 from .seeding import global_random_states, restore_global_random_states, seed_everything
 from .threads import single_thread
 
@@ -42,4 +45,8 @@ __all__ = [
     "restore_global_random_states",
     "seed_everything",
     "single_thread",
+    "TabularControl",
+    "build_fused_control",
+    "build_tabular_control",
+    "train_tabular_control",
 ]

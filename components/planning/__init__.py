@@ -5,6 +5,8 @@
   notes 001, 003, 004). All work on a batch of MDPs at once and return a :class:`PlanningResult`.
 * :mod:`components.planning.model_learning` -- model-based learning (note 003): count transitions,
   normalise to ``T̂`` and ``R̂``, and plan on the estimate.
+* :mod:`components.planning.random_policy` -- :func:`random_policy_task`: a prediction experiment's env,
+  random policy and that policy's exact values.
 """
 
 from components.planning.dp import (
@@ -21,6 +23,7 @@ from components.planning.dp import (
     value_iteration,
 )
 from components.planning.model_learning import ModelEstimate, estimate_model
+from components.planning.random_policy import random_policy_task
 
 __all__ = [
     "PlanningResult",
@@ -36,4 +39,5 @@ __all__ = [
     "greedy_action_mask",
     "ModelEstimate",
     "estimate_model",
+    "random_policy_task",
 ]

@@ -43,15 +43,15 @@ transition = TensorDict({
              "done": torch.tensor([[False]]), "terminated": torch.tensor([[False]])},
 }, batch_size=[1])
 
-for target in ("sarsa", "q_learning"):
+for bootstrap in ("sarsa", "q_learning"):
     table = QTable(3, 2, init=q_table.values)
-    loss = ActionValueLoss(table, bootstrap=target, gamma=1.0)
+    loss = ActionValueLoss(table, bootstrap=bootstrap, gamma=1.0)
     optimizer = torch.optim.SGD(table.parameters(), lr=0.5)
     optimizer.zero_grad()
     loss(transition.clone())["loss_td"].backward()   # ½ (R + γ b(S') − Q(S, A))²
     optimizer.step()                                  # Q(S, A) ← Q(S, A) + α [target − Q(S, A)]
-    bootstrap = "Q(1, A'=0) = 2" if target == "sarsa" else "max_a Q(1, a) = 4"
-    print(f"{target:>10}: target = -1 + {bootstrap};  Q(0, 1) becomes {table.values[0, 1].item():g}")
+    value = "Q(1, A'=0) = 2" if bootstrap == "sarsa" else "max_a Q(1, a) = 4"
+    print(f"{bootstrap:>10}: target = -1 + {value};  Q(0, 1) becomes {table.values[0, 1].item():g}")
 
 # %%
 # SARSA moves Q(0, 1) = 1 halfway (α = 0.5) to its target -1 + 2 = 1 and leaves it at 1; Q-learning
@@ -86,15 +86,17 @@ for target in ("sarsa", "q_learning"):
 # α = 0.5: the slope steepens as the agent finds its way, and about 170 episodes are done after 8000
 # steps.
 
-from recipes.sarsa import Config, episodes_vs_steps, train
+from components.io.plots import episodes_vs_steps
 from components.loops.online import run_online_control
+from components.loops.tabular_control import build_tabular_control
 
-config = Config(task="windy-gridworld", target="sarsa", alpha=0.5, epsilon=0.1, runs=10, episodes=170)
-env, q_table, actor, loss, optimizer = train(config)
-stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes)
+runs = 10
+env, q_table, actor, loss, optimizer = build_tabular_control("windy-gridworld", runs, bootstrap="sarsa", alpha=0.5,
+                                                             epsilon=0.1)
+stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=170)
 time_steps = stats.lengths.cumsum(1).double()
 print(f"episodes completed in the first 8000 steps: {(time_steps <= 8000).sum(1).double().mean():.1f} "
-      f"(mean of {config.runs} runs; the book's single run: about 170)")
+      f"(mean of {runs} runs; the book's single run: about 170)")
 episodes_vs_steps(time_steps, "SARSA", "windy gridworld")
 plt.show()
 
@@ -124,17 +126,17 @@ plt.show()
 # edge and earns more per episode while exploring. Expected SARSA removes the randomness of A' from
 # the target and does better than both.
 
-from recipes.sarsa import smooth
+from components.functional import moving_average
 from components.io import plot_curves
 
 curves = {}
-for target in ("sarsa", "q_learning", "expected_sarsa"):
-    config = Config(task="cliff-walking", target=target, alpha=0.5, epsilon=0.1, runs=5, episodes=200, seed=1)
-    env, q_table, actor, loss, optimizer = train(config)
-    stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=config.episodes)
-    curves[target] = stats.returns
-    print(f"{target:>15}: mean return over the last 100 episodes {stats.returns[:, -100:].mean():.1f}")
-fig = plot_curves(None, {t: smooth(c) for t, c in curves.items()}, "episode",
+for bootstrap in ("sarsa", "q_learning", "expected_sarsa"):
+    env, q_table, actor, loss, optimizer = build_tabular_control("cliff-walking", runs=5, seed=1, bootstrap=bootstrap,
+                                                                 alpha=0.5, epsilon=0.1)
+    stats = run_online_control(env, q_table, actor, loss, optimizer, episodes=200)
+    curves[bootstrap] = stats.returns
+    print(f"{bootstrap:>15}: mean return over the last 100 episodes {stats.returns[:, -100:].mean():.1f}")
+fig = plot_curves(None, {b: moving_average(c) for b, c in curves.items()}, "episode",
                   "sum of rewards during episode", "cliff walking, ε = 0.1, α = 0.5 (5 runs, smoothed)")
 fig.axes[0].set_ylim(-100, 0)
 plt.show()

@@ -91,7 +91,7 @@ fig.axes[0].set_yscale("log")
 #
 # Q-learning learns about the greedy policy while following an ε-greedy one. Its λ-version (Watkins's
 # Q(λ), §12.10) may only credit the past while the agent acted greedily: when an exploratory action is
-# taken, the trace is cut (``EligibilityTraceUpdater.cut``). ``python -m recipes sarsa_lambda --target
+# taken, the trace is cut (``EligibilityTraceUpdater.cut``). ``python -m recipes sarsa_lambda --bootstrap
 # q_learning`` runs it; with ε = 0 no trace is ever cut and it coincides with SARSA(λ)
 # (``tests/test_sarsa_lambda.py`` checks both identities: λ = 0 gives SARSA, greedy Watkins gives
 # SARSA(λ)).

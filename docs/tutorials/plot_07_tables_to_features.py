@@ -103,9 +103,10 @@ from recipes import linear_sarsa_lambda
 config = linear_sarsa_lambda.Config(task="mountain-car", episodes=20, runs=5, progress=False)
 curves, networks = {}, {}
 for lmbda in (0.0, 0.9):
-    stats, car_head, _, policy = linear_sarsa_lambda.train(config, lmbda)
+    agent = linear_sarsa_lambda.build(config, lmbda)
+    stats = linear_sarsa_lambda.train(config, agent)
     curves[f"λ = {lmbda:g}"] = stats.lengths[:, :config.episodes].double()
-    networks[lmbda] = policy[0]  # the value network: tile coder, then the linear head
+    networks[lmbda] = agent.network  # the value network: tile coder, then the linear head
     print(f"λ = {lmbda:g}: steps per episode {curves[f'λ = {lmbda:g}'].mean(0)[[0, 4, 9, 19]].round().tolist()} "
           "(episodes 1, 5, 10, 20)")
 
