@@ -7,6 +7,12 @@ A recipe is a module in this package whose name does not start with ``_``. It ha
 * ``main(argv: list[str] | None = None) -> dict`` that parses ``argv`` into a ``Config``, runs,
   and returns the summary (the contents of ``summary.json``).
 
+and reads top to bottom as ``Config`` -> ``build`` (the parts: env, network, actor, loss, optimizer or
+updater) -> ``train`` (run them for the budget) -> ``report`` (curves, figures, the summary numbers) ->
+``main`` (parse the flags, open the run folder, call the three). A recipe never imports another: what
+several share is a component (``components.io.TDControlConfig``, ``components.loops.build_tabular_control``,
+``components.io.reporting.report_control``, ...); ``tests/test_layers.py`` checks it.
+
 Modules whose names start with ``_`` are helpers, not recipes.
 
 This file imports nothing heavy: listing the recipes reads their docstrings from the source

@@ -323,12 +323,14 @@ def main(argv: list[str] | None = None) -> dict:
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _train(config)
+        return train(config)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def _train(config: Config) -> dict:
+def train(config: Config) -> dict:
+    """Train in a new run folder (or continue ``--resume``'s): build the parts, collect, replay, update,
+    evaluate and checkpoint until ``--frames``; then :func:`report`. Returns the summary."""
     checkpoint = None
     if config.resume is not None:  # checked before a new run folder is made
         checkpoint = open_checkpoint(config.resume)
@@ -432,23 +434,29 @@ def _train(config: Config) -> dict:
         finally:
             collector.shutdown()
         bar.close()
-        if state["evals"]:
-            x = torch.tensor([e[0] for e in state["evals"]])
-            fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
-                              "return", f"{config.head} DQN: {config.task}")
-            if state["history"]:
-                steps, returns = torch.tensor(state["history"]).T
-                fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
-                fig.axes[0].legend()
-            run.save_figure(fig, "returns.png")
-        if config.video:
-            print(f"video: {record_episode(eval_env, policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
-        final = state["evals"][-1][1] if state["evals"] else float("nan")
-        print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
-              f"({state['updates']} updates; outputs in {run.path})")
-        return run.write_summary(**progress(), greedy_return=final,
-                                 evaluations=[list(e) for e in state["evals"]], evaluation_wall_s=state["eval_wall_s"],
-                                 final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
+        return run.write_summary(**progress(), **report(config, run, state, eval_env, policy))
+
+
+def report(config: Config, run: RunDir, state: dict, eval_env, policy) -> dict:
+    """The greedy evaluations and the training episodes' returns against env steps, the video (--video), and
+    the summary numbers of the training ``state`` (returned, not yet written)."""
+    if state["evals"]:
+        x = torch.tensor([e[0] for e in state["evals"]])
+        fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
+                          "return", f"{config.head} DQN: {config.task}")
+        if state["history"]:
+            steps, returns = torch.tensor(state["history"]).T
+            fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
+            fig.axes[0].legend()
+        run.save_figure(fig, "returns.png")
+    if config.video:
+        print(f"video: {record_episode(eval_env, policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
+    final = state["evals"][-1][1] if state["evals"] else float("nan")
+    print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
+          f"({state['updates']} updates; outputs in {run.path})")
+    return dict(greedy_return=final, evaluations=[list(e) for e in state["evals"]],
+                evaluation_wall_s=state["eval_wall_s"],
+                final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
 
 
 def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:

@@ -130,25 +130,35 @@ class Config(FiniteTaskConfig):
         check_non_negative(self.near_tie, "--near-tie")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
-    config = parse_config(Config, argv)
-    generator = seed_everything(config.seed)
-    n, E, budget = config.runs, config.envs_per_run, config.episodes
+@dataclasses.dataclass
+class Agents:
+    """``runs`` x ``envs_per_run`` copies of the task, the optimum to compare with, and per run a Q-table, the
+    ε-greedy actor, the MC loss, SGD and the buffer that hands over finished episodes."""
+
+    base: object
+    env: object
+    check: OptimalPolicyCheck
+    q: QTable
+    actor: EpsilonGreedyActor
+    loss: MCControlLoss
+    optimizer: torch.optim.Optimizer
+    buffer: EpisodeBuffer
+    gamma: float
+
+
+def build(config: Config, generator: torch.Generator) -> Agents:
+    """The envs (with a step counter for the time limit), the optimum (value iteration on the task's model,
+    and its clear-cut states), and the modules: a Q-table per run, the ε-greedy actor (GLIE per state or per
+    episode, or greedy for exploring starts), the loss, and SGD with lr 1 (the loss's weights 1/N are the
+    step sizes)."""
+    n, E = config.runs, config.envs_per_run
     base = make_env(config.task, batch_size=[n, E], seed=config.seed)
     S, A, model = base.n_states, base.n_actions, base.model
     gamma = base.gamma if config.gamma is None else config.gamma
     time_limit = config.max_steps or base.max_steps or 1000
     # StepCounter keeps its count in the tensordict, so set_state (exploring starts) cannot disturb it.
     env = TransformedEnv(base, StepCounter(max_steps=time_limit))
-
-    # The optimum, for reference: Q* by value iteration on the task's exact model, and its clear-cut states.
     check = OptimalPolicyCheck(model, gamma=gamma, near_tie=config.near_tie, max_sweeps=base.max_steps or 10_000)
-    live_states, clear_states, optimal_value = check.decision_states, check.clear_states, check.optimal_value
-    agreement = check.agreement
-
-    # Modules: a Q-table per run, the ε-greedy actor (GLIE per state or per episode, or greedy for exploring
-    # starts), the loss, and SGD with lr 1 (the loss's weights 1/N are the step sizes).
     q = QTable(S, A, batch_shape=[n])
     if config.exploring_starts:
         schedule = ConstantSchedule(0.0, [n])
@@ -157,13 +167,23 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         schedule = GlieSchedule(config.epsilon_scale, [n])
     actor = EpsilonGreedyActor(A, schedule, [n], generator=generator)
-    policy = TensorDictSequential(q, actor)
     loss_module = MCControlLoss(q, gamma=gamma, first_visit=not config.every_visit, alpha=config.alpha)
     optimizer = torch.optim.SGD(q.parameters(), lr=1.0)
     buffer = EpisodeBuffer([n, E], max_len=time_limit, keys=EPISODE_KEYS_USED)
+    return Agents(base, env, check, q, actor, loss_module, optimizer, buffer, gamma)
 
-    # Learning curves: each run's greedy policy when it has learned from `point` episodes, and the mean
-    # return of the episodes it played in each window of episodes.
+
+def train(config: Config, run: RunDir, agents: Agents, generator: torch.Generator) -> dict:
+    """Play until every run has learned from ``config.episodes`` episodes, one MC update per batch of finished
+    episodes; the learning curves (each run's greedy policy when it has learned from ``point`` episodes, and
+    the mean return of the episodes it played in each window) go to metrics.csv as their points complete.
+    The tables are checkpointed every minute and when the run is stopped early."""
+    n, E, budget = config.runs, config.envs_per_run, config.episodes
+    base, env, q, actor = agents.base, agents.env, agents.q, agents.actor
+    A = base.n_actions
+    live_states, clear_states, agreement = agents.check.decision_states, agents.check.clear_states, agents.check.agreement
+    policy = TensorDictSequential(q, actor)
+
     window = max(1, budget // config.evaluations)
     points = torch.arange(window, budget + 1, window)
     curve_all = torch.full((n, len(points)), float("nan"), dtype=torch.float64)
@@ -194,109 +214,129 @@ def main(argv: list[str] | None = None) -> dict:
                     mean_return_se=standard_error(returns[:, j]))
         logged = upto
 
-    def save_tables():
-        run.save_checkpoint({"q": q.state_dict(), "loss": loss_module.state_dict(), "actor": actor.state_dict()})
+    run.keep(lambda: save_tables(run, agents), every_s=CHECKPOINT_EVERY_S)  # and when the run is stopped early
+    bar = run.progress(total=budget, desc="episodes per run", unit="ep")
+    signal = ProgressSignal(bar)  # postfix: mean return of the episodes that just ended
+    td = env.reset()
+    starting = torch.ones(n, E, dtype=torch.bool)
+    steps = updates = 0
+    while (finished < budget).any():
+        first_action = exploring_start(td, starting) if config.exploring_starts else None
+        with torch.no_grad():
+            policy(td)
+        actor.count_visits(td["observation"])  # N(s) of the state-visits schedule
+        if first_action is not None:  # MC-ES: the first action is forced, uniformly random
+            td["action"] = torch.where(starting, first_action, td["action"])
+            uniform = torch.full_like(td["action_log_prob"], -math.log(A))  # log μ(a|s) = log(1/A)
+            td["action_log_prob"] = torch.where(starting, uniform, td["action_log_prob"])
+        td, next_td = env.step_and_maybe_reset(td)
+        steps += 1
+        done = td["next", "done"].reshape(n, E)
+        episode_return += td["next", "reward"].reshape(n, E)
+        episodes = agents.buffer.add(td)
+        if episodes is not None:
+            # Each run learns from exactly `budget` episodes: later ones (and their returns) do not count.
+            counted = done & (done.long().cumsum(-1) <= budget - finished.unsqueeze(-1))
+            episodes["mask"] &= counted.unsqueeze(-1)
+            agents.optimizer.zero_grad()
+            loss = agents.loss(episodes)["loss_mc"]
+            check_finite(steps, loss=loss)
+            loss.backward()
+            agents.optimizer.step()
+            updates += 1
+            bins = (finished // window).clamp_max(len(points) - 1).unsqueeze(-1).expand(n, E)
+            return_sum.scatter_add_(1, bins, torch.where(counted, episode_return, 0.0))
+            return_count.scatter_add_(1, bins, counted.float())
+            finished += counted.sum(-1)
+            actor.episode_done(counted.sum(-1))  # GLIE's k: the episodes this run has finished
+            for _ in range(len(points)):  # record the runs that reached their next point(s) of the curve
+                hit = (next_point < len(points)) & (finished >= points[next_point.clamp_max(len(points) - 1)])
+                if not hit.any():
+                    break
+                rows, cols = hit.nonzero().squeeze(-1), next_point[hit]
+                values = q.table.detach()[rows]
+                curve_all[rows, cols], curve_clear[rows, cols] = agreement(values, live_states), agreement(values, clear_states)
+                next_point += hit.long()
+            # A point's row is final once every run has passed it (the last one takes the episodes after it).
+            log_points(min(int(next_point.min()), len(points) - 1))
+            run.record_progress(env_steps=steps * n * E, episodes=int(finished.sum()), updates=updates)
+            bar.update(int(finished.min()) - bar.n)
+            signal.show(lambda: {"return": episode_return[counted].mean()})
+        episode_return = torch.where(done, 0.0, episode_return)
+        starting = done
+        td = next_td
+    bar.close()
+    log_points(len(points))
+    return dict(points=points, window=window, curve_all=curve_all, curve_clear=curve_clear,
+                returns=(return_sum / return_count.clamp_min(1)).float(), steps=steps, updates=updates,
+                finished=finished)
 
+
+def save_tables(run: RunDir, agents: Agents):
+    run.save_checkpoint({"q": agents.q.state_dict(), "loss": agents.loss.state_dict(), "actor": agents.actor.state_dict()})
+
+
+def report(config: Config, run: RunDir, agents: Agents, trained: dict) -> dict:
+    """The learning curves, the learned greedy policies valued exactly on the task's model (run 0's drawn and
+    printed, next to the optimum), the tables, and the summary numbers."""
+    n, E, budget = config.runs, config.envs_per_run, config.episodes
+    check = agents.check
+    live_states, clear_states, optimal_value = check.decision_states, check.clear_states, check.optimal_value
+    points, returns = trained["points"], trained["returns"]
+    fig = plot_curves(points, {"all decision states": trained["curve_all"],
+                               f"clear-cut states (Q* gap ≥ {config.near_tie:g})": trained["curve_clear"]},
+                      "episodes per run", "greedy action optimal (fraction of states)",
+                      f"Monte-Carlo control: {config.task}")
+    run.save_figure(fig, "policy_agreement.png")
+    fig = plot_curves(points, {"episodes played (ε-greedy)": returns}, "episodes per run",
+                      f"mean return per episode (windows of {trained['window']})", f"Monte-Carlo control: {config.task}")
+    fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal policy")
+    fig.axes[0].legend(loc="lower right")
+    run.save_figure(fig, "returns.png")
+
+    values = agents.q.values
+    greedy = values.argmax(-1)
+    greedy_value = check.greedy_values(values)
+    final_all, final_clear = check.agreement(values, live_states), check.agreement(values, clear_states)
+    single = make_env(config.task, seed=config.seed)
+    print(f"\nrun 0 after {budget} episodes: greedy policy and max_a Q (compare the book's Figure 5.2)")
+    report_solution(run, single, values[0].max(-1).values, greedy[0],
+                    title=f"Monte-Carlo control, run 0, {budget} episodes: {config.task}")
+    run.save_figure(single.render(values=check.optimal.values, policy=check.optimal.policy,
+                                  title=f"optimal (value iteration): {config.task}"), "optimal_policy.png")
+    save_tables(run, agents)
+
+    def mean_se(x):
+        return x.mean().item(), standard_error(x)
+
+    (agree, agree_se), (agree_clear, agree_clear_se) = mean_se(final_all), mean_se(final_clear)
+    value_mean, value_se = mean_se(greedy_value.float())
+    print(f"\ngreedy action optimal in {agree:.1%} ± {agree_se:.1%} of {len(live_states)} decision states, "
+          f"{agree_clear:.1%} ± {agree_clear_se:.1%} of the {len(clear_states)} without near-ties "
+          f"(mean ± s.e. over {n} runs)\nvalue of the greedy policy {value_mean:.4f} ± {value_se:.4f}, "
+          f"optimal {optimal_value:.4f}   (outputs in {run.path})")
+    return dict(
+        env_steps=trained["steps"] * n * E, episodes=int(trained["finished"].sum()), runs=n, envs_per_run=E,
+        episodes_per_run=budget,
+        policy_agreement_clear=agree_clear, policy_agreement_clear_se=agree_clear_se,
+        policy_agreement=agree, policy_agreement_se=agree_se,
+        fraction_runs_optimal_clear=(final_clear == 1).float().mean().item(),
+        near_tie=config.near_tie, clear_states=len(clear_states), decision_states=len(live_states),
+        greedy_policy_value=value_mean, greedy_policy_value_se=value_se, optimal_value=optimal_value,
+        final_mean_return=returns[:, -1].mean().item(), gamma=agents.gamma, first_visit=not config.every_visit,
+        exploring_starts=config.exploring_starts, schedule="constant 0" if config.exploring_starts else config.schedule,
+        updates=trained["updates"],
+    )
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
+    config = parse_config(Config, argv)
+    generator = seed_everything(config.seed)
+    agents = build(config, generator)
     with RunDir.create("mc_control", config) as run:
-        run.keep(save_tables, every_s=CHECKPOINT_EVERY_S)  # and when the run is stopped early
-        bar = run.progress(total=budget, desc="episodes per run", unit="ep")
-        signal = ProgressSignal(bar)  # postfix: mean return of the episodes that just ended
-        td = env.reset()
-        starting = torch.ones(n, E, dtype=torch.bool)
-        steps = updates = 0
-        while (finished < budget).any():
-            first_action = exploring_start(td, starting) if config.exploring_starts else None
-            with torch.no_grad():
-                policy(td)
-            actor.count_visits(td["observation"])  # N(s) of the state-visits schedule
-            if first_action is not None:  # MC-ES: the first action is forced, uniformly random
-                td["action"] = torch.where(starting, first_action, td["action"])
-                uniform = torch.full_like(td["action_log_prob"], -math.log(A))  # log μ(a|s) = log(1/A)
-                td["action_log_prob"] = torch.where(starting, uniform, td["action_log_prob"])
-            td, next_td = env.step_and_maybe_reset(td)
-            steps += 1
-            done = td["next", "done"].reshape(n, E)
-            episode_return += td["next", "reward"].reshape(n, E)
-            episodes = buffer.add(td)
-            if episodes is not None:
-                # Each run learns from exactly `budget` episodes: later ones (and their returns) do not count.
-                counted = done & (done.long().cumsum(-1) <= budget - finished.unsqueeze(-1))
-                episodes["mask"] &= counted.unsqueeze(-1)
-                optimizer.zero_grad()
-                loss = loss_module(episodes)["loss_mc"]
-                check_finite(steps, loss=loss)
-                loss.backward()
-                optimizer.step()
-                updates += 1
-                bins = (finished // window).clamp_max(len(points) - 1).unsqueeze(-1).expand(n, E)
-                return_sum.scatter_add_(1, bins, torch.where(counted, episode_return, 0.0))
-                return_count.scatter_add_(1, bins, counted.float())
-                finished += counted.sum(-1)
-                actor.episode_done(counted.sum(-1))  # GLIE's k: the episodes this run has finished
-                for _ in range(len(points)):  # record the runs that reached their next point(s) of the curve
-                    hit = (next_point < len(points)) & (finished >= points[next_point.clamp_max(len(points) - 1)])
-                    if not hit.any():
-                        break
-                    rows, cols = hit.nonzero().squeeze(-1), next_point[hit]
-                    values = q.table.detach()[rows]
-                    curve_all[rows, cols], curve_clear[rows, cols] = agreement(values, live_states), agreement(values, clear_states)
-                    next_point += hit.long()
-                # A point's row is final once every run has passed it (the last one takes the episodes after it).
-                log_points(min(int(next_point.min()), len(points) - 1))
-                run.record_progress(env_steps=steps * n * E, episodes=int(finished.sum()), updates=updates)
-                bar.update(int(finished.min()) - bar.n)
-                signal.show(lambda: {"return": episode_return[counted].mean()})
-            episode_return = torch.where(done, 0.0, episode_return)
-            starting = done
-            td = next_td
-        bar.close()
-
-        log_points(len(points))
-        returns = (return_sum / return_count.clamp_min(1)).float()
-        fig = plot_curves(points, {"all decision states": curve_all,
-                                   f"clear-cut states (Q* gap ≥ {config.near_tie:g})": curve_clear},
-                          "episodes per run", "greedy action optimal (fraction of states)",
-                          f"Monte-Carlo control: {config.task}")
-        run.save_figure(fig, "policy_agreement.png")
-        fig = plot_curves(points, {"episodes played (ε-greedy)": returns}, "episodes per run",
-                          f"mean return per episode (windows of {window})", f"Monte-Carlo control: {config.task}")
-        fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal policy")
-        fig.axes[0].legend(loc="lower right")
-        run.save_figure(fig, "returns.png")
-
-        # The learned greedy policies, valued exactly on the task's model; run 0's drawn and printed.
-        values = q.values
-        greedy = values.argmax(-1)
-        greedy_value = check.greedy_values(values)
-        final_all, final_clear = agreement(values, live_states), agreement(values, clear_states)
-        single = make_env(config.task, seed=config.seed)
-        print(f"\nrun 0 after {budget} episodes: greedy policy and max_a Q (compare the book's Figure 5.2)")
-        report_solution(run, single, values[0].max(-1).values, greedy[0],
-                        title=f"Monte-Carlo control, run 0, {budget} episodes: {config.task}")
-        run.save_figure(single.render(values=check.optimal.values, policy=check.optimal.policy,
-                                      title=f"optimal (value iteration): {config.task}"), "optimal_policy.png")
-        save_tables()
-
-        def mean_se(x):
-            return x.mean().item(), standard_error(x)
-
-        (agree, agree_se), (agree_clear, agree_clear_se) = mean_se(final_all), mean_se(final_clear)
-        value_mean, value_se = mean_se(greedy_value.float())
-        print(f"\ngreedy action optimal in {agree:.1%} ± {agree_se:.1%} of {len(live_states)} decision states, "
-              f"{agree_clear:.1%} ± {agree_clear_se:.1%} of the {len(clear_states)} without near-ties "
-              f"(mean ± s.e. over {n} runs)\nvalue of the greedy policy {value_mean:.4f} ± {value_se:.4f}, "
-              f"optimal {optimal_value:.4f}   (outputs in {run.path})")
-        return run.write_summary(
-            env_steps=steps * n * E, episodes=int(finished.sum()), runs=n, envs_per_run=E, episodes_per_run=budget,
-            policy_agreement_clear=agree_clear, policy_agreement_clear_se=agree_clear_se,
-            policy_agreement=agree, policy_agreement_se=agree_se,
-            fraction_runs_optimal_clear=(final_clear == 1).float().mean().item(),
-            near_tie=config.near_tie, clear_states=len(clear_states), decision_states=len(live_states),
-            greedy_policy_value=value_mean, greedy_policy_value_se=value_se, optimal_value=optimal_value,
-            final_mean_return=returns[:, -1].mean().item(), gamma=gamma, first_visit=not config.every_visit,
-            exploring_starts=config.exploring_starts, schedule="constant 0" if config.exploring_starts else config.schedule,
-            updates=updates,
-        )
+        trained = train(config, run, agents, generator)
+        return run.write_summary(**report(config, run, agents, trained))
 
 
 if __name__ == "__main__":

@@ -19,19 +19,19 @@ runs, and the final estimates are drawn against the true values (the book's Exam
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import torch
-from torchrl.envs.utils import RandomPolicy
 
 from components.data.episodes import collect_episodes
-from components.envs import TASKS, make_env
+from components.envs import TASKS
 from components.modules import VTable
 from components.objectives.prediction import MCPredictionLoss
-from components.planning import policy_evaluation
+from components.planning import random_policy_task
 from components.io import FiniteTaskConfig, RunDir, check_counts, parse_config, plot_curves
 from components.checks import check_finite
 from components.loops import seed_everything
-from components.functional import standard_error
+from components.functional import rms_error, standard_error
 
 
 @dataclasses.dataclass
@@ -74,23 +74,6 @@ class Config(FiniteTaskConfig):
                              "Monte-Carlo prediction needs episodes that terminate")
 
 
-def random_policy_task(config):
-    """The batched env, its discount, a uniformly random behaviour policy and that policy's exact values
-    (from :func:`~components.planning.policy_evaluation` on the task's model): what every prediction
-    experiment needs. Returns ``(env, gamma, policy, true_values)``."""
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
-    model, S, A = env.model, env.n_states, env.n_actions
-    gamma = model.gamma if config.gamma is None else config.gamma
-    policy = RandomPolicy(env.action_spec)  # uniform over the actions (the only one on the random walks)
-    true_values = policy_evaluation(model, torch.full((S, A), 1.0 / A, dtype=torch.float64), gamma=gamma).values
-    return env, gamma, policy, true_values
-
-
-def rms_error(values: torch.Tensor, true_values: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
-    """Root mean squared error over the non-terminal states, one number per run: ``[..., S] -> [...]``."""
-    return (values - true_values).pow(2)[..., live].mean(-1).sqrt()
-
-
 def plot_values(snapshots: dict, true_values, live, names, title: str):
     """Estimated values of run 0 after some episodes, against the true values (Example 6.2, left)."""
     import matplotlib.pyplot as plt
@@ -111,59 +94,85 @@ def plot_values(snapshots: dict, true_values, live, names, title: str):
     return fig
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
-    config = parse_config(Config, argv)
-    seed_everything(config.seed)
-    env, gamma, policy, true_values = random_policy_task(config)
-    model, S = env.model, env.n_states
-    live = ~model.terminal
+class Prediction(NamedTuple):
+    """The task with its random policy's exact values, and the agents: one V-table per run, the MC loss, SGD."""
 
-    # The agents: one table per run, the MC loss, and plain SGD (lr 1 with the 1/N weights, else α).
-    V = VTable(S, batch_shape=[config.runs], init=config.init, dtype=torch.float64)
+    env: object
+    gamma: float
+    policy: object
+    true_values: torch.Tensor
+    values: VTable
+    loss: MCPredictionLoss
+    optimizer: torch.optim.Optimizer
+
+
+def build(config: Config) -> Prediction:
+    """The random walk, its random policy and true values; one table per run, the MC loss and plain SGD
+    (lr 1 with the 1/N weights, else α)."""
+    env, gamma, policy, true_values = random_policy_task(config.task, config.runs, seed=config.seed, gamma=config.gamma)
+    V = VTable(env.n_states, batch_shape=[config.runs], init=config.init, dtype=torch.float64)
     loss = MCPredictionLoss(V, gamma=gamma, first_visit=config.first_visit, sample_average=config.alpha is None)
     optimizer = torch.optim.SGD(V.parameters(), lr=1.0 if config.alpha is None else config.alpha)
+    return Prediction(env, gamma, policy, true_values, V, loss, optimizer)
 
-    kind = f"{'first' if config.first_visit else 'every'}-visit MC, " + (
-        "step 1/N" if config.alpha is None else f"α = {config.alpha:g}")
+
+def train(config: Config, run: RunDir, agent: Prediction):
+    """One episode per run at a time, each followed by one MC update; the RMS error after every episode
+    (one metrics row each). Returns the errors ``[runs, episodes]``, run 0's values after some episodes and
+    the env steps taken."""
+    V, live = agent.values, ~agent.env.model.terminal
     shown_after = {k for k in (1, 10, 100, 1000, 10000) if k < config.episodes} | {config.episodes}
     snapshots = {0: V.values[0].clone()}
     errors = torch.zeros(config.runs, config.episodes, dtype=torch.float64)
     env_steps = 0
-    with RunDir.create("mc_prediction", config) as run:
-        bar = run.progress(total=config.episodes, desc="episodes")
-        for episode in range(1, config.episodes + 1):
-            batch = collect_episodes(env, policy, config.max_steps)  # the k-th episode of every run
-            optimizer.zero_grad()
-            out = loss(batch)
-            out["loss_mc"].backward()
-            optimizer.step()  # V(S_t) ← V(S_t) + w (G_t − V(S_t)) at every used step
-            check_finite(episode, loss=out["loss_mc"], values=V.table)
-            env_steps += int(batch["collector", "mask"].sum())
-            run.record_progress(env_steps=env_steps, episodes=episode * config.runs)
-            errors[:, episode - 1] = rms_error(V.values, true_values, live)
-            mean, se = errors[:, episode - 1].mean().item(), standard_error(errors[:, episode - 1])
-            run.log(episode=episode, rms_error=mean, rms_error_se=se, returns_used=int(out["num_returns"]))
-            if episode in shown_after:
-                snapshots[episode] = V.values[0].clone()
-            bar.set_postfix(rms=f"{mean:.4f}")
-            bar.update()
-        bar.close()
+    bar = run.progress(total=config.episodes, desc="episodes")
+    for episode in range(1, config.episodes + 1):
+        batch = collect_episodes(agent.env, agent.policy, config.max_steps)  # the k-th episode of every run
+        agent.optimizer.zero_grad()
+        out = agent.loss(batch)
+        out["loss_mc"].backward()
+        agent.optimizer.step()  # V(S_t) ← V(S_t) + w (G_t − V(S_t)) at every used step
+        check_finite(episode, loss=out["loss_mc"], values=V.table)
+        env_steps += int(batch["collector", "mask"].sum())
+        run.record_progress(env_steps=env_steps, episodes=episode * config.runs)
+        errors[:, episode - 1] = rms_error(V.values, agent.true_values, live)
+        mean, se = errors[:, episode - 1].mean().item(), standard_error(errors[:, episode - 1])
+        run.log(episode=episode, rms_error=mean, rms_error_se=se, returns_used=int(out["num_returns"]))
+        if episode in shown_after:
+            snapshots[episode] = V.values[0].clone()
+        bar.set_postfix(rms=f"{mean:.4f}")
+        bar.update()
+    bar.close()
+    return errors, snapshots, env_steps
 
-        fig = plot_curves(torch.arange(1, config.episodes + 1), {kind: errors}, "episodes",
-                          "RMS error (averaged over states)", f"Monte-Carlo prediction: {config.task}")
-        run.save_figure(fig, "rms_error.png")
-        run.save_figure(plot_values(snapshots, true_values, live, model.state_names,
-                                    f"{kind}: {config.task}"), "values.png")
-        final = errors[:, -1]
-        run.save_json("values.json", {"state_names": model.state_names, "true_values": true_values,
-                                      "estimates_mean_over_runs": V.values.mean(0), "estimates_run0": V.values[0]})
-        print(f"{kind} on {config.task}: RMS error after {config.episodes} episodes "
-              f"{final.mean().item():.4f} ± {standard_error(final):.4f} (mean ± standard error over {config.runs} runs)")
-        return run.write_summary(
-            env_steps=env_steps, episodes=config.episodes * config.runs, runs=config.runs, gamma=gamma,
-            method=kind, final_rms_error=final.mean().item(), final_rms_error_se=standard_error(final),
-        )
+
+def report(config: Config, run: RunDir, agent: Prediction, errors, snapshots, env_steps: int) -> dict:
+    """The RMS-error curve, run 0's values against the true ones, and the summary numbers."""
+    model, V, live = agent.env.model, agent.values, ~agent.env.model.terminal
+    kind = f"{'first' if config.first_visit else 'every'}-visit MC, " + (
+        "step 1/N" if config.alpha is None else f"α = {config.alpha:g}")
+    fig = plot_curves(torch.arange(1, config.episodes + 1), {kind: errors}, "episodes",
+                      "RMS error (averaged over states)", f"Monte-Carlo prediction: {config.task}")
+    run.save_figure(fig, "rms_error.png")
+    run.save_figure(plot_values(snapshots, agent.true_values, live, model.state_names,
+                                f"{kind}: {config.task}"), "values.png")
+    final = errors[:, -1]
+    run.save_json("values.json", {"state_names": model.state_names, "true_values": agent.true_values,
+                                  "estimates_mean_over_runs": V.values.mean(0), "estimates_run0": V.values[0]})
+    print(f"{kind} on {config.task}: RMS error after {config.episodes} episodes "
+          f"{final.mean().item():.4f} ± {standard_error(final):.4f} (mean ± standard error over {config.runs} runs)")
+    return dict(env_steps=env_steps, episodes=config.episodes * config.runs, runs=config.runs, gamma=agent.gamma,
+                method=kind, final_rms_error=final.mean().item(), final_rms_error_se=standard_error(final))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    agent = build(config)
+    with RunDir.create("mc_prediction", config) as run:
+        errors, snapshots, env_steps = train(config, run, agent)
+        return run.write_summary(**report(config, run, agent, errors, snapshots, env_steps))
 
 
 if __name__ == "__main__":

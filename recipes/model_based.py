@@ -15,6 +15,7 @@ scored on the *true* model. The curve shows how that policy's true value approac
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import torch
 from torchrl.collectors import Collector
@@ -64,75 +65,103 @@ def evaluation_points(frames: int, chunk: int, count: int) -> list[int]:
     return sorted({int(p) * chunk for p in points})
 
 
+class Reference(NamedTuple):
+    """What the learned plans are scored against: the true model, its optimum, and the planning settings."""
+
+    model: object
+    optimal_actions: torch.Tensor
+    optimal_value: float
+    live: torch.Tensor
+    gamma: float
+    horizon: int
+
+
+def build(config: Config):
+    """The batched env, the reference (the optimum planned on the true model), the estimated model's counts
+    and the random policy's collector."""
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    true_model = env.model
+    horizon = env.max_steps or 10_000  # finite-horizon tasks are planned over their horizon
+    gamma = true_model.gamma if config.gamma is None else config.gamma
+    optimal = value_iteration(true_model, gamma=gamma, max_sweeps=horizon)
+    reference = Reference(true_model, greedy_action_mask(optimal.q_values, atol=1e-6),
+                          float(true_model.initial @ optimal.values), ~true_model.terminal, gamma, horizon)
+    estimate = ModelEstimate(env.n_states, env.n_actions, run_shape=[config.runs])
+    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=config.runs * config.chunk,
+                          total_frames=config.runs * config.frames)
+    return reference, estimate, collector
+
+
+def train(config: Config, run: RunDir, reference: Reference, estimate: ModelEstimate, collector) -> dict:
+    """Count the random policy's transitions; at log-spaced points plan on each run's estimate as if it were
+    correct and score the plan on the true MDP (one metrics row each). Returns the last plan and the curve."""
+    true_model, S, A = reference.model, estimate.n_states, estimate.n_actions
+    points = set(evaluation_points(config.frames, config.chunk, config.evaluations))
+    bar = run.progress(total=config.frames, desc="experience", unit="step")
+    steps, episodes, curve_steps, curve_values = 0, 0, [], []
+    for batch in collector:  # [runs, chunk] transitions, continuing across batches
+        estimate.update(batch)
+        steps += config.chunk
+        episodes += int(batch["next", "done"].sum())
+        run.record_progress(env_steps=steps * config.runs, episodes=episodes)
+        bar.update(config.chunk)
+        if steps not in points:
+            continue
+        learned = estimate.to_model(gamma=reference.gamma, initial=true_model.initial)
+        planned = value_iteration(learned, max_sweeps=reference.horizon)
+        scored = policy_evaluation(true_model, planned.policy, gamma=reference.gamma,
+                                   max_sweeps=min(reference.horizon, config.eval_sweeps))
+        value = scored.values @ true_model.initial  # [runs]
+        chosen_is_optimal = reference.optimal_actions.expand(config.runs, S, A).gather(
+            -1, planned.policy.unsqueeze(-1)).squeeze(-1)
+        fraction_optimal = (chosen_is_optimal | ~reference.live).all(-1).float().mean().item()
+        model_error = 0.5 * (learned.P - true_model.P).abs().sum(-1)[:, reference.live].mean().item()
+        curve_steps.append(steps)
+        curve_values.append(value)
+        run.log(env_steps=steps, planned_policy_value=value.mean().item(),
+                planned_policy_value_se=standard_error(value),
+                optimal_value=reference.optimal_value, fraction_runs_optimal=fraction_optimal,
+                model_total_variation=model_error)
+        bar.set_postfix(value=f"{value.mean().item():.3f}", optimal=f"{fraction_optimal:.2f}")
+    collector.shutdown()
+    bar.close()
+    return dict(steps=steps, episodes=episodes, curve_steps=curve_steps, curve_values=curve_values, planned=planned,
+                fraction_optimal=fraction_optimal, model_error=model_error)
+
+
+def report(config: Config, run: RunDir, reference: Reference, trained: dict) -> dict:
+    """The learning curve against the optimum, run 0's plan, and the summary numbers."""
+    steps, planned, fraction_optimal = trained["steps"], trained["planned"], trained["fraction_optimal"]
+    optimal_value = reference.optimal_value
+    values = torch.stack(trained["curve_values"], dim=1)  # [runs, evaluations]
+    fig = plot_curves(trained["curve_steps"], {"planned policy (true value)": values}, "env steps of experience per run",
+                      "value of the start distribution", f"model-based learning: {config.task}")
+    fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal")
+    fig.axes[0].set_xscale("log")
+    fig.axes[0].legend()
+    run.save_figure(fig, "learning_curve.png")
+
+    final = values[:, -1]
+    print(f"after {steps} steps per run: planned policy's true value {final.mean().item():.4f} "
+          f"± {standard_error(final):.4f} "
+          f"(optimum {optimal_value:.4f}); {fraction_optimal:.0%} of {config.runs} runs plan an optimal policy\n")
+    print("run 0's plan on its estimated model:")
+    single = make_env(config.task, seed=config.seed)
+    report_solution(run, single, planned.values[0], planned.policy[0], title=f"model-based plan (run 0): {config.task}")
+    return dict(env_steps=steps * config.runs, episodes=trained["episodes"], runs=config.runs, frames_per_run=steps,
+                planned_policy_value=final.mean().item(), optimal_value=optimal_value,
+                fraction_runs_optimal=fraction_optimal, model_total_variation=trained["model_error"],
+                gamma=reference.gamma)
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
-    true_model, S, A = env.model, env.n_states, env.n_actions
-    horizon = env.max_steps or 10_000  # finite-horizon tasks are planned over their horizon
-    gamma = true_model.gamma if config.gamma is None else config.gamma
-
-    # The optimum, for reference: planned on the true model.
-    optimal = value_iteration(true_model, gamma=gamma, max_sweeps=horizon)
-    optimal_actions = greedy_action_mask(optimal.q_values, atol=1e-6)
-    optimal_value = float(true_model.initial @ optimal.values)
-    live = ~true_model.terminal
-
     with RunDir.create("model_based", config) as run:
-        estimate = ModelEstimate(S, A, run_shape=[config.runs])
-        collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=config.runs * config.chunk,
-                              total_frames=config.runs * config.frames)
-        points = set(evaluation_points(config.frames, config.chunk, config.evaluations))
-        bar = run.progress(total=config.frames, desc="experience", unit="step")
-        steps, episodes, curve_steps, curve_values = 0, 0, [], []
-        for batch in collector:  # [runs, chunk] transitions, continuing across batches
-            estimate.update(batch)
-            steps += config.chunk
-            episodes += int(batch["next", "done"].sum())
-            run.record_progress(env_steps=steps * config.runs, episodes=episodes)
-            bar.update(config.chunk)
-            if steps not in points:
-                continue
-            # Plan on each run's estimate as if it were correct, then score the plan on the true MDP.
-            learned = estimate.to_model(gamma=gamma, initial=true_model.initial)
-            planned = value_iteration(learned, max_sweeps=horizon)
-            scored = policy_evaluation(true_model, planned.policy, gamma=gamma,
-                                       max_sweeps=min(horizon, config.eval_sweeps))
-            value = scored.values @ true_model.initial  # [runs]
-            chosen_is_optimal = optimal_actions.expand(config.runs, S, A).gather(-1, planned.policy.unsqueeze(-1)).squeeze(-1)
-            fraction_optimal = (chosen_is_optimal | ~live).all(-1).float().mean().item()
-            model_error = 0.5 * (learned.P - true_model.P).abs().sum(-1)[:, live].mean().item()
-            curve_steps.append(steps)
-            curve_values.append(value)
-            run.log(env_steps=steps, planned_policy_value=value.mean().item(),
-                    planned_policy_value_se=standard_error(value),
-                    optimal_value=optimal_value, fraction_runs_optimal=fraction_optimal,
-                    model_total_variation=model_error)
-            bar.set_postfix(value=f"{value.mean().item():.3f}", optimal=f"{fraction_optimal:.2f}")
-        collector.shutdown()
-        bar.close()
-
-        values = torch.stack(curve_values, dim=1)  # [runs, evaluations]
-        fig = plot_curves(curve_steps, {"planned policy (true value)": values}, "env steps of experience per run",
-                          "value of the start distribution", f"model-based learning: {config.task}")
-        fig.axes[0].axhline(optimal_value, color="black", linestyle="--", linewidth=1, label="optimal")
-        fig.axes[0].set_xscale("log")
-        fig.axes[0].legend()
-        run.save_figure(fig, "learning_curve.png")
-
-        final = values[:, -1]
-        print(f"after {steps} steps per run: planned policy's true value {final.mean().item():.4f} "
-              f"± {standard_error(final):.4f} "
-              f"(optimum {optimal_value:.4f}); {fraction_optimal:.0%} of {config.runs} runs plan an optimal policy\n")
-        print("run 0's plan on its estimated model:")
-        single = make_env(config.task, seed=config.seed)
-        report_solution(run, single, planned.values[0], planned.policy[0], title=f"model-based plan (run 0): {config.task}")
-        return run.write_summary(
-            env_steps=steps * config.runs, episodes=episodes, runs=config.runs, frames_per_run=steps,
-            planned_policy_value=final.mean().item(), optimal_value=optimal_value,
-            fraction_runs_optimal=fraction_optimal, model_total_variation=model_error, gamma=gamma,
-        )
+        reference, estimate, collector = build(config)
+        trained = train(config, run, reference, estimate, collector)
+        return run.write_summary(**report(config, run, reference, trained))
 
 
 if __name__ == "__main__":

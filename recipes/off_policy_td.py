@@ -27,6 +27,7 @@ all non-terminal (s, a) of Q − Q^π, with Q^π from policy evaluation on the t
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 from typing import ClassVar
 
 import torch
@@ -120,7 +121,7 @@ def behaviour_data(config, env, q_star: torch.Tensor, generator: torch.Generator
         return env.rollout(config.frames, behaviour, break_when_any_done=False)
 
 
-def learn(config, correction: str, data, target_policy, q_pi, live, gamma, points, kept=None):
+def train_correction(config, correction: str, data, target_policy, q_pi, live, gamma, points, kept=None):
     """Q-tables of all runs learned with one correction from ``data``; returns the RMS-error curve
     ``[runs, len(points)]`` (NaN from where a run diverged) and the final tables. ``kept`` (a dict) receives
     ``{correction: curve}`` while the curve is filled, for a run that is stopped early."""
@@ -153,79 +154,107 @@ def learn(config, correction: str, data, target_policy, q_pi, live, gamma, point
     return curve, q.values, diverged
 
 
+class Problem(NamedTuple):
+    """The batched env and the two policies as data: π = ε-greedy(Q*) as a table and its exact values Q^π,
+    the discount, the non-terminal states and the behaviour steps at which the error is measured."""
+
+    env: object
+    q_star: torch.Tensor
+    target_table: torch.Tensor
+    target_policy: TargetPolicy
+    q_pi: torch.Tensor
+    gamma: float
+    live: torch.Tensor
+    points: torch.Tensor
+
+
+def build(config: Config) -> Problem:
+    """The env, π = ε-greedy(Q*) as a table (ties in Q* go to the first action, so that ε = 0 is one
+    deterministic policy), its exact action values Q^π and the evaluation points."""
+    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
+    model = env.model
+    gamma = model.gamma if config.gamma is None else config.gamma
+    q_star = q_value_iteration(model, gamma=gamma).q_values
+    greedy = torch.nn.functional.one_hot(q_star.argmax(-1), env.n_actions).to(q_star.dtype)
+    target_table = config.target_epsilon / env.n_actions + (1 - config.target_epsilon) * greedy  # [S, A]
+    q_pi = policy_evaluation(model, target_table, gamma=gamma).q_values
+    window = max(config.segment, config.frames // config.evaluations)
+    points = torch.arange(window, config.frames + 1, window)
+    return Problem(env, q_star, target_table, TargetPolicy("table", table=target_table), q_pi, gamma, ~model.terminal,
+                   points)
+
+
+def train(config: Config, run: RunDir, problem: Problem, data):
+    """Learn Q^π from ``data`` with every correction in turn (train_correction); returns the RMS-error curves
+    and the number of diverged runs per correction. A run stopped early keeps the curves so far."""
+    curves, diverged_runs, kept = {}, {}, {}
+
+    def save_partial():  # a run stopped early keeps the curves so far (NaN where not reached)
+        run.save_checkpoint({"q_pi": problem.q_pi, "target_policy": problem.target_table, "points": problem.points,
+                             "rms_error_curves": {**kept, **curves}})
+
+    run.keep(save_partial)
+    bar = run.progress(total=len(config.corrections), desc="corrections", unit="correction")
+    for correction in config.corrections:
+        curves[correction], _, diverged = train_correction(config, correction, data, problem.target_policy, problem.q_pi,
+                                                           problem.live, problem.gamma, problem.points, kept)
+        diverged_runs[correction] = int(diverged.sum())
+        bar.update(1)
+    bar.close()
+    return curves, diverged_runs
+
+
+def report(config: Config, run: RunDir, problem: Problem, data, curves: dict, diverged_runs: dict) -> dict:
+    """The error curves (metrics.csv and a figure), the data and curves (checkpoint), the table of early and
+    final errors, and the summary numbers."""
+    points = problem.points
+    for j, frames in enumerate(points.tolist()):
+        row = {"frames": frames}
+        for correction, curve in curves.items():
+            row[f"rms_error_{correction}"] = curve[:, j].nanmean().item()
+        run.log(**row)
+    label = {c: c if c == "one-step" else f"{c} (λ = {config.lmbda:g})" for c in config.corrections}
+    fig = plot_curves(points, {label[c]: curve.float() for c, curve in curves.items()},
+                      "behaviour steps per run", "RMS error of Q against Q^π",
+                      f"off-policy TD on {config.task}: μ ε = {config.behaviour_epsilon:g}, π ε = {config.target_epsilon:g}")
+    fig.axes[0].set_yscale("log")
+    run.save_figure(fig, "rms_error.png")
+    run.save_checkpoint({"data": data, "q_pi": problem.q_pi, "target_policy": problem.target_table, "points": points,
+                         "rms_error_curves": curves})
+
+    # Headline: the error early (after a quarter of the budget) and at the end, over runs that did not diverge.
+    early = max(0, len(points) // 4 - 1)
+    results, rows = {}, []
+    for c in config.corrections:
+        row = [c]
+        for name, j in (("early", early), ("final", len(points) - 1)):
+            errors = curves[c][:, j][~curves[c][:, j].isnan()]
+            mean = errors.mean().item() if len(errors) else None
+            se = standard_error(errors) if len(errors) > 1 else None
+            results[f"{name}_rms_error_{c}"], results[f"{name}_rms_error_{c}_se"] = mean, se
+            row.append("diverged" if mean is None else f"{mean:.4f} ± {se or 0:.4f}")
+        results[f"diverged_runs_{c}"] = diverged_runs[c]
+        rows.append(row + [f"{diverged_runs[c]} of {config.runs}"])
+    print("\nRMS error of Q against Q^π (mean ± s.e. over the runs that did not diverge)")
+    print(format_table(rows, ["correction", f"after {points[early].item()} steps", f"after {points[-1].item()} steps",
+                              "diverged"]))
+    print(f"(outputs in {run.path})")
+    return dict(env_steps=config.frames * config.runs, episodes=int(data["next", "done"].sum()), runs=config.runs,
+                corrections=list(config.corrections), lmbda=config.lmbda, alpha=config.alpha,
+                behaviour_epsilon=config.behaviour_epsilon, target_epsilon=config.target_epsilon,
+                gamma=problem.gamma, early_frames=points[early].item(), **results)
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     generator = seed_everything(config.seed)
-    env = make_env(config.task, batch_size=[config.runs], seed=config.seed)
-    model = env.model
-    gamma = model.gamma if config.gamma is None else config.gamma
-    live = ~model.terminal
-
-    # The two policies, as data: π = ε-greedy(Q*) as a table (ties in Q* go to the first action, so that
-    # ε = 0 is one deterministic policy), and its exact action values Q^π.
-    q_star = q_value_iteration(model, gamma=gamma).q_values
-    greedy = torch.nn.functional.one_hot(q_star.argmax(-1), env.n_actions).to(q_star.dtype)
-    target_table = config.target_epsilon / env.n_actions + (1 - config.target_epsilon) * greedy  # [S, A]
-    target_policy = TargetPolicy("table", table=target_table)
-    q_pi = policy_evaluation(model, target_table, gamma=gamma).q_values
-
-    window = max(config.segment, config.frames // config.evaluations)
-    points = torch.arange(window, config.frames + 1, window)
+    problem = build(config)
     with RunDir.create("off_policy_td", config) as run:
-        data = behaviour_data(config, env, q_star.float(), generator)
-        episodes = int(data["next", "done"].sum())
-        run.record_progress(env_steps=config.frames * config.runs, episodes=episodes)
-        curves, diverged_runs, kept = {}, {}, {}
-
-        def save_partial():  # a run stopped early keeps the curves so far (NaN where not reached)
-            run.save_checkpoint({"q_pi": q_pi, "target_policy": target_table, "points": points,
-                                 "rms_error_curves": {**kept, **curves}})
-
-        run.keep(save_partial)
-        bar = run.progress(total=len(config.corrections), desc="corrections", unit="correction")
-        for correction in config.corrections:
-            curves[correction], _, diverged = learn(config, correction, data, target_policy, q_pi, live, gamma, points,
-                                                    kept)
-            diverged_runs[correction] = int(diverged.sum())
-            bar.update(1)
-        bar.close()
-
-        for j, frames in enumerate(points.tolist()):
-            row = {"frames": frames}
-            for correction, curve in curves.items():
-                row[f"rms_error_{correction}"] = curve[:, j].nanmean().item()
-            run.log(**row)
-        label = {c: c if c == "one-step" else f"{c} (λ = {config.lmbda:g})" for c in config.corrections}
-        fig = plot_curves(points, {label[c]: curve.float() for c, curve in curves.items()},
-                          "behaviour steps per run", "RMS error of Q against Q^π",
-                          f"off-policy TD on {config.task}: μ ε = {config.behaviour_epsilon:g}, π ε = {config.target_epsilon:g}")
-        fig.axes[0].set_yscale("log")
-        run.save_figure(fig, "rms_error.png")
-        run.save_checkpoint({"data": data, "q_pi": q_pi, "target_policy": target_table, "points": points,
-                             "rms_error_curves": curves})
-
-        # Headline: the error early (after a quarter of the budget) and at the end, over runs that did not diverge.
-        early = max(0, len(points) // 4 - 1)
-        results, rows = {}, []
-        for c in config.corrections:
-            row = [c]
-            for name, j in (("early", early), ("final", len(points) - 1)):
-                errors = curves[c][:, j][~curves[c][:, j].isnan()]
-                mean = errors.mean().item() if len(errors) else None
-                se = standard_error(errors) if len(errors) > 1 else None
-                results[f"{name}_rms_error_{c}"], results[f"{name}_rms_error_{c}_se"] = mean, se
-                row.append("diverged" if mean is None else f"{mean:.4f} ± {se or 0:.4f}")
-            results[f"diverged_runs_{c}"] = diverged_runs[c]
-            rows.append(row + [f"{diverged_runs[c]} of {config.runs}"])
-        print(f"\nRMS error of Q against Q^π (mean ± s.e. over the runs that did not diverge)")
-        print(format_table(rows, ["correction", f"after {points[early].item()} steps", f"after {points[-1].item()} steps",
-                                  "diverged"]))
-        print(f"(outputs in {run.path})")
-        return run.write_summary(env_steps=config.frames * config.runs, episodes=episodes, runs=config.runs,
-                                 corrections=list(config.corrections), lmbda=config.lmbda, alpha=config.alpha,
-                                 behaviour_epsilon=config.behaviour_epsilon, target_epsilon=config.target_epsilon,
-                                 gamma=gamma, early_frames=points[early].item(), **results)
+        data = behaviour_data(config, problem.env, problem.q_star.float(), generator)
+        run.record_progress(env_steps=config.frames * config.runs, episodes=int(data["next", "done"].sum()))
+        curves, diverged_runs = train(config, run, problem, data)
+        return run.write_summary(**report(config, run, problem, data, curves, diverged_runs))
 
 
 if __name__ == "__main__":

@@ -39,25 +39,38 @@ class Config(PlanningConfig):
                              f"got {self.max_iterations} and {self.max_sweeps}")
 
 
+def build(config: Config):
+    """The task: a finite MDP that carries its model."""
+    return make_env(config.task, seed=config.seed)
+
+
+def train(config: Config, env):
+    """Policy iteration on the task's model from "action 0 everywhere": values, policy, change per iteration."""
+    return policy_iteration(env.model, gamma=config.gamma, tol=config.tol, max_iterations=config.max_iterations,
+                            max_sweeps=config.max_sweeps)
+
+
+def report(config: Config, run: RunDir, env, result) -> dict:
+    """The change per iteration (metrics.csv), the solution as text, JSON and pictures, and the summary numbers."""
+    for iteration, change in enumerate(result.deltas, start=1):
+        run.log(iteration=iteration, max_value_change=change)
+    gamma = env.gamma if config.gamma is None else config.gamma
+    status = "policy stable" if result.converged else "stopped before the policy was stable"
+    print(f"policy iteration on {config.task} (γ = {gamma:g}): {result.sweeps} iterations, {status}\n")
+    shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas, xlabel="iteration",
+                            title=f"policy iteration: {config.task}, γ = {gamma:g}")
+    print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+    return dict(iterations=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env = make_env(config.task, seed=config.seed)
-
+    env = build(config)
     with RunDir.create("policy_iteration", config) as run:
-        result = policy_iteration(env.model, gamma=config.gamma, tol=config.tol,
-                                  max_iterations=config.max_iterations, max_sweeps=config.max_sweeps)
-        for iteration, change in enumerate(result.deltas, start=1):
-            run.log(iteration=iteration, max_value_change=change)
-
-        gamma = env.gamma if config.gamma is None else config.gamma
-        status = "policy stable" if result.converged else "stopped before the policy was stable"
-        print(f"policy iteration on {config.task} (γ = {gamma:g}): {result.sweeps} iterations, {status}\n")
-        shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas, xlabel="iteration",
-                                title=f"policy iteration: {config.task}, γ = {gamma:g}")
-        print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
-        return run.write_summary(iterations=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+        result = train(config, env)
+        return run.write_summary(**report(config, run, env, result))
 
 
 if __name__ == "__main__":

@@ -35,25 +35,38 @@ class Config(PlanningConfig):
             raise ValueError(f"--max-sweeps must be at least 1, got {self.max_sweeps}")
 
 
+def build(config: Config):
+    """The task (a finite MDP that carries its model) and the sweep budget."""
+    env = make_env(config.task, seed=config.seed)
+    return env, config.max_sweeps or env.max_steps or 10_000
+
+
+def train(config: Config, env, max_sweeps: int):
+    """Value iteration on the task's model: the values, the greedy policy and the change per sweep."""
+    return value_iteration(env.model, gamma=config.gamma, tol=config.tol, max_sweeps=max_sweeps)
+
+
+def report(config: Config, run: RunDir, env, result) -> dict:
+    """The change per sweep (metrics.csv), the solution as text, JSON and pictures, and the summary numbers."""
+    for sweep, change in enumerate(result.deltas, start=1):
+        run.log(sweep=sweep, max_value_change=change)
+    gamma = env.gamma if config.gamma is None else config.gamma
+    status = "converged" if result.converged else "stopped at the sweep budget"
+    print(f"value iteration on {config.task} (γ = {gamma:g}): {result.sweeps} sweeps, {status}\n")
+    shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas,
+                            title=f"value iteration: {config.task}, γ = {gamma:g}")
+    print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+    return dict(sweeps=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env = make_env(config.task, seed=config.seed)
-    max_sweeps = config.max_sweeps or env.max_steps or 10_000
-
+    env, max_sweeps = build(config)
     with RunDir.create("value_iteration", config) as run:
-        result = value_iteration(env.model, gamma=config.gamma, tol=config.tol, max_sweeps=max_sweeps)
-        for sweep, change in enumerate(result.deltas, start=1):
-            run.log(sweep=sweep, max_value_change=change)
-
-        gamma = env.gamma if config.gamma is None else config.gamma
-        status = "converged" if result.converged else "stopped at the sweep budget"
-        print(f"value iteration on {config.task} (γ = {gamma:g}): {result.sweeps} sweeps, {status}\n")
-        shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas,
-                                title=f"value iteration: {config.task}, γ = {gamma:g}")
-        print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
-        return run.write_summary(sweeps=result.sweeps, converged=result.converged, gamma=gamma, **shown)
+        result = train(config, env, max_sweeps)
+        return run.write_summary(**report(config, run, env, result))
 
 
 if __name__ == "__main__":

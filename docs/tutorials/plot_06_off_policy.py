@@ -235,8 +235,8 @@ points = torch.arange(400, config.frames + 1, 400)
 target_policy = TargetPolicy("table", table=target_table)
 curves = {}
 for correction in ("one-step", "is", "tree_backup", "retrace"):
-    curves[correction], _, _ = off_policy_td.learn(config, correction, data, target_policy, q_pi,
-                                                   ~grid.model.terminal, grid.gamma, points)
+    curves[correction], _, _ = off_policy_td.train_correction(config, correction, data, target_policy, q_pi,
+                                                              ~grid.model.terminal, grid.gamma, points)
 fig = plot_curves(points, {c: v.float() for c, v in curves.items()}, "behaviour steps per run",
                   "RMS error of Q against Q^π", "off-policy TD(λ = 0.9) on the 4x3 grid, μ uniform")
 fig.axes[0].set_yscale("log")
