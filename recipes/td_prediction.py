@@ -110,17 +110,36 @@ class Config(FiniteTaskConfig):
         check_tables_fit("--runs", self.runs, self.task, "S")
 
 
+def build(config: Config):
+    """The random walk, its random policy, the discount and the policy's exact values (float32, as the tables)."""
+    env, gamma, policy, true_values = random_policy_task(config.task, config.runs, seed=config.seed, gamma=config.gamma)
+    return env, gamma, policy, true_values.float()
+
+
+def train(config: Config, run: RunDir, env, gamma, policy, true_values) -> dict:
+    """Run ``config.experiment`` (td-vs-mc, nstep or lambda): the RMS errors of every method, step size and
+    n or λ, per run (td-vs-mc logs one metrics row per episode as it goes)."""
+    errors_of = lambda table: rms_error(table.detach(), true_values, ~env.model.terminal)  # noqa: E731  RMS per run
+    experiment = {"td-vs-mc": td_vs_mc, "nstep": nstep, "lambda": lambdas}[config.experiment]
+    return experiment(config, run, env, policy, gamma, env.n_states, errors_of)
+
+
+def report(config: Config, run: RunDir, trained: dict) -> dict:
+    """The experiment's figure, its table of errors and the summary numbers (report_td_vs_mc or report_sweep)."""
+    if config.experiment == "td-vs-mc":
+        return report_td_vs_mc(run, config, **trained)
+    return report_sweep(run, config, **trained)
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the recipe with command-line arguments argv (default: sys.argv[1:]); returns the summary."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    env, gamma, policy, true_values = random_policy_task(config.task, config.runs, seed=config.seed, gamma=config.gamma)
-    model, S, true_values = env.model, env.n_states, true_values.float()
-    errors_of = lambda table: rms_error(table.detach(), true_values, ~model.terminal)  # noqa: E731  RMS per run
+    env, gamma, policy, true_values = build(config)
     with single_thread(), RunDir.create("td_prediction", config) as run:  # small tensors: one thread is faster
-        experiment = {"td-vs-mc": td_vs_mc, "nstep": nstep, "lambda": lambdas}[config.experiment]
-        results = experiment(config, run, env, policy, gamma, S, errors_of)
-        return run.write_summary(runs=config.runs, gamma=gamma, experiment=config.experiment, **results)
+        trained = train(config, run, env, gamma, policy, true_values)
+        return run.write_summary(runs=config.runs, gamma=gamma, experiment=config.experiment,
+                                 **report(config, run, trained))
 
 
 # ------------------------------------------------------------------------------ Example 6.2: TD(0) vs MC
@@ -152,6 +171,12 @@ def td_vs_mc(config, run, env, policy, gamma, S, errors_of) -> dict:
         run.record_progress(env_steps=env_steps, episodes=episode * config.runs)
         bar.update()
     bar.close()
+    return dict(td_err=td_err, mc_err=mc_err, env_steps=env_steps)
+
+
+def report_td_vs_mc(run, config, td_err, mc_err, env_steps: int) -> dict:
+    """Example 6.2's figure (RMS error per episode for every α of TD(0) and MC), each run's final errors
+    (final_errors.json) and the summary numbers."""
     methods = {"td": (config.td_alphas, td_err), "mc": (config.mc_alphas, mc_err)}
     curves = {f"{'TD(0)' if m == 'td' else 'MC'} α={a:g}": e for m, (al, err) in methods.items() for a, e in zip(al, err)}
     fig = plot_curves(torch.arange(config.episodes + 1), curves, "walks / episodes", "RMS error, averaged over states",
@@ -217,7 +242,8 @@ def nstep(config, run, env, policy, gamma, S, errors_of) -> dict:
         record_episode_ends(errors, errors_of, V.table, trajectory, episode, tau)
         bar.update()
     bar.close()
-    return report_sweep(run, config, {"n-step TD": errors}, "n", ns, episode, "nstep.png", "n-step TD (Figure 7.2)")
+    return dict(errors={"n-step TD": errors}, name="n", values=ns, episode=episode, picture="nstep.png",
+                title="n-step TD (Figure 7.2)")
 
 
 def lambdas(config, run, env, policy, gamma, S, errors_of) -> dict:
@@ -268,8 +294,8 @@ def lambdas(config, run, env, policy, gamma, S, errors_of) -> dict:
         record_episode_ends(online, errors_of, V.table, trajectory, episode, t)
         bar.update()
     bar.close()
-    return report_sweep(run, config, {"offline λ-return": offline, "true online TD(λ)": online}, "λ",
-                        list(config.lambdas), episode, "lambda.png", "Figures 12.3 and 12.8")
+    return dict(errors={"offline λ-return": offline, "true online TD(λ)": online}, name="λ",
+                values=list(config.lambdas), episode=episode, picture="lambda.png", title="Figures 12.3 and 12.8")
 
 
 def report_sweep(run, config, errors: dict, name: str, values: list, episode, picture: str, title: str):
