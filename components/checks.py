@@ -24,6 +24,16 @@ __all__ = [
     "check_seed",
     "check_allocation",
     "SEED_MAX",
+    "PROBABILITY_ATOL",
+    "IndexRangeError",
+    "check_float_tensor",
+    "check_flags",
+    "check_float_pair",
+    "check_same_shape",
+    "check_action_values",
+    "check_probabilities",
+    "check_tensor_in_range",
+    "check_indices",
 ]
 
 SEED_MAX = 2**63 - 1
@@ -139,3 +149,151 @@ def check_allocation(shape, itemsize: int, name: str, hint: str = "") -> None:
 
 def _gigabytes(n_bytes: int) -> str:
     return f"{n_bytes / 2**30:.3g} GiB"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Tensor checks: what the functional layer's checked wrappers, the modules and the environments call
+# before the unchecked kernels (which must not branch on data, so that torch.compile can trace them).
+# torch is imported when a tensor check first runs, so that the number checks above stay light.
+# ---------------------------------------------------------------------------------------------------
+
+PROBABILITY_ATOL = 1e-5
+"""The slack allowed on a probability row's sum (as :class:`~components.envs.FiniteModel` and the planners)."""
+
+
+class IndexRangeError(ValueError, IndexError):
+    """An index tensor holds values outside ``[0, n - 1]``: a ``ValueError`` (bad input) that is also an
+    ``IndexError`` (what indexing out of range raises in Python and torch)."""
+
+
+def check_float_tensor(x, name: str):
+    """``x`` as a real floating tensor (integers become the default dtype; float dtypes are kept)."""
+    import torch
+
+    if x is None:
+        raise ValueError(f"{name} is required, got None")
+    x = torch.as_tensor(x)
+    if x.dtype == torch.bool or x.is_complex():
+        raise ValueError(f"{name} must be a real floating tensor, got dtype {x.dtype}")
+    if not x.is_floating_point():
+        x = x.to(torch.get_default_dtype())
+    return x
+
+
+def check_float_pair(rewards, next_values, next_values_name: str):
+    """``rewards`` and ``next_values`` checked with :func:`check_float_tensor` and cast to one floating
+    dtype, the wider of the two."""
+    import torch
+
+    rewards = check_float_tensor(rewards, "rewards")
+    next_values = check_float_tensor(next_values, next_values_name)
+    dtype = torch.promote_types(rewards.dtype, next_values.dtype)
+    return rewards.to(dtype), next_values.to(dtype)
+
+
+def check_flags(x, name: str):
+    """``x`` as a bool tensor; numeric 0/1 flags are accepted."""
+    import torch
+
+    if x is None:
+        raise ValueError(f"{name} is required, got None")
+    x = torch.as_tensor(x)
+    if x.dtype != torch.bool:
+        if not ((x == 0) | (x == 1)).all():
+            raise ValueError(f"{name} must be boolean flags (or 0/1), got values other than 0 and 1")
+        x = x != 0
+    return x
+
+
+def check_same_shape(expected_shape, **tensors) -> None:
+    """Every tensor has the shape of ``rewards``, ``expected_shape`` = ``[*B, T]`` with time last."""
+    if len(expected_shape) == 0:
+        raise ValueError("rewards must have shape [*B, T] (time last), got a scalar")
+    for name, tensor in tensors.items():
+        if tensor.shape != expected_shape:
+            hint = ""
+            if tensor.shape == expected_shape + (1,) or tensor.shape + (1,) == expected_shape:
+                hint = " (TorchRL stores rewards and done flags as [*B, T, 1]: squeeze the last dim first)"
+            raise ValueError(
+                f"{name} has shape {tuple(tensor.shape)} but rewards has shape {tuple(expected_shape)}; "
+                f"every per-step input must have the same shape [*B, T], time last{hint}"
+            )
+
+
+def check_action_values(q_values, per_step_shape, name: str):
+    """``q_values`` as a floating tensor of shape ``[*per_step_shape, A]`` (``Q(s, ·)`` of every step)."""
+    q_values = check_float_tensor(q_values, name)
+    if q_values.shape[:-1] != per_step_shape or q_values.ndim == 0:
+        raise ValueError(
+            f"{name} must have shape [*B, T, A] = {tuple(per_step_shape)} + (A,) to match rewards "
+            f"{tuple(per_step_shape)}, got {tuple(q_values.shape)}"
+        )
+    return q_values
+
+
+def check_probabilities(probabilities, expected_shape, name: str):
+    """``probabilities`` as a floating tensor of ``expected_shape`` whose rows (the last dim) are
+    non-negative, finite and sum to 1 within :data:`PROBABILITY_ATOL`."""
+    import torch
+
+    probabilities = check_float_tensor(probabilities, name)
+    if probabilities.shape != expected_shape:
+        raise ValueError(
+            f"{name} must have the shape of the action values, {tuple(expected_shape)}, "
+            f"got {tuple(probabilities.shape)}"
+        )
+    if not torch.isfinite(probabilities).all() or (probabilities < 0).any():
+        raise ValueError(f"{name} has negative or non-finite probabilities")
+    sums = probabilities.sum(-1)
+    off = (sums - 1).abs() > PROBABILITY_ATOL
+    if off.any():
+        index = off.nonzero()[0].tolist()
+        raise ValueError(
+            f"{name} must sum to 1 over actions (the last dim): {name}[{', '.join(map(str, index))}, :] "
+            f"sums to {sums[tuple(index)].item():.6g}"
+        )
+    return probabilities
+
+
+def check_tensor_in_range(value, name: str, low: float, high: float, *, open_low: bool = False):
+    """``value`` (a number or a tensor) as a floating tensor after checking that every entry lies in
+    ``[low, high]`` (``(low, high]`` with ``open_low``); ``high`` may be ``inf`` (then the interval is open)."""
+    import torch
+
+    interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if high == float('inf') else ']'}"
+    try:
+        tensor = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name} must be a number in {interval}, got {value!r}") from None
+    if tensor.dtype == torch.bool or tensor.is_complex():
+        raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
+    if not tensor.is_floating_point():
+        tensor = tensor.to(torch.get_default_dtype())
+    below = tensor <= low if open_low else tensor < low
+    if not tensor.isfinite().all() or below.any() or (tensor > high).any():
+        distinct = tensor.unique().tolist()
+        shown = (f"{distinct[0]:g}" if len(distinct) == 1 else
+                 "[" + ", ".join(f"{v:g}" for v in distinct[:5]) + (", ...]" if len(distinct) > 5 else "]"))
+        raise ValueError(f"{name} must lie in {interval}, got {shown}")
+    return tensor
+
+
+def check_indices(x, n: int, name: str, what: str = "indices", hint: str = ""):
+    """``x`` as an int64 tensor after checking that it holds integer ``what`` in ``[0, n - 1]``.
+
+    A floating, complex or bool tensor is refused with a ``ValueError`` (``hint``, if given, is added: what
+    to use instead); values outside the range with an :class:`IndexRangeError` (a ``ValueError`` and an
+    ``IndexError``) naming ``name`` and the range. One reduction (``aminmax``) for the range, not a Python
+    loop.
+    """
+    import torch
+
+    x = torch.as_tensor(x)
+    if x.is_floating_point() or x.is_complex() or x.dtype == torch.bool:
+        raise ValueError(f"{name} must hold integer {what} in [0, {n - 1}], got dtype {x.dtype}"
+                         + (f". {hint}" if hint else ""))
+    if x.numel():
+        low, high = (v.item() for v in torch.aminmax(x))
+        if low < 0 or high >= n:
+            raise IndexRangeError(f"{name} must hold {what} in [0, {n - 1}], got values from {low} to {high}")
+    return x.long()

@@ -27,7 +27,8 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from components.envs import make_env, task_kind
-from components.modules import EpsilonGreedyActor, QTable, epsilon_greedy_probabilities
+from components.functional import epsilon_greedy_probabilities
+from components.modules import EpsilonGreedyActor, QTable
 from components.objectives.td_control import TD_CONTROL_TARGETS, TDControlLoss
 from components.runtime import Preset, RunDir, TabularTaskConfig, check_counts, parse_config, plot_curves, seed_everything, standard_error
 from components.runtime.approximation import make_tabular_env

@@ -8,7 +8,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from components.envs import make_env
-from components.modules import EpsilonGreedyActor, LinearQ, LinearV, QTable, epsilon_greedy_probabilities
+from components.functional import epsilon_greedy_probabilities
+from components.modules import EpsilonGreedyActor, LinearQ, LinearV, QTable
 from components.objectives import TDControlLoss
 from components.runtime.online import run_online_control
 

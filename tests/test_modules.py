@@ -27,8 +27,8 @@ from components.modules import (
     QTable,
     StateVisitSchedule,
     VTable,
-    epsilon_greedy_probabilities,
 )
+from components.functional import epsilon_greedy_probabilities
 
 N_STATES, N_ACTIONS, N_RUNS, T = 7, 4, 3, 5
 

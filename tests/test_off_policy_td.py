@@ -43,7 +43,8 @@ from components.functional.off_policy import (
     off_policy_td_targets,
     trace_coefficients,
 )
-from components.modules import QTable, epsilon_greedy_probabilities
+from components.functional import epsilon_greedy_probabilities
+from components.modules import QTable
 from components.modules.target_policy import TargetPolicy
 from components.objectives.off_policy_td import OffPolicyTDLoss
 from components.objectives.td_control import TDControlLoss

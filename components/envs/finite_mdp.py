@@ -22,7 +22,9 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from components.envs.model import FiniteModel
-from components.functional.sampling import sample_from_cdf, spawn_seeds
+from components.checks import check_indices
+from components.functional.dynamics import FiniteDynamics, finite_dynamics, finite_mdp_start, finite_mdp_step
+from components.functional.sampling import spawn_seeds
 
 __all__ = ["FiniteMDP"]
 
@@ -76,17 +78,9 @@ class FiniteMDP(EnvBase):
         self.max_steps = max_steps
         self.name = name
         self._render_fn = render_fn
-        self._cdf = model.P.cumsum(-1).contiguous()
-        self._cdf[..., -1] = 1.0  # guard against round-off: every uniform draw lands in some s'
-        self._initial_cdf = model.initial.cumsum(-1).contiguous()
-        self._initial_cdf[-1] = 1.0
-        # A deterministic model (every row of P one-hot, as in the grid worlds and cliff walking) needs no
-        # draw: the inverse-CDF sample is the same for every uniform, so it is looked up once here. This
-        # skips a [*batch, S] row gather and a searchsorted per step, the bulk of a batched step's cost.
-        self._next_state_table = _deterministic_outcome(self._cdf)          # [S, A] or None
-        self._fixed_start = _deterministic_outcome(self._initial_cdf)       # [] or None
-        if self._next_state_table is not None:
-            self._next_reward_table = model.R.gather(-1, self._next_state_table.unsqueeze(-1)).squeeze(-1)
+        # The step's tables (cumulative P, and for a deterministic model -- every row of P one-hot, as in the
+        # grid worlds and cliff walking -- the next state and reward of each pair, looked up without a draw).
+        self._dynamics = finite_dynamics(model.P, model.R, model.terminal, model.initial, max_steps)
         self._state = torch.zeros(self.batch_size, dtype=torch.long)
         self._steps = torch.zeros(self.batch_size, dtype=torch.long)
         self._rng = torch.Generator()
@@ -137,20 +131,28 @@ class FiniteMDP(EnvBase):
         return self.model.n_actions
 
     @property
+    def dynamics(self) -> FiniteDynamics:
+        """The tables :func:`~components.functional.finite_mdp_step` reads (cumulative ``P``, rewards, the
+        deterministic outcomes if any, the time limit): the step this env takes, for engines that run it
+        on bare tensors (:class:`~components.runtime.fused_control.FusedTabularControl`). Do not modify."""
+        return self._dynamics
+
+    @property
     def deterministic_outcomes(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``(next_state, reward)``, both ``[S, A]``, when every ``P[s, a]`` is one-hot; else None.
 
         What the env steps by for a deterministic model (cliff walking, the grid worlds); plain-Python
         baselines and planners can read the same tables.
         """
-        if self._next_state_table is None:
+        if self._dynamics.next_states is None:
             return None
-        return self._next_state_table.clone(), self._next_reward_table.clone()
+        return self._dynamics.next_states.clone(), self._dynamics.next_rewards.clone()
 
     @property
     def fixed_start(self) -> int | None:
         """The start state when the start distribution is one-hot (every reset draws nothing); else None."""
-        return None if self._fixed_start is None else int(self._fixed_start)
+        fixed_start = self._dynamics.fixed_start
+        return None if fixed_start is None else int(fixed_start)
 
     @property
     def state(self) -> torch.Tensor:
@@ -223,19 +225,8 @@ class FiniteMDP(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng.manual_seed(spawn_seeds(seed, 1)[0])  # not seed itself: see spawn_seeds
 
-    def _sample(self, cdf: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-        """Inverse-CDF draw of indices of shape ``shape``.
-
-        ``cdf`` is either one cumulative distribution ``[S]`` shared by all draws or one per draw,
-        ``[*shape, S]``.
-        """
-        return sample_from_cdf(cdf, shape, self._rng)
-
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        if self._fixed_start is not None:
-            fresh = self._fixed_start.expand(self.batch_size).clone()
-        else:
-            fresh = self._sample(self._initial_cdf, self.batch_size)
+        fresh = finite_mdp_start(self._dynamics, self.batch_size, generator=self._rng)
         reset_mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size)
@@ -253,25 +244,14 @@ class FiniteMDP(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = self._check_action(tensordict.get("action"))
-        state = self._state
-        if self._next_state_table is not None:
-            next_state = self._next_state_table[state, action]
-            reward = self._next_reward_table[state, action]
-        else:
-            next_state = self._sample(self._cdf[state, action], self.batch_size)
-            reward = self.R[state, action, next_state]
+        action = check_indices(tensordict.get("action"), self.n_actions, "'action'", "action indices")
+        next_state, reward, terminated, truncated, self._steps = finite_mdp_step(
+            self._dynamics, self._state, action.reshape(self.batch_size), self._steps, generator=self._rng)
         self._state = next_state
-        self._steps = self._steps + 1
-        terminated = self.terminal[next_state]
-        if self.max_steps is None:
-            truncated = torch.zeros_like(terminated)
-        else:
-            truncated = (self._steps >= self.max_steps) & ~terminated
         return TensorDict(
             {
                 "observation": next_state.clone(),
-                "reward": reward.unsqueeze(-1).to(torch.get_default_dtype()),
+                "reward": reward.unsqueeze(-1),
                 "done": (terminated | truncated).unsqueeze(-1),
                 "terminated": terminated.unsqueeze(-1),
                 "truncated": truncated.unsqueeze(-1),
@@ -279,38 +259,8 @@ class FiniteMDP(EnvBase):
             batch_size=self.batch_size,
         )
 
-    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
-        """``action`` as int64 of shape ``batch_size``, after checking it holds action indices in [0, A).
-
-        One reduction (``aminmax``) per step, not a Python loop over the batch.
-        """
-        if action.dtype not in _INDEX_DTYPES:
-            raise ValueError(f"'action' must hold integer action indices in [0, {self.n_actions - 1}], got dtype "
-                             f"{action.dtype}")
-        if action.numel():
-            low, high = torch.aminmax(action)
-            low, high = low.item(), high.item()
-            if low < 0 or high >= self.n_actions:
-                raise ValueError(f"'action' must hold action indices in [0, {self.n_actions - 1}], got values from "
-                                 f"{low} to {high}")
-        return action.reshape(self.batch_size).long()
-
     def __repr__(self) -> str:
         return (
             f"FiniteMDP(name={self.name!r}, n_states={self.n_states}, n_actions={self.n_actions}, "
             f"gamma={self.gamma}, batch_size={tuple(self.batch_size)}, max_steps={self.max_steps})"
         )
-
-
-_INDEX_DTYPES = frozenset({torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8})
-
-
-def _deterministic_outcome(cdf: torch.Tensor) -> torch.Tensor | None:
-    """The index every inverse-CDF draw from ``cdf`` ``[..., S]`` lands on, or None if it depends on the draw.
-
-    When all cumulative probabilities are 0 or 1 the sampler (``searchsorted(cdf, u, right=True)``) gives the
-    same index for every ``u`` in [0, 1): the number of leading zeros (``S - 1`` at most).
-    """
-    if not bool(((cdf == 0) | (cdf == 1)).all()):
-        return None
-    return (cdf == 0).sum(-1).clamp_max(cdf.shape[-1] - 1)

@@ -5,7 +5,11 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
 :mod:`components.modules` and :mod:`components.objectives` read TensorDict keys and call these.
 
 * :mod:`~components.functional.td` -- one-step TD errors and the TD(0), SARSA, Expected SARSA and
-  Q-learning targets; :func:`expected_values` and :func:`greedy_probabilities`.
+  Q-learning targets; :func:`expected_values` and the bootstrap rule :func:`bootstrap_values`.
+* :mod:`~components.functional.policies` -- ε-greedy, greedy and softmax probabilities over action values.
+* :mod:`~components.functional.dynamics` -- one step of a finite MDP for a batch of copies (the
+  environment's and the fused engine's), and the start-state draw.
+* :mod:`~components.functional.episodes` -- running episode returns and lengths of batched runs.
 * :mod:`~components.functional.returns` -- Monte-Carlo, n-step and λ-returns.
 * :mod:`~components.functional.traces` -- accumulating, replacing and dutch eligibility traces.
 * :mod:`~components.functional.importance` -- importance ratios ``ρ = π/μ`` in log space.
@@ -49,6 +53,13 @@ may also be a ``[*B, T]`` tensor); ``n`` is an integer >= 1. Any floating dtype 
 target has the wider dtype of its value inputs, a trace keeps the dtype of ``trace`` (integer inputs
 become the default dtype). Bad input raises ``ValueError`` naming the argument and what is allowed.
 
+**Kernels and checked functions.** The functions users call check and convert their arguments and raise
+a ``ValueError`` naming the bad one (the checks are :mod:`components.checks`); the math itself is an
+unchecked *kernel* with no data-dependent Python branch, no ``.item()`` and no raise, which
+``torch.compile`` can trace: :func:`bootstrap_values`, the ``*_unchecked`` policies, :func:`finite_mdp_step`,
+:func:`finite_mdp_start` and :func:`update_episode_statistics`. The composed path and the compiled engine
+(:class:`~components.runtime.fused_control.FusedTabularControl`) call the same kernels.
+
 **Loops.** Nothing loops over batch elements. λ-returns and Monte-Carlo returns loop backwards over
 ``T``; n-step returns loop over ``n``; one-step targets and traces are single tensor expressions.
 
@@ -63,6 +74,8 @@ episode into NaN; it wants time at dim -2 with a trailing feature dim; and it ha
 no SARSA / Expected SARSA / Q-learning targets and no eligibility traces.
 """
 
+from components.functional.dynamics import FiniteDynamics, finite_dynamics, finite_mdp_start, finite_mdp_step
+from components.functional.episodes import update_episode_statistics
 from components.functional.importance import importance_ratios, log_importance_ratios, log_probabilities_of_actions
 from components.functional.importance_sampling import (
     cumulative_ratios,
@@ -82,10 +95,19 @@ from components.functional.off_policy import (
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
 from components.functional.sampling import sample_categorical, sample_from_cdf, spawn_seeds
+from components.functional.policies import (
+    align_with_leading_dims,
+    epsilon_greedy_probabilities,
+    epsilon_greedy_probabilities_unchecked,
+    greedy_probabilities,
+    greedy_probabilities_unchecked,
+    softmax_probabilities,
+    softmax_probabilities_unchecked,
+)
 from components.functional.td import (
+    bootstrap_values,
     expected_sarsa_targets,
     expected_values,
-    greedy_probabilities,
     q_learning_targets,
     sarsa_targets,
     td_errors,
@@ -101,11 +123,25 @@ __all__ = [
     "expected_sarsa_targets",
     "q_learning_targets",
     "expected_values",
+    "bootstrap_values",
+    # policies (checked, and the kernels they call)
+    "epsilon_greedy_probabilities",
     "greedy_probabilities",
+    "softmax_probabilities",
+    "epsilon_greedy_probabilities_unchecked",
+    "greedy_probabilities_unchecked",
+    "softmax_probabilities_unchecked",
+    "align_with_leading_dims",
     # sampling
     "sample_from_cdf",
     "sample_categorical",
     "spawn_seeds",
+    # finite-MDP dynamics and episode bookkeeping (kernels)
+    "FiniteDynamics",
+    "finite_dynamics",
+    "finite_mdp_start",
+    "finite_mdp_step",
+    "update_episode_statistics",
     # returns
     "discounted_returns",
     "n_step_returns",

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import torch
 
-from components.functional.td import _as_float_tensor
+from components.checks import check_float_tensor
 
 __all__ = ["log_importance_ratios", "importance_ratios", "log_probabilities_of_actions"]
 
@@ -96,7 +96,7 @@ def log_probabilities_of_actions(probabilities, actions) -> torch.Tensor:
     Returns:
         ``[*B]``, ``−inf`` where the probability is 0.
     """
-    probabilities = _as_float_tensor(probabilities, "probabilities")
+    probabilities = check_float_tensor(probabilities, "probabilities")
     actions = torch.as_tensor(actions, device=probabilities.device)
     if actions.is_floating_point() or actions.dtype == torch.bool:
         raise ValueError(f"actions must be integer indices, got dtype {actions.dtype}")
@@ -115,7 +115,7 @@ def log_probabilities_of_actions(probabilities, actions) -> torch.Tensor:
 
 
 def _check_log_probabilities(x, name: str) -> torch.Tensor:
-    x = _as_float_tensor(x, name)
+    x = check_float_tensor(x, name)
     if x.isnan().any() or (x > 1e-6).any():
         raise ValueError(f"{name} must be log-probabilities: <= 0, −inf allowed, no NaN; "
                          f"got values up to {x.nan_to_num(nan=float('inf')).max().item():.6g}")

@@ -39,8 +39,8 @@ from __future__ import annotations
 
 import torch
 
+from components.checks import check_flags, check_float_tensor, check_same_shape, check_unit_interval
 from components.functional.returns import discounted_returns
-from components.functional.td import _as_flags, _as_float_tensor, _check_same_shape, _check_unit_interval
 
 __all__ = [
     "log_cumulative_ratios",
@@ -210,7 +210,7 @@ def weighted_importance_sampling(returns, log_ratios, dim: int = -1, mask=None, 
 
 
 def _check_log_ratios(log_ratios, name: str = "log_ratios") -> torch.Tensor:
-    log_ratios = _as_float_tensor(log_ratios, name)
+    log_ratios = check_float_tensor(log_ratios, name)
     if log_ratios.isnan().any() or (log_ratios == float("inf")).any():
         raise ValueError(
             f"{name} must be finite or −inf (a ratio of 0), without NaN or +inf; compute them with "
@@ -221,23 +221,23 @@ def _check_log_ratios(log_ratios, name: str = "log_ratios") -> torch.Tensor:
 
 def _check_rewards_and_log_ratios(rewards, log_ratios, done, gamma):
     """Checked ``gamma``, and ``rewards``, ``log_ratios`` (both in their wider floating dtype) and ``done``."""
-    gamma = _check_unit_interval(gamma, "gamma")
-    rewards = _as_float_tensor(rewards, "rewards")
+    gamma = check_unit_interval(gamma, "gamma")
+    rewards = check_float_tensor(rewards, "rewards")
     log_ratios, done = _check_log_ratio_trajectory(log_ratios, done)
-    _check_same_shape(rewards.shape, log_ratios=log_ratios, done=done)
+    check_same_shape(rewards.shape, log_ratios=log_ratios, done=done)
     dtype = torch.promote_types(rewards.dtype, log_ratios.dtype)
     return gamma, rewards.to(dtype), log_ratios.to(dtype), done
 
 
 def _check_log_ratio_trajectory(log_ratios, done) -> tuple[torch.Tensor, torch.Tensor]:
     log_ratios = _check_log_ratios(log_ratios)
-    done = _as_flags(done, "done").to(log_ratios.device)
-    _check_same_shape(log_ratios.shape, done=done)
+    done = check_flags(done, "done").to(log_ratios.device)
+    check_same_shape(log_ratios.shape, done=done)
     return log_ratios, done
 
 
 def _check_samples(returns, log_ratios, mask):
-    returns = _as_float_tensor(returns, "returns")
+    returns = check_float_tensor(returns, "returns")
     log_ratios = _check_log_ratios(log_ratios)
     if returns.shape != log_ratios.shape:
         raise ValueError(f"returns and log_ratios must have the same shape (one ratio per return), got "
@@ -247,7 +247,7 @@ def _check_samples(returns, log_ratios, mask):
     if mask is None:
         mask = torch.ones_like(returns, dtype=torch.bool)
     else:
-        mask = _as_flags(mask, "mask").to(returns.device)
+        mask = check_flags(mask, "mask").to(returns.device)
         if mask.shape != returns.shape:
             raise ValueError(f"mask must have the shape of returns {tuple(returns.shape)}, got {tuple(mask.shape)}")
     dtype = torch.promote_types(returns.dtype, log_ratios.dtype)

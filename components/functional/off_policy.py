@@ -58,15 +58,13 @@ from __future__ import annotations
 import torch
 
 from components.functional.returns import _check_lambda, _shift_left, n_step_returns
-from components.functional.td import (
-    _as_flags,
-    _as_float_tensor,
-    _bootstrap_values,
-    _check_count,
-    _check_same_shape,
-    _check_unit_interval,
-    td_targets,
-)
+from components.checks import check_count as _check_count
+from components.checks import check_flags as _as_flags
+from components.checks import check_float_tensor as _as_float_tensor
+from components.checks import check_same_shape as _check_same_shape
+from components.checks import check_unit_interval as _check_unit_interval
+from components.functional.td import bootstrap_values as _bootstrap_values
+from components.functional.td import td_targets
 
 __all__ = [
     "TRACE_KINDS",

@@ -16,15 +16,15 @@ from __future__ import annotations
 
 import torch
 
-from components.functional.td import (
-    _as_flags,
-    _as_float_tensor,
-    _bootstrap_values,
-    _check_count,
-    _check_same_shape,
-    _check_unit_interval,
-    _float_pair,
+from components.checks import (
+    check_count,
+    check_flags,
+    check_float_pair,
+    check_float_tensor,
+    check_same_shape,
+    check_unit_interval,
 )
+from components.functional.td import bootstrap_values
 
 __all__ = ["discounted_returns", "n_step_returns", "lambda_returns"]
 
@@ -58,7 +58,7 @@ def discounted_returns(rewards, done, gamma: float, next_values=None, terminated
     Returns:
         ``G``, shape ``[*B, T]``.
     """
-    gamma = _check_unit_interval(gamma, "gamma")
+    gamma = check_unit_interval(gamma, "gamma")
     if (next_values is None) != (terminated is None):
         raise ValueError(
             "next_values and terminated go together: pass both to bootstrap truncated episodes and the "
@@ -67,9 +67,9 @@ def discounted_returns(rewards, done, gamma: float, next_values=None, terminated
             f"terminated={'None' if terminated is None else 'a tensor'}"
         )
     if next_values is None:
-        rewards = _as_float_tensor(rewards, "rewards")
-        done = _as_flags(done, "done")
-        _check_same_shape(rewards.shape, done=done)
+        rewards = check_float_tensor(rewards, "rewards")
+        done = check_flags(done, "done")
+        check_same_shape(rewards.shape, done=done)
         # Nothing to bootstrap from: every end, including the trajectory's, counts as terminal.
         bootstrap = torch.zeros_like(rewards)
         episode_ends = done
@@ -104,8 +104,8 @@ def n_step_returns(rewards, next_values, terminated, done, gamma: float, n: int)
     Returns:
         ``G_{t:t+n}``, shape ``[*B, T]``.
     """
-    gamma = _check_unit_interval(gamma, "gamma")
-    n = _check_count(n, "n")
+    gamma = check_unit_interval(gamma, "gamma")
+    n = check_count(n, "n")
     rewards, bootstrap, episode_ends = _check_trajectory(rewards, next_values, terminated, done)
     if rewards.shape[-1] == 0:
         return rewards.clone()
@@ -158,7 +158,7 @@ def lambda_returns(rewards, next_values, terminated, done, gamma: float, lmbda) 
     Returns:
         ``G^λ``, shape ``[*B, T]``.
     """
-    gamma = _check_unit_interval(gamma, "gamma")
+    gamma = check_unit_interval(gamma, "gamma")
     rewards, bootstrap, episode_ends = _check_trajectory(rewards, next_values, terminated, done)
     lmbda = _check_lambda(lmbda, rewards)
     return _lambda_recursion(rewards, bootstrap, episode_ends, gamma, lmbda)
@@ -190,17 +190,17 @@ def _lambda_recursion(rewards, bootstrap, episode_ends, gamma: float, lmbda) -> 
 
 def _check_trajectory(rewards, next_values, terminated, done):
     """Checked ``rewards``, ``bootstrap`` (next values, 0 where terminated) and episode ends."""
-    rewards, next_values = _float_pair(rewards, next_values, "next_values")
-    terminated = _as_flags(terminated, "terminated")
-    done = _as_flags(done, "done")
-    _check_same_shape(rewards.shape, next_values=next_values, terminated=terminated, done=done)
-    return rewards, _bootstrap_values(next_values, terminated), done | terminated
+    rewards, next_values = check_float_pair(rewards, next_values, "next_values")
+    terminated = check_flags(terminated, "terminated")
+    done = check_flags(done, "done")
+    check_same_shape(rewards.shape, next_values=next_values, terminated=terminated, done=done)
+    return rewards, bootstrap_values(next_values, terminated), done | terminated
 
 
 def _check_lambda(lmbda, rewards: torch.Tensor):
     """λ as a float, or as a tensor like ``rewards`` for a per-step λ."""
     if isinstance(lmbda, torch.Tensor) and lmbda.ndim > 0:
-        lmbda = _as_float_tensor(lmbda, "lmbda")
+        lmbda = check_float_tensor(lmbda, "lmbda")
         if lmbda.shape != rewards.shape:
             raise ValueError(
                 f"lmbda as a tensor must have the shape of rewards, {tuple(rewards.shape)} ([*B, T], one λ "
@@ -212,7 +212,7 @@ def _check_lambda(lmbda, rewards: torch.Tensor):
                 f"{lmbda.max().item()}"
             )
         return lmbda.to(device=rewards.device, dtype=rewards.dtype)
-    return _check_unit_interval(lmbda, "lmbda")
+    return check_unit_interval(lmbda, "lmbda")
 
 
 def _shift_left(x: torch.Tensor, k: int, fill) -> torch.Tensor:

@@ -13,9 +13,10 @@ Q-learning          ``max_a Q(s_{t+1}, a)``                          §6.5, eq. 
 ==================  ===============================================  =====================
 
 Shapes and flags follow the package conventions (:mod:`components.functional`): per-step tensors are
-``[*B, T]``; action values and probabilities are ``[*B, T, A]``. This module also holds the input checks
-shared by :mod:`~components.functional.returns` and :mod:`~components.functional.traces`, and
-:func:`_bootstrap_values`, the one place where termination zeroes the bootstrap.
+``[*B, T]``; action values and probabilities are ``[*B, T, A]``. The argument checks come from
+:mod:`components.checks`; :func:`bootstrap_values` is the one place where termination zeroes the bootstrap,
+an unchecked kernel that every target (and the compiled engine,
+:class:`~components.runtime.fused_control.FusedTabularControl`) calls.
 """
 
 from __future__ import annotations
@@ -23,9 +24,15 @@ from __future__ import annotations
 
 import torch
 
-from components.checks import check_count as _check_count
-from components.checks import check_non_negative as _check_non_negative
-from components.checks import check_unit_interval as _check_unit_interval
+from components.checks import (
+    check_action_values,
+    check_flags,
+    check_float_pair,
+    check_float_tensor,
+    check_probabilities,
+    check_same_shape,
+    check_unit_interval,
+)
 
 __all__ = [
     "td_targets",
@@ -34,10 +41,8 @@ __all__ = [
     "expected_sarsa_targets",
     "q_learning_targets",
     "expected_values",
-    "greedy_probabilities",
+    "bootstrap_values",
 ]
-
-_PROBABILITY_ATOL = 1e-5  # the slack FiniteModel and the planners allow on probability rows
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -84,8 +89,8 @@ def td_errors(rewards, values, next_values, terminated, gamma: float) -> torch.T
         ``δ``, shape ``[*B, T]``.
     """
     targets = td_targets(rewards, next_values, terminated, gamma)
-    values = _as_float_tensor(values, "values")
-    _check_same_shape(targets.shape, values=values)
+    values = check_float_tensor(values, "values")
+    check_same_shape(targets.shape, values=values)
     return targets - values.to(torch.promote_types(targets.dtype, values.dtype))
 
 
@@ -112,7 +117,7 @@ def expected_sarsa_targets(rewards, next_q_values, next_probabilities, terminate
 
     Sutton & Barto, 2nd ed., §6.6, eq. 6.9: the expectation of SARSA's target over the next action,
     which removes the variance of sampling ``a_{t+1}``. With the greedy policy
-    (:func:`greedy_probabilities`) it is the Q-learning target.
+    (:func:`~components.functional.greedy_probabilities`) it is the Q-learning target.
 
     Args:
         rewards: ``r_t``, shape ``[*B, T]``.
@@ -125,8 +130,8 @@ def expected_sarsa_targets(rewards, next_q_values, next_probabilities, terminate
     Returns:
         the targets, shape ``[*B, T]``.
     """
-    rewards = _as_float_tensor(rewards, "rewards")
-    next_q_values = _check_action_values(next_q_values, rewards.shape, "next_q_values")
+    rewards = check_float_tensor(rewards, "rewards")
+    next_q_values = check_action_values(next_q_values, rewards.shape, "next_q_values")
     next_values = _expected_values(next_q_values, next_probabilities, "next_q_values", "next_probabilities")
     return _one_step_targets(rewards, next_values, terminated, gamma, "next_q_values")
 
@@ -146,8 +151,8 @@ def q_learning_targets(rewards, next_q_values, terminated, gamma: float) -> torc
     Returns:
         the targets, shape ``[*B, T]``.
     """
-    rewards = _as_float_tensor(rewards, "rewards")
-    next_q_values = _check_action_values(next_q_values, rewards.shape, "next_q_values")
+    rewards = check_float_tensor(rewards, "rewards")
+    next_q_values = check_action_values(next_q_values, rewards.shape, "next_q_values")
     return _one_step_targets(rewards, next_q_values.amax(-1), terminated, gamma, "next_q_values")
 
 
@@ -171,126 +176,35 @@ def expected_values(q_values, probabilities) -> torch.Tensor:
     return _expected_values(q_values, probabilities, "q_values", "probabilities")
 
 
-def greedy_probabilities(q_values) -> torch.Tensor:
-    """The greedy policy of ``Q`` as probabilities, uniform over tied maxima.
-
-    ``π(a|s) = 1 / |argmax|`` if ``Q(s, a) = max_a' Q(s, a')``, else 0. Ties are exact (a fresh table of
-    zeros is uniform). ``Σ_a π(a|s) Q(s, a) = max_a Q(s, a)``, so Expected SARSA with this policy is
-    Q-learning (Sutton & Barto, 2nd ed., §6.6).
-
-    Args:
-        q_values: ``Q(s, ·)``, shape ``[..., A]``.
-
-    Returns:
-        probabilities of the same shape and dtype.
-    """
-    q_values = _as_float_tensor(q_values, "q_values")
-    is_greedy = (q_values == q_values.amax(-1, keepdim=True)).to(q_values.dtype)
-    return is_greedy / is_greedy.sum(-1, keepdim=True)
-
-
 # ---------------------------------------------------------------------------------------------------
-# Internals, shared with returns.py and traces.py
+# The bootstrap rule (a kernel), and what the targets share
 # ---------------------------------------------------------------------------------------------------
 
 
-def _one_step_targets(rewards, next_values, terminated, gamma, next_values_name: str) -> torch.Tensor:
-    gamma = _check_unit_interval(gamma, "gamma")
-    rewards, next_values = _float_pair(rewards, next_values, next_values_name)
-    terminated = _as_flags(terminated, "terminated")
-    _check_same_shape(rewards.shape, **{next_values_name: next_values, "terminated": terminated})
-    return rewards + gamma * _bootstrap_values(next_values, terminated)
+def bootstrap_values(next_values: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+    """``next_values`` with 0 where ``s_{t+1}`` is terminal: ``(1 − terminated_t) · v_{t+1}``.
 
+    Termination zeroes the bootstrap, truncation does not (Sutton & Barto, 2nd ed., §3.4: the value of a
+    terminal state is 0; a time limit is not part of the task): this is the one place that does it.
+    ``torch.where`` (not a multiplication by ``1 - terminated``) so that a NaN or inf stored for a terminal
+    next state cannot leak into a target.
 
-def _bootstrap_values(next_values: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
-    """``next_values`` with 0 where ``s_{t+1}`` is terminal.
-
-    Termination zeroes the bootstrap, truncation does not: this is the one place that does it.
-    ``torch.where`` (not a multiplication by ``1 - terminated``) so that NaN or inf stored for a
-    terminal next state cannot leak into a target.
+    An unchecked kernel (no data-dependent branch, ``torch.compile`` traces it): ``next_values`` floating
+    and ``terminated`` bool, of shapes that broadcast (``[*B, T]`` each); returns their broadcast shape.
     """
     return torch.where(terminated, torch.zeros((), dtype=next_values.dtype, device=next_values.device), next_values)
 
 
+def _one_step_targets(rewards, next_values, terminated, gamma, next_values_name: str) -> torch.Tensor:
+    gamma = check_unit_interval(gamma, "gamma")
+    rewards, next_values = check_float_pair(rewards, next_values, next_values_name)
+    terminated = check_flags(terminated, "terminated")
+    check_same_shape(rewards.shape, **{next_values_name: next_values, "terminated": terminated})
+    return rewards + gamma * bootstrap_values(next_values, terminated)
+
+
 def _expected_values(q_values, probabilities, q_name: str, probabilities_name: str) -> torch.Tensor:
-    q_values = _as_float_tensor(q_values, q_name)
-    probabilities = _check_probabilities(probabilities, q_values.shape, probabilities_name)
+    q_values = check_float_tensor(q_values, q_name)
+    probabilities = check_probabilities(probabilities, q_values.shape, probabilities_name)
     dtype = torch.promote_types(q_values.dtype, probabilities.dtype)
     return (probabilities.to(dtype) * q_values.to(dtype)).sum(-1)
-
-
-def _check_probabilities(probabilities, expected_shape: torch.Size, name: str) -> torch.Tensor:
-    probabilities = _as_float_tensor(probabilities, name)
-    if probabilities.shape != expected_shape:
-        raise ValueError(
-            f"{name} must have the shape of the action values, {tuple(expected_shape)}, "
-            f"got {tuple(probabilities.shape)}"
-        )
-    if not torch.isfinite(probabilities).all() or (probabilities < 0).any():
-        raise ValueError(f"{name} has negative or non-finite probabilities")
-    sums = probabilities.sum(-1)
-    off = (sums - 1).abs() > _PROBABILITY_ATOL
-    if off.any():
-        index = off.nonzero()[0].tolist()
-        raise ValueError(
-            f"{name} must sum to 1 over actions (the last dim): {name}[{', '.join(map(str, index))}, :] "
-            f"sums to {sums[tuple(index)].item():.6g}"
-        )
-    return probabilities
-
-
-def _check_action_values(q_values, per_step_shape: torch.Size, name: str) -> torch.Tensor:
-    q_values = _as_float_tensor(q_values, name)
-    if q_values.shape[:-1] != per_step_shape or q_values.ndim == 0:
-        raise ValueError(
-            f"{name} must have shape [*B, T, A] = {tuple(per_step_shape)} + (A,) to match rewards "
-            f"{tuple(per_step_shape)}, got {tuple(q_values.shape)}"
-        )
-    return q_values
-
-
-def _as_float_tensor(x, name: str) -> torch.Tensor:
-    """``x`` as a floating tensor (integers become the default dtype; float dtypes are kept)."""
-    if x is None:
-        raise ValueError(f"{name} is required, got None")
-    x = torch.as_tensor(x)
-    if x.dtype == torch.bool or x.is_complex():
-        raise ValueError(f"{name} must be a real floating tensor, got dtype {x.dtype}")
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
-    return x
-
-
-def _float_pair(rewards, next_values, next_values_name: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """``rewards`` and ``next_values`` as tensors of one floating dtype (the wider of the two)."""
-    rewards = _as_float_tensor(rewards, "rewards")
-    next_values = _as_float_tensor(next_values, next_values_name)
-    dtype = torch.promote_types(rewards.dtype, next_values.dtype)
-    return rewards.to(dtype), next_values.to(dtype)
-
-
-def _as_flags(x, name: str) -> torch.Tensor:
-    """``x`` as a bool tensor; numeric 0/1 flags are accepted."""
-    if x is None:
-        raise ValueError(f"{name} is required, got None")
-    x = torch.as_tensor(x)
-    if x.dtype != torch.bool:
-        if not ((x == 0) | (x == 1)).all():
-            raise ValueError(f"{name} must be boolean flags (or 0/1), got values other than 0 and 1")
-        x = x != 0
-    return x
-
-
-def _check_same_shape(expected_shape: torch.Size, **tensors: torch.Tensor) -> None:
-    """All per-step inputs share the shape of ``rewards``, ``[*B, T]`` with time last."""
-    if len(expected_shape) == 0:
-        raise ValueError("rewards must have shape [*B, T] (time last), got a scalar")
-    for name, tensor in tensors.items():
-        if tensor.shape != expected_shape:
-            hint = ""
-            if tensor.shape == expected_shape + (1,) or tensor.shape + (1,) == expected_shape:
-                hint = " (TorchRL stores rewards and done flags as [*B, T, 1]: squeeze the last dim first)"
-            raise ValueError(
-                f"{name} has shape {tuple(tensor.shape)} but rewards has shape {tuple(expected_shape)}; "
-                f"every per-step input must have the same shape [*B, T], time last{hint}"
-            )

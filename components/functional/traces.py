@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from components.functional.td import _as_flags, _as_float_tensor, _check_non_negative, _check_unit_interval
+from components.checks import check_flags, check_float_tensor, check_non_negative, check_unit_interval
 
 __all__ = ["accumulating_trace", "replacing_trace", "dutch_trace", "reset_traces"]
 
@@ -106,7 +106,7 @@ def dutch_trace(trace, features, gamma: float, lmbda: float, alpha: float, *, fe
         ``e_t``, same shape as ``trace``.
     """
     trace, features = _check_trace_and_features(trace, features)
-    alpha = _check_non_negative(alpha, "alpha")
+    alpha = check_non_negative(alpha, "alpha")
     if isinstance(feature_dims, bool) or not isinstance(feature_dims, int) or not 1 <= feature_dims <= trace.ndim:
         raise ValueError(
             f"feature_dims must be an integer from 1 to trace.ndim = {trace.ndim} (the number of trailing "
@@ -132,8 +132,8 @@ def reset_traces(trace, episode_start_mask) -> torch.Tensor:
     Returns:
         the trace with those runs zeroed, same shape.
     """
-    trace = _as_float_tensor(trace, "trace")
-    episode_start_mask = _as_flags(episode_start_mask, "episode_start_mask").to(trace.device)
+    trace = check_float_tensor(trace, "trace")
+    episode_start_mask = check_flags(episode_start_mask, "episode_start_mask").to(trace.device)
     if episode_start_mask.shape != trace.shape[: episode_start_mask.ndim]:
         raise ValueError(
             f"episode_start_mask must have the shape of the run dims of trace (its leading dims), got "
@@ -149,11 +149,11 @@ def reset_traces(trace, episode_start_mask) -> torch.Tensor:
 
 
 def _decay(gamma, lmbda) -> float:
-    return _check_unit_interval(gamma, "gamma") * _check_unit_interval(lmbda, "lmbda")
+    return check_unit_interval(gamma, "gamma") * check_unit_interval(lmbda, "lmbda")
 
 
 def _check_trace_and_features(trace, features) -> tuple[torch.Tensor, torch.Tensor]:
-    trace = _as_float_tensor(trace, "trace")
+    trace = check_float_tensor(trace, "trace")
     if features is None:
         raise ValueError("features is required, got None")
     features = torch.as_tensor(features, device=trace.device)

@@ -3,8 +3,8 @@
 * :class:`QTable` / :class:`VTable` -- lookup tables ``Q(s, a)`` / ``V(s)`` as ``nn.Parameter`` s, one per
   independent run (``batch_shape=[n_runs]``), writing TorchRL's ``action_value`` / ``state_value``.
 * :class:`EpsilonGreedyActor` -- reads ``action_value``, writes ``action`` and ``action_log_prob`` (the
-  behaviour policy's log-probability), with random tie-breaking and a per-run ε;
-  :func:`epsilon_greedy_probabilities` is the same distribution as a pure function.
+  behaviour policy's log-probability), with random tie-breaking and a per-run ε; the distribution itself
+  is :func:`components.functional.epsilon_greedy_probabilities`.
 * Schedules for ε: :class:`ConstantSchedule`, :class:`LinearSchedule`, :class:`ExponentialSchedule`,
   :class:`GlieSchedule` (ε_k = 1/k), :class:`StateVisitSchedule` (GLIE per state, ε = N0/(N0 + N(s))),
   all subclasses of :class:`EpsilonSchedule`.
@@ -16,7 +16,7 @@
   ``log π(a|s)`` of stored actions, for off-policy corrections.
 """
 
-from components.modules.epsilon_greedy import EpsilonGreedyActor, epsilon_greedy_probabilities
+from components.modules.epsilon_greedy import EpsilonGreedyActor
 from components.modules.schedules import (
     ConstantSchedule,
     EpsilonSchedule,
@@ -39,7 +39,6 @@ __all__ = [
     "DecoupledQ",
     "joint_action_value",
     "EpsilonGreedyActor",
-    "epsilon_greedy_probabilities",
     "EpsilonSchedule",
     "ConstantSchedule",
     "LinearSchedule",

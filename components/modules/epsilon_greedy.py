@@ -25,52 +25,10 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from components.checks import check_count
 from components.functional.sampling import sample_categorical
-from components.modules.schedules import ConstantSchedule, EpsilonSchedule, _check_in_range
+from components.functional.policies import epsilon_greedy_probabilities
+from components.modules.schedules import ConstantSchedule, EpsilonSchedule
 
-__all__ = ["epsilon_greedy_probabilities", "EpsilonGreedyActor"]
-
-
-def epsilon_greedy_probabilities(q_values: torch.Tensor, epsilon: float | torch.Tensor) -> torch.Tensor:
-    """The ε-greedy distribution over actions: ``π(a|s) = ε/A + (1 − ε) · 1[a ∈ G(s)] / |G(s)|``.
-
-    ``G(s)`` is the set of actions whose value equals the row's maximum exactly, so tied greedy actions share
-    the greedy probability ``1 − ε`` equally (see the module docstring; Sutton & Barto, 2nd ed., §2.2, §5.4).
-    With ``ε = 0`` this is the greedy policy with uniform tie-breaking, with ``ε = 1`` the uniform policy.
-    Used to act (:class:`EpsilonGreedyActor`), for Expected SARSA targets ``Σ_a π(a|s') Q(s', a)`` and for
-    importance ratios ``π(a|s) / μ(a|s)``.
-
-    Args:
-        q_values: action values ``[*B, A]`` (floating; an integer tensor is converted to the default dtype).
-        epsilon: in [0, 1]; a number, or a tensor whose dimensions line up with the *leading* dimensions of
-            ``q_values`` -- the kit's convention that runs come first: ε of shape ``[n_runs]`` applies to
-            ``q_values`` of shape ``[n_runs, A]`` and to a trajectory ``[n_runs, T, A]`` alike. (This differs
-            from torch's right-aligned broadcasting, under which ``[n_runs]`` would meet ``T``.)
-
-    Returns:
-        probabilities ``[*B, A]`` in ``q_values``' dtype, each row summing to 1. Not differentiable in
-        ``q_values`` (the greedy set is piecewise constant). A row containing NaN gives NaN probabilities.
-
-    Raises:
-        ValueError: ``epsilon`` outside [0, 1], or its shape does not fit the leading dims of ``q_values``.
-    """
-    q_values = torch.as_tensor(q_values)
-    if q_values.ndim == 0:
-        raise ValueError("q_values must have a trailing action dimension, shape [*B, A]; got a scalar")
-    if not q_values.is_floating_point():
-        q_values = q_values.to(torch.get_default_dtype())
-    epsilon = _check_in_range(epsilon, "epsilon", 0.0, 1.0).to(q_values.device, q_values.dtype)
-    epsilon = _align_with_leading_dims(epsilon, q_values.shape[:-1], "epsilon").unsqueeze(-1)
-    return _epsilon_greedy_formula(q_values, epsilon)
-
-
-def _epsilon_greedy_formula(q_values: torch.Tensor, epsilon) -> torch.Tensor:
-    """:func:`epsilon_greedy_probabilities` without its checks: ``q_values`` floating ``[*B, A]``, ``epsilon``
-    a number or a tensor already shaped to broadcast (``[*B, 1]``). It has no data-dependent branch, so
-    ``torch.compile`` traces it into one graph (:class:`~components.runtime.fused_control.FusedTabularControl`)."""
-    n_actions = q_values.shape[-1]
-    is_greedy = q_values == q_values.amax(-1, keepdim=True)
-    n_greedy = is_greedy.sum(-1, keepdim=True)
-    return epsilon / n_actions + (1.0 - epsilon) * is_greedy / n_greedy
+__all__ = ["EpsilonGreedyActor"]
 
 
 class EpsilonGreedyActor(TensorDictModuleBase):
@@ -268,17 +226,3 @@ def _n_actions_from(n_actions) -> int:
             f"spec, got {type(n_actions).__name__}"
         )
     return check_count(n_actions, "n_actions (or a Categorical spec)")
-
-
-def _align_with_leading_dims(value: torch.Tensor, batch_shape: torch.Size, name: str) -> torch.Tensor:
-    """Expand ``value`` to ``batch_shape``, lining its dims up with the leading ones (runs first)."""
-    if value.ndim <= len(batch_shape):
-        lined_up = value.reshape(value.shape + (1,) * (len(batch_shape) - value.ndim))
-        try:
-            return lined_up.expand(batch_shape)
-        except RuntimeError:
-            pass
-    raise ValueError(
-        f"{name} of shape {list(value.shape)} must line up with the leading dims of the batch "
-        f"{list(batch_shape)} (e.g. one value per run)"
-    )

@@ -39,7 +39,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
-from components.checks import check_count
+from components.checks import check_count, check_indices
 from components.modules._initial import filled
 
 __all__ = ["LinearQ", "LinearV"]
@@ -77,11 +77,7 @@ class _LinearHead(TensorDictModuleBase):
         extra = features.shape[n:-1]
         width = self.weight.shape[-1]
         if self.sparse:
-            if features.is_floating_point() or features.dtype == torch.bool:
-                raise ValueError(f"{key!r} must hold integer indices of the active features (sparse=True), "
-                                 f"got dtype {features.dtype}")
-            if features.numel() and (features.min() < 0 or features.max() >= self.n_features):
-                raise IndexError(f"{key!r} holds feature indices outside [0, {self.n_features - 1}]")
+            check_indices(features, self.n_features, repr(key), "indices of the active features (sparse=True)")
             k = features.shape[-1]
             flat = features.long().reshape(*self.batch_shape, -1)  # [*batch_shape, N·k]
             rows = self.weight.gather(-2, flat.unsqueeze(-1).expand(*flat.shape, width))

@@ -43,7 +43,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from components.checks import check_count
+from components.checks import check_count, check_tensor_in_range
 
 __all__ = [
     "EpsilonSchedule",
@@ -130,7 +130,7 @@ class EpsilonSchedule(nn.Module):
     # -------------------------------------------------------------- helpers for subclasses
     def _register_hyperparameter(self, name: str, value, low: float, high: float, *, open_low: bool = False):
         """Check that ``value`` lies in [low, high] (or (low, high]) and keep it as a tensor of shape ``batch_shape``."""
-        tensor = _check_in_range(value, name, low, high, open_low=open_low)
+        tensor = check_tensor_in_range(value, name, low, high, open_low=open_low)
         try:
             tensor = tensor.expand(self.batch_shape).clone()
         except RuntimeError:
@@ -341,23 +341,6 @@ class StateVisitSchedule(EpsilonSchedule):
 
     def extra_repr(self) -> str:
         return f"n_states={self.n_states}, n0={_short(self.n0)}, " + super().extra_repr()
-
-
-def _check_in_range(value, name: str, low: float, high: float, *, open_low: bool = False) -> torch.Tensor:
-    """``value`` as a floating tensor after checking that every entry lies in [low, high] (or (low, high])."""
-    interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if high == float('inf') else ']'}"
-    try:
-        tensor = torch.as_tensor(value)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"{name} must be a number in {interval}, got {value!r}") from None
-    if tensor.dtype == torch.bool or tensor.is_complex():
-        raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
-    if not tensor.is_floating_point():
-        tensor = tensor.to(torch.get_default_dtype())
-    below = tensor <= low if open_low else tensor < low
-    if not tensor.isfinite().all() or below.any() or (tensor > high).any():
-        raise ValueError(f"{name} must lie in {interval}, got {_short(tensor)}")
-    return tensor
 
 
 def _short(tensor: torch.Tensor) -> str:

@@ -39,7 +39,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
-from components.checks import check_count
+from components.checks import check_count, check_indices
 from components.modules._initial import filled
 
 __all__ = ["QTable", "VTable"]
@@ -119,21 +119,12 @@ class _LookupTable(TensorDictModuleBase):
 
     def _check_observation(self, observation: torch.Tensor) -> None:
         key = self.observation_key
-        if observation.is_floating_point() or observation.is_complex() or observation.dtype == torch.bool:
-            raise ValueError(
-                f"{key!r} must hold integer state indices (e.g. int64) for a table lookup, got dtype "
-                f"{observation.dtype}. Features or one-hot observations need a linear or network head."
-            )
+        check_indices(observation, self.n_states, repr(key), "state indices",
+                      hint="Features or one-hot observations need a linear or network head.")
         if observation.shape[: len(self.batch_shape)] != self.batch_shape:
             raise ValueError(
                 f"{key!r} must have shape [*batch_shape, ...] = [{', '.join(map(str, self.batch_shape))}, ...] "
                 f"(run i reads table i), got shape {list(observation.shape)}"
-            )
-        if observation.numel() and (observation.min() < 0 or observation.max() >= self.n_states):
-            outside = observation[(observation < 0) | (observation >= self.n_states)].unique()
-            raise IndexError(
-                f"{key!r} holds state indices outside the table's range [0, {self.n_states - 1}] "
-                f"(n_states={self.n_states}): got {outside[:10].tolist()}"
             )
 
     def __repr__(self) -> str:
@@ -216,7 +207,8 @@ class QTable(_LookupTable):
 
     Raises (when called):
         ValueError: the observation is not an integer tensor, or its leading dims are not ``batch_shape``.
-        IndexError: a state index lies outside ``[0, S - 1]`` (the message names the key and the range).
+        IndexError: a state index lies outside ``[0, S - 1]`` (a :class:`~components.checks.IndexRangeError`,
+            also a ``ValueError``; the message names the key and the range).
 
     Example:
         >>> q = QTable(n_states=48, n_actions=4, batch_shape=[10], init=0.0)

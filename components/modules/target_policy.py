@@ -18,7 +18,7 @@ ratios ``ρ_t = π(a_t|s_t) / μ(a_t|s_t)``. :class:`TargetPolicy` is that distr
 
 (Sutton & Barto, 2nd ed.: greedy and ε-greedy §2.2, §5.4, §6.5-6.6; softmax / Boltzmann §2.8, §13.1.)
 The greedy and ε-greedy kinds reuse :func:`~components.functional.greedy_probabilities` and
-:func:`~components.modules.epsilon_greedy_probabilities`, so the target policy of Q-learning is exactly
+:func:`~components.functional.epsilon_greedy_probabilities`, so the target policy of Q-learning is exactly
 the one the kit's Expected SARSA with a greedy policy uses.
 """
 
@@ -29,11 +29,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
-from components.checks import check_positive
+from components.checks import check_positive, check_tensor_in_range
 from components.functional.importance import log_probabilities_of_actions
-from components.functional.td import greedy_probabilities
-from components.modules.epsilon_greedy import epsilon_greedy_probabilities
-from components.modules.schedules import _check_in_range
+from components.functional.policies import epsilon_greedy_probabilities, greedy_probabilities
 
 __all__ = ["TargetPolicy", "TARGET_POLICY_KINDS"]
 
@@ -52,7 +50,7 @@ class TargetPolicy(TensorDictModuleBase):
     Args:
         kind: ``"greedy"``, ``"epsilon_greedy"``, ``"softmax"`` or ``"table"``.
         epsilon: ε in [0, 1] for ``"epsilon_greedy"`` only: a number, or a tensor lined up with the leading
-            (run) dims of the action values, as :func:`~components.modules.epsilon_greedy_probabilities`
+            (run) dims of the action values, as :func:`~components.functional.epsilon_greedy_probabilities`
             takes it. An attribute: assign a new value to follow a schedule.
         temperature: τ > 0 for ``"softmax"`` only (small τ → greedy, large τ → uniform).
         table: for ``"table"`` only: ``π[s, a]`` of shape ``[S, A]``, or ``[*runs, S, A]`` for one policy
@@ -111,7 +109,7 @@ class TargetPolicy(TensorDictModuleBase):
         if value is not None:
             if self.kind != "epsilon_greedy":
                 raise ValueError(f"epsilon applies to kind='epsilon_greedy' only, this policy is {self.kind!r}")
-            checked = _check_in_range(value, "epsilon", 0.0, 1.0)
+            checked = check_tensor_in_range(value, "epsilon", 0.0, 1.0)
             value = float(checked) if checked.ndim == 0 else checked
         self._epsilon = value
 

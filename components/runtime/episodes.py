@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from components.functional.episodes import update_episode_statistics
 from components.runtime.plots import standard_error
 
 __all__ = ["EpisodeCurveLog", "EpisodeStats", "final_returns", "FINAL_WINDOW"]
@@ -22,7 +23,8 @@ FINAL_WINDOW = 100
 class EpisodeStats:
     """Running episode returns and lengths of ``n_runs`` independent runs.
 
-    Call :meth:`update` after every batched env step with that step's rewards and done flags.
+    Call :meth:`update` after every batched env step with that step's rewards and done flags; it calls the
+    kernel :func:`~components.functional.update_episode_statistics`, as the compiled engine does.
 
     Attributes:
         returns: ``[n_runs, max_episodes]`` undiscounted return of each run's k-th finished episode
@@ -54,16 +56,8 @@ class EpisodeStats:
         reward = reward.reshape(self.n_runs).to(torch.float64)
         done = done.reshape(self.n_runs).bool()
         self.steps += 1
-        self._current_return += reward
-        self._current_length += 1
-        recorded = done & (self.finished < self.max_episodes)
-        runs = recorded.nonzero().squeeze(-1)
-        column = self.finished[runs]
-        self.returns[runs, column] = self._current_return[runs]
-        self.lengths[runs, column] = self._current_length[runs]
-        self.finished += done.long()
-        self._current_return = torch.where(done, torch.zeros_like(self._current_return), self._current_return)
-        self._current_length = torch.where(done, torch.zeros_like(self._current_length), self._current_length)
+        self._current_return, self._current_length, self.finished = update_episode_statistics(
+            self.returns, self.lengths, self.finished, self._current_return, self._current_length, reward, done)
         return done
 
     @property
