@@ -5,8 +5,11 @@ import pytest
 import torch
 
 from components.envs import FiniteMDP, make_env
-from components.functional import spawn_seeds
+from components.functional import epsilon_greedy_probabilities, spawn_seeds
+from components.modules import EpsilonGreedyActor, QTable
+from components.objectives import TDControlLoss
 from components.runtime.fused_control import FusedTabularControl
+from components.runtime.online import run_online_control
 
 TARGETS = ("sarsa", "expected_sarsa", "q_learning")
 
@@ -23,13 +26,13 @@ def stochastic_mdp(max_steps=6):
 
 
 class EngineUniforms:
-    """The engine's stream of uniforms, replayed: one ``[channels, runs]`` draw for the first start states,
-    then ``[steps_per_call, channels, runs]`` per call."""
+    """The engine's stream of uniforms, replayed: one ``[runs]`` draw for the first start states (only when
+    the start distribution is random), then ``[steps_per_call, channels, runs]`` per call."""
 
-    def __init__(self, seed, channels, runs, steps_per_call):
+    def __init__(self, seed, channels, runs, steps_per_call, random_start):
         self.generator = torch.Generator().manual_seed(spawn_seeds(seed, 1)[0])
         self.shape, self.steps_per_call = (channels, runs), steps_per_call
-        self.first = torch.rand(channels, runs, generator=self.generator).numpy()
+        self.first = torch.rand(runs, generator=self.generator).numpy() if random_start else None
         self.block, self.k = None, steps_per_call
 
     def next_step(self):
@@ -45,22 +48,29 @@ def draw(cdf, u):
     return min(int((cdf <= np.float32(u) * cdf[-1]).sum()), len(cdf) - 1)
 
 
+def model_cdf(probabilities):
+    """The cumulative distribution of a model's row, its last entry set to 1 against round-off (as the env's)."""
+    cdf = np.cumsum(probabilities)
+    cdf[-1] = 1
+    return cdf
+
+
 def plain_td_control(env, runs, target, alpha, epsilon, episodes, seed, steps_per_call):
     """The lecture's SARSA / Expected SARSA / Q-learning boxes in plain Python and float32, one run at a time
     within each step, drawing every random choice from the engine's uniforms by inverse CDF."""
     f32 = np.float32
     S, A = env.n_states, env.n_actions
     P, R = env.P.numpy().astype(f32), env.R.numpy().astype(f32)
-    terminal, start_cdf = env.terminal.numpy(), np.cumsum(env.initial.numpy().astype(f32))
+    terminal, start_cdf = env.terminal.numpy(), model_cdf(env.initial.numpy().astype(f32))
     fixed_start = int(env.initial.argmax()) if bool((env.initial == 1).any()) else None
     deterministic = env.deterministic_outcomes is not None
     names = ["behaviour"] + ["next_action"] * (target == "sarsa") + ["transition"] * (not deterministic)
     names += ["start"] * (fixed_start is None)
     channel = {name: i for i, name in enumerate(names)}
-    uniforms = EngineUniforms(seed, len(names), runs, steps_per_call)
+    uniforms = EngineUniforms(seed, len(names), runs, steps_per_call, random_start=fixed_start is None)
 
     def start(u):
-        return fixed_start if fixed_start is not None else draw(start_cdf, u[channel["start"]])
+        return fixed_start if fixed_start is not None else draw(start_cdf, u)
 
     def policy(row):
         greedy = row == row.max()
@@ -70,7 +80,7 @@ def plain_td_control(env, runs, target, alpha, epsilon, episodes, seed, steps_pe
         return draw(np.cumsum(policy(row)), u)
 
     q = np.zeros((runs, S, A), dtype=f32)
-    state = [start(uniforms.first[:, i]) for i in range(runs)]
+    state = [start(None if uniforms.first is None else uniforms.first[i]) for i in range(runs)]
     action, fresh, clock = [0] * runs, [True] * runs, [0] * runs
     episode_return, finished = [f32(0)] * runs, [0] * runs
     returns, lengths = np.full((runs, episodes), np.nan), np.zeros((runs, episodes), dtype=int)
@@ -86,7 +96,7 @@ def plain_td_control(env, runs, target, alpha, epsilon, episodes, seed, steps_pe
             if deterministic:
                 s2 = int(np.argmax(P[s, a]))
             else:
-                s2 = draw(np.cumsum(P[s, a]), u[channel["transition"]])
+                s2 = draw(model_cdf(P[s, a]), u[channel["transition"]])
             r = R[s, a, s2]
             clock[i] += 1
             done = bool(terminal[s2]) or (env.max_steps is not None and clock[i] >= env.max_steps)
@@ -104,7 +114,7 @@ def plain_td_control(env, runs, target, alpha, epsilon, episodes, seed, steps_pe
             if done and learning:
                 returns[i, finished[i]], lengths[i, finished[i]] = episode_return[i], clock[i]
             finished[i] += done
-            state[i] = start(u) if done else s2
+            state[i] = (start(u[channel["start"]] if fixed_start is None else None)) if done else s2
             if target == "sarsa":
                 action[i] = a2
             fresh[i], clock[i] = done, 0 if done else clock[i]
@@ -146,6 +156,70 @@ def test_compiled_and_eager_engines_agree_exactly(target):
     assert torch.equal(eager.lengths, compiled.lengths) and eager.steps == compiled.steps
     torch.testing.assert_close(q_compiled, q_eager, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(compiled.returns, eager.returns, equal_nan=True)
+
+
+class RecordingActor(EpsilonGreedyActor):
+    """The kit's ε-greedy actor that also keeps every uniform it draws, with its role in the composed loop:
+    ``"next"`` for SARSA's ``A'`` at ``S'`` (the actor reads the step's ``("next", ...)`` data, which has a
+    reward), ``"start"`` for an action at the state the next step starts from (after a reset, or after the
+    update for Q-learning and Expected SARSA). The uniforms are replayed from a copy of the generator's state,
+    so the actor itself draws exactly as it does in the recipes."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.draws = []
+
+    def forward(self, tensordict):
+        replay = torch.Generator().set_state(self.generator.get_state())
+        out = super().forward(tensordict)
+        role = "next" if "reward" in tensordict.keys() else "start"
+        self.draws.append((role, torch.rand(self.batch_shape[0], 1, generator=replay).reshape(-1)))
+        return out
+
+
+def engine_uniform_source(draws, target, steps_per_call):
+    """The composed loop's uniforms as the engine's ``uniforms`` source: per step, channel ``behaviour`` is
+    the action drawn at the step's state (for SARSA the last ``"start"`` draw, used only by the runs that
+    restarted) and channel ``next_action`` SARSA's ``A'``. Steps after the composed loop's last are 0.5."""
+    steps, behaviour = [], None
+    for role, u in draws:
+        if role == "next":
+            steps.append(torch.stack([behaviour, u]))
+        elif target == "sarsa":
+            behaviour = u
+        else:
+            steps.append(u.unsqueeze(0))
+    steps = iter(steps)
+
+    def uniforms(shape):
+        assert shape[0] == steps_per_call  # a deterministic task with a fixed start: no first draw
+        return torch.stack([next(steps, torch.full(shape[1:], 0.5)) for _ in range(steps_per_call)])
+    return uniforms
+
+
+@pytest.mark.parametrize("target", TARGETS)
+def test_the_composed_loop_and_the_engine_fed_the_same_uniforms_make_the_same_episodes(target):
+    """run_online_control (QTable, EpsilonGreedyActor, TDControlLoss, SGD, the batched FiniteMDP) and the
+    engine on cliff walking, the engine fed the uniforms the composed loop's actor drew: the same episodes
+    (lengths), the same returns, the same step count and the same tables."""
+    runs, episodes, alpha, epsilon, steps_per_call = 6, 15, 0.5, 0.1, 4
+    env = make_env("cliff-walking", batch_size=[runs])
+    q_table = QTable(env.n_states, env.n_actions, batch_shape=[runs], sparse_grad=True)
+    actor = RecordingActor(env.n_actions, epsilon, batch_shape=[runs], generator=torch.Generator().manual_seed(3))
+    loss = TDControlLoss(q_table, target=target, gamma=env.gamma,
+                         target_policy=lambda q: epsilon_greedy_probabilities(q, epsilon))
+    optimizer = torch.optim.SGD(q_table.parameters(), lr=alpha)
+    composed = run_online_control(env, q_table, actor, loss, optimizer, episodes=episodes)
+
+    engine = FusedTabularControl(make_env("cliff-walking"), runs=runs, target=target, alpha=alpha, epsilon=epsilon,
+                                 compile=False, steps_per_call=steps_per_call,
+                                 uniforms=engine_uniform_source(actor.draws, target, steps_per_call))
+    fused = engine.run(episodes)
+    assert (composed.lengths > 13).any() and composed.finished.min() == episodes  # exploring, and done
+    assert torch.equal(fused.lengths, composed.lengths)
+    assert torch.equal(fused.returns, composed.returns)
+    assert fused.steps == composed.steps and torch.equal(fused.finished, composed.finished)
+    torch.testing.assert_close(engine.q_values, q_table.values, rtol=1e-6, atol=1e-6)
 
 
 def test_runs_are_independent_and_the_seed_reproduces_them():

@@ -11,19 +11,29 @@ a one-step :class:`~components.objectives.TDControlLoss` (Sutton & Barto, 2nd ed
     B = 0 if S' is terminal (not if the episode was only truncated by a time limit)
 
 Why it exists: the composed loop pays for TensorDicts, modules, autograd and the optimizer at every
-step, a few milliseconds however small the batch (``docs/benchmarks.rst``). Here the whole step works on
-bare tensors: the table is one flat ``[runs * S * A]`` tensor, read and written by index, the model's
-transitions are looked up (deterministic tasks) or drawn by inverse CDF from ``P``, and
-``torch.compile`` fuses ``steps_per_call`` steps into one C++ loop nest. The pieces are the kit's own:
-the ε-greedy distribution (``epsilon_greedy_probabilities``' formula), the inverse-CDF draw
-(:func:`~components.functional.sample_from_cdf`) and the bootstrap rule of the TD targets (the one place
-where termination zeroes the bootstrap, ``components.functional.td``).
+step (``docs/benchmarks.rst``). Here the whole step works on bare tensors and calls the functional
+layer's kernels, the same functions the composed path calls: the finite-MDP step
+(:func:`~components.functional.finite_mdp_step` and :func:`~components.functional.finite_mdp_start`, on the
+env's :attr:`~components.envs.FiniteMDP.dynamics`), the ε-greedy probabilities
+(:func:`~components.functional.epsilon_greedy_probabilities_unchecked`), the inverse-CDF draw
+(:func:`~components.functional.sample_from_cdf`), the bootstrap rule
+(:func:`~components.functional.bootstrap_values`) and the episode bookkeeping
+(:func:`~components.functional.update_episode_statistics`). What is its own: the table is one flat
+``[runs * S * A]`` tensor, read and written by index; the random numbers of ``steps_per_call`` steps are
+drawn before the call; and ``torch.compile`` fuses those steps into one C++ loop nest.
 
 What it does not do (use the composed loop): n-step targets, traces, ε schedules, function
-approximation, stochastic rewards beyond ``R[s, a, s']``. Its random numbers come from its own
-``torch.Generator`` (one draw of ``[steps_per_call, channels, runs]`` uniforms per call), so a run is
-reproducible, and compiled and eager give the same result; the stream differs from the composed loop's,
-so the two agree in distribution, not episode by episode.
+approximation, stochastic rewards beyond ``R[s, a, s']``.
+
+**Its uniforms.** One ``[steps_per_call, channels, runs]`` block per call, channel ``c`` of step ``k`` the
+uniform of one random choice of each run (:attr:`FusedTabularControl.channels` names them, in order:
+``behaviour`` -- the ε-greedy action at ``S``; ``next_action`` -- SARSA's ``A'`` at ``S'``; ``transition``
+-- ``S'`` of a stochastic model; ``start`` -- the next episode's start of a random start distribution),
+and, when the start distribution is random, one ``[runs]`` draw for the first start states. By default
+they come from the engine's own ``torch.Generator``, so a run is reproducible and compiled and eager give
+the same result. ``uniforms=`` replaces that source (any function of the shape), which is how
+``tests/test_fused_control.py`` feeds the engine the random numbers the composed loop drew and checks
+that both make the same episodes, returns and tables.
 """
 
 from __future__ import annotations
@@ -32,11 +42,14 @@ import torch
 
 from components.checks import check_count, check_unit_interval
 from components.envs.finite_mdp import FiniteMDP
+from components.functional.dynamics import finite_mdp_start, finite_mdp_step
+from components.functional.episodes import update_episode_statistics
+from components.functional.policies import epsilon_greedy_probabilities_unchecked
 from components.functional.sampling import sample_from_cdf, spawn_seeds
-from components.functional.td import _bootstrap_values
-from components.modules.epsilon_greedy import _epsilon_greedy_formula
+from components.functional.td import bootstrap_values
 from components.objectives.td_control import TD_CONTROL_TARGETS
 from components.runtime.episodes import EpisodeStats
+from components.runtime.online import EpisodeBar
 from components.runtime.threads import single_thread
 
 __all__ = ["FusedTabularControl"]
@@ -60,9 +73,13 @@ class FusedTabularControl:
         compile: fuse the step with ``torch.compile`` (about a minute to compile, once per shape); False
             runs the same code eagerly.
         steps_per_call: steps per (compiled) call; more unrolls a bigger kernel.
+        uniforms: optional source of the random numbers, ``uniforms(shape)`` returning a float tensor of
+            ``shape`` with values in [0, 1) (see the module docstring for the shapes and the channels);
+            default: draws from the engine's generator.
 
     Attributes:
         q_values: the tables, ``[runs, S, A]`` (a view of the flat table the step updates).
+        channels: the names of the uniform channels, in order.
 
     Example:
         >>> from components.envs import make_env
@@ -75,7 +92,7 @@ class FusedTabularControl:
 
     def __init__(self, env: FiniteMDP, *, runs: int, target: str = "q_learning", alpha: float = 0.5,
                  epsilon: float = 0.1, gamma: float | None = None, init: float = 0.0, seed: int = 0,
-                 compile: bool = True, steps_per_call: int = 16):
+                 compile: bool = True, steps_per_call: int = 16, uniforms=None):
         if not isinstance(env, FiniteMDP):
             raise TypeError(f"env must be a FiniteMDP (a tabular task), got {type(env).__name__}; "
                             "use run_online_control for other environments")
@@ -84,30 +101,25 @@ class FusedTabularControl:
         alpha = check_unit_interval(alpha, "alpha")
         if alpha == 0.0:
             raise ValueError("alpha must lie in (0, 1], got 0.0")
+        if uniforms is not None and not callable(uniforms):
+            raise TypeError(f"uniforms must be a function of the shape or None, got {type(uniforms).__name__}")
         self.target, self.alpha, self.epsilon = target, alpha, check_unit_interval(epsilon, "epsilon")
         self.gamma = env.gamma if gamma is None else check_unit_interval(gamma, "gamma")
         self.runs = check_count(runs, "runs")
         self.steps_per_call = check_count(steps_per_call, "steps_per_call")
         self.n_states, self.n_actions = env.n_states, env.n_actions
-        self.max_steps = env.max_steps
+        self.dynamics = env.dynamics  # the env's own step: finite_mdp_step reads these tables
 
-        outcomes = env.deterministic_outcomes
-        self._deterministic = outcomes is not None
-        if self._deterministic:  # [S * A] next state and reward of each pair
-            self._next_state_of, self._reward_of = (t.reshape(-1).contiguous() for t in outcomes)
-        else:  # [S * A, S] cumulative transition rows; R[s, a, s'] flat
-            self._transition_cdf = env.P.reshape(-1, env.n_states).cumsum(-1).contiguous()
-            self._reward_of = env.R.reshape(-1).to(torch.get_default_dtype()).contiguous()
-        self._terminal = env.terminal.contiguous()
-        self._fixed_start = env.fixed_start
-        self._start_cdf = env.initial.to(torch.get_default_dtype()).cumsum(-1).contiguous()
         # Uniform channels: one uniform per run, step and random choice the step makes.
-        choices = ["behaviour"] + ["next_action"] * (target == "sarsa") + ["transition"] * (not self._deterministic)
-        choices += ["start"] * (self._fixed_start is None)
-        self._channel = {name: i for i, name in enumerate(choices)}
+        random_start = self.dynamics.fixed_start is None
+        channels = ["behaviour"] + ["next_action"] * (target == "sarsa")
+        channels += ["transition"] * (self.dynamics.next_states is None) + ["start"] * random_start
+        self.channels = tuple(channels)
+        self._channel = {name: i for i, name in enumerate(channels)}
 
         self._stream_seed, self._init = spawn_seeds(seed, 1)[0], float(init)
         self._generator = torch.Generator().manual_seed(self._stream_seed)
+        self._uniforms = uniforms if uniforms is not None else self._draw_uniforms
         self._table = torch.full((self.runs * self.n_states * self.n_actions,), self._init)
         self.q_values = self._table.view(self.runs, self.n_states, self.n_actions)
         self._row_start = torch.arange(self.runs) * self.n_states
@@ -118,9 +130,13 @@ class FusedTabularControl:
 
     def reset(self) -> None:
         """Back to the initial tables and the seed's first uniform, keeping the compiled step (a benchmark
-        compiles with one run, then times the next from the same start)."""
+        compiles with one run, then times the next from the same start). A ``uniforms`` source given to the
+        constructor is the caller's to restart."""
         self._table.fill_(self._init)
         self._generator.manual_seed(self._stream_seed)
+
+    def _draw_uniforms(self, shape) -> torch.Tensor:
+        return torch.rand(shape, generator=self._generator)
 
     # -- the fused step -------------------------------------------------------------------------------
 
@@ -130,23 +146,17 @@ class FusedTabularControl:
         return table[first.unsqueeze(-1) + torch.arange(self.n_actions)], first
 
     def _draw_action(self, values, uniform):
-        probabilities = _epsilon_greedy_formula(values, self.epsilon)
+        probabilities = epsilon_greedy_probabilities_unchecked(values, self.epsilon)
         return sample_from_cdf(_running_sum(probabilities), uniform=uniform)
 
-    def _draw_start(self, uniforms):
-        if self._fixed_start is not None:
-            return torch.full((self.runs,), self._fixed_start)
-        return sample_from_cdf(self._start_cdf, (self.runs,), uniform=uniforms[self._channel["start"]])
-
-    def _steps(self, table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths,
-               episodes: int):
+    def _steps(self, table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths):
         """``steps_per_call`` steps of every run; ``uniforms`` ``[steps_per_call, channels, runs]``.
 
         ``table``, ``returns`` and ``lengths`` are updated in place; the per-run state is returned.
         ``fresh`` marks runs whose action must be drawn at ``state`` (always, except for SARSA, whose
         ``A'`` was drawn at the previous step); ``clock`` counts the steps of the current episode.
         """
-        run_index = torch.arange(self.runs)
+        episodes = returns.shape[-1]
         active_steps = torch.zeros((), dtype=torch.long)
         for k in range(self.steps_per_call):
             u = uniforms[k]
@@ -155,46 +165,37 @@ class FusedTabularControl:
             behaviour = self._draw_action(values, u[self._channel["behaviour"]])
             action = behaviour if self.target != "sarsa" else torch.where(fresh, behaviour, action)
 
-            pair = state * self.n_actions + action
-            if self._deterministic:
-                next_state, reward = self._next_state_of[pair], self._reward_of[pair]
-            else:
-                next_state = sample_from_cdf(self._transition_cdf[pair], uniform=u[self._channel["transition"]])
-                reward = self._reward_of[pair * self.n_states + next_state]
-            terminated = self._terminal[next_state]
-            clock = clock + 1
-            done = terminated if self.max_steps is None else terminated | (clock >= self.max_steps)  # or truncated
+            transition = u[self._channel["transition"]] if "transition" in self._channel else None
+            next_state, reward, terminated, truncated, _ = finite_mdp_step(self.dynamics, state, action, clock,
+                                                                           uniform=transition)
+            done = terminated | truncated
 
             next_values, _ = self._rows(table, next_state)
             if self.target == "sarsa":  # A' from S' before the update, as the book's box
                 next_action = self._draw_action(next_values, u[self._channel["next_action"]])
                 bootstrap = next_values.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
             elif self.target == "expected_sarsa":
-                bootstrap = (_epsilon_greedy_formula(next_values, self.epsilon) * next_values).sum(-1)
+                bootstrap = (epsilon_greedy_probabilities_unchecked(next_values, self.epsilon) * next_values).sum(-1)
             else:
                 bootstrap = next_values.amax(-1)
-            target = reward + self.gamma * _bootstrap_values(bootstrap, terminated)
+            target = reward + self.gamma * bootstrap_values(bootstrap, terminated)
 
             entry = first + action
             old = table[entry]
             table[entry] = torch.where(learning, old + self.alpha * (target - old), old)
 
-            # Bookkeeping of EpisodeStats.update: record the episode if it is within the budget. Every run
-            # writes, the others into the spare last column (no read, and that column stays in cache).
-            episode_return = episode_return + reward
-            column = torch.where(done & learning, finished, episodes)
-            returns[run_index, column] = episode_return
-            lengths[run_index, column] = clock
+            # The episode bookkeeping of EpisodeStats.update (the episodes within the budget are recorded).
+            episode_return, clock, finished_after = update_episode_statistics(
+                returns, lengths, finished, episode_return, clock, reward, done)
             active_steps = active_steps + learning.any().long()
-            finished = finished + done.long()
+            finished = finished_after
 
-            start = self._draw_start(u)
+            start = finite_mdp_start(self.dynamics, (self.runs,),
+                                     uniform=u[self._channel["start"]] if "start" in self._channel else None)
             state = torch.where(done, start, next_state)
             if self.target == "sarsa":
                 action = next_action
             fresh = done
-            clock = torch.where(done, 0, clock)
-            episode_return = torch.where(done, 0.0, episode_return)
         return state, action, fresh, clock, episode_return, finished, active_steps
 
     # -- the loop -------------------------------------------------------------------------------------
@@ -205,45 +206,43 @@ class FusedTabularControl:
 
         Returns the :class:`~components.runtime.episodes.EpisodeStats` of the runs (returns, lengths,
         finished, steps), as :func:`~components.runtime.online.run_online_control` does. ``progress``: an
-        optional tqdm-like bar, advanced by the episodes of the slowest run. Each call of ``run`` starts
-        fresh episodes from the current tables.
+        optional tqdm-like bar, advanced by the episodes of the slowest run
+        (:class:`~components.runtime.online.EpisodeBar`). Each call of ``run`` starts fresh episodes from
+        the current tables.
         """
         episodes = check_count(episodes, "episodes")
         if max_steps is not None:
             max_steps = check_count(max_steps, "max_steps")
         stats = EpisodeStats(self.runs, episodes)
-        returns = torch.full((self.runs, episodes + 1), float("nan"))  # the last column: scratch for _steps
-        lengths = torch.zeros(self.runs, episodes + 1, dtype=torch.long)
-        state = self._draw_start(torch.rand(len(self._channel), self.runs, generator=self._generator))
+        returns = torch.full((self.runs, episodes), float("nan"))
+        lengths = torch.zeros(self.runs, episodes, dtype=torch.long)
+        first = self._uniforms((self.runs,)) if "start" in self._channel else None
+        state = finite_mdp_start(self.dynamics, (self.runs,), uniform=first)
         action = torch.zeros(self.runs, dtype=torch.long)
         fresh = torch.ones(self.runs, dtype=torch.bool)
         clock = torch.zeros(self.runs, dtype=torch.long)
         episode_return = torch.zeros(self.runs)
         finished = torch.zeros(self.runs, dtype=torch.long)
-        steps, shown = 0, 0
+        steps = 0
+        bar = EpisodeBar(progress, episodes)
         step = self._compiled_step()
         with single_thread():
             while bool((finished < episodes).any()) and (max_steps is None or steps < max_steps):
-                uniforms = torch.rand(self.steps_per_call, len(self._channel), self.runs, generator=self._generator)
+                uniforms = self._uniforms((self.steps_per_call, len(self.channels), self.runs))
                 state, action, fresh, clock, episode_return, finished, active_steps = step(
-                    self._table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths,
-                    episodes)
+                    self._table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths)
                 steps += int(active_steps)
-                if progress is not None:
-                    slowest = int(finished.min().clamp_max(episodes))
-                    if slowest > shown:
-                        progress.update(slowest - shown)
-                        shown = slowest
-        stats.returns = returns[:, :episodes].double()
-        stats.lengths = lengths[:, :episodes].contiguous()
+                bar.update(finished)
+        stats.returns = returns.double()
+        stats.lengths = lengths
         stats.finished = finished
         stats.steps = steps
         return stats
 
     def _compiled_step(self):
         if self._step_fn is None:
-            # Scalar C++ loops: inductor's SIMD versions of the table's gathers and scatters ran 3.7x slower
-            # here (1000 runs, cliff walking), the step being all indexed loads.
+            # Scalar C++ loops: inductor's SIMD versions of the table's gathers and scatters ran slower
+            # here, the step being all indexed loads (docs/benchmarks.rst).
             self._step_fn = (torch.compile(self._steps, dynamic=False, fullgraph=True, options={"cpp.simdlen": 1})
                              if self._compile else self._steps)
         return self._step_fn
@@ -267,8 +266,8 @@ def _require_cpp_compiler() -> None:
 
 def _running_sum(probabilities: torch.Tensor) -> torch.Tensor:
     """``probabilities.cumsum(-1)`` as one addition per action: inductor fuses additions into the step's
-    loop, while ``cumsum`` is an ATen call that splits the kernel (one split per step: 2.4 ms instead of
-    about 1 ms for 8 steps of 1000 runs here). The sums are added in the same order, so they are equal."""
+    loop, while ``cumsum`` is an ATen call that splits the kernel once per step. The sums are added in the
+    same order, so they are equal."""
     total = probabilities[..., 0]
     columns = [total]
     for action in range(1, probabilities.shape[-1]):

@@ -41,7 +41,7 @@ from components.runtime.checks import check_finite
 from components.runtime.episodes import EpisodeCurveLog, EpisodeStats
 from components.runtime.threads import single_thread
 
-__all__ = ["OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
+__all__ = ["EpisodeBar", "OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
 
 POSTFIX_EVERY_S = 0.5
 """Seconds between two updates of a progress bar's postfix by :class:`ProgressSignal` (the first is immediate)."""
@@ -79,6 +79,24 @@ class ProgressSignal:
             shown[name] = f"{value:.4g}" if isinstance(value, float) else value
         self.bar.set_postfix(shown, refresh=False)
         return True
+
+
+class EpisodeBar:
+    """Advances a tqdm-like bar by the episodes the slowest run has finished (of ``episodes``), for
+    :func:`run_online_control` and :class:`~components.runtime.fused_control.FusedTabularControl`.
+    With ``bar=None`` it does nothing."""
+
+    def __init__(self, bar, episodes: int):
+        self.bar, self.episodes, self.shown = bar, int(episodes), 0
+
+    def update(self, finished: torch.Tensor) -> None:
+        """``finished``: ``[n_runs]`` episodes finished by each run so far."""
+        if self.bar is None:
+            return
+        slowest = int(finished.min().clamp_max(self.episodes))
+        if slowest > self.shown:
+            self.bar.update(slowest - self.shown)
+            self.shown = slowest
 
 
 def last_episode_return(stats: EpisodeStats) -> float:
@@ -214,7 +232,7 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
     td = env.reset()
     with torch.no_grad():
         policy(td)
-    shown = 0
+    bar = EpisodeBar(progress, episodes)
     signal = ProgressSignal(progress)
     while not stats.all_finished:
         if max_steps is not None and stats.steps >= max_steps:
@@ -268,9 +286,5 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
                 root = policy(root)
         td = root
 
-        if progress is not None:
-            slowest = int(stats.finished.min().clamp_max(episodes))
-            if slowest > shown:
-                progress.update(slowest - shown)
-                shown = slowest
+        bar.update(stats.finished)
     signal.show(lambda: {"return": last_episode_return(stats)}, force=True)  # the bar's last word is current
