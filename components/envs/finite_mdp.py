@@ -225,11 +225,25 @@ class FiniteMDP(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng.manual_seed(spawn_seeds(seed, 1)[0])  # not seed itself: see spawn_seeds
 
+    def reset_copies(self, mask: torch.Tensor) -> TensorDictBase:
+        """Start new episodes in the copies where ``mask`` (bool, ``batch_size`` or ``[*batch_size, 1]``) is
+        True; the others keep their state and their time in the episode.
+
+        Returns what ``env.reset(TensorDict(_reset=mask, ...))`` returns -- ``observation`` of every copy
+        (the fresh start states where reset) and the done flags, all False -- and draws the same start
+        states, without TorchRL's generic bookkeeping of a partial reset (for a batched loop that resets
+        finished copies at nearly every step, :func:`~components.runtime.online.reset_finished`).
+        """
+        return self._reset_where(torch.as_tensor(mask, dtype=torch.bool).reshape(self.batch_size))
+
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        fresh = finite_mdp_start(self._dynamics, self.batch_size, generator=self._rng)
         reset_mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size)
+        return self._reset_where(reset_mask)
+
+    def _reset_where(self, reset_mask: torch.Tensor | None) -> TensorDictBase:
+        fresh = finite_mdp_start(self._dynamics, self.batch_size, generator=self._rng)
         if reset_mask is None:
             self._state = fresh
             self._steps = torch.zeros_like(self._steps)

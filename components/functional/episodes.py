@@ -36,11 +36,13 @@ def update_episode_statistics(returns: torch.Tensor, lengths: torch.Tensor, fini
     episode_return = episode_return + reward
     episode_length = episode_length + 1
     max_episodes = returns.shape[-1]
-    recorded = done & (finished < max_episodes)
-    column = finished.clamp_max(max_episodes - 1).unsqueeze(-1)  # a run that records nothing rewrites its value
-    returns.scatter_(-1, column, torch.where(recorded, episode_return, returns.gather(-1, column).squeeze(-1)).unsqueeze(-1))
-    lengths.scatter_(-1, column, torch.where(recorded, episode_length, lengths.gather(-1, column).squeeze(-1)).unsqueeze(-1))
-    finished = finished + done.long()
-    episode_return = torch.where(done, torch.zeros_like(episode_return), episode_return)
-    episode_length = torch.where(done, torch.zeros_like(episode_length), episode_length)
+    # Every run writes column min(finished, max_episodes - 1); a run that records nothing writes back the
+    # value it read there, so there is no data-dependent indexing.
+    column = finished.clamp_max(max_episodes - 1).unsqueeze(-1)
+    recorded = (done & (finished < max_episodes)).unsqueeze(-1)
+    returns.scatter_(-1, column, torch.where(recorded, episode_return.unsqueeze(-1), returns.gather(-1, column)))
+    lengths.scatter_(-1, column, torch.where(recorded, episode_length.unsqueeze(-1), lengths.gather(-1, column)))
+    finished = finished + done
+    episode_return = torch.where(done, 0.0, episode_return)
+    episode_length = torch.where(done, 0, episode_length)
     return episode_return, episode_length, finished

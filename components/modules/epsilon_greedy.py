@@ -25,7 +25,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from components.checks import check_count
 from components.functional.sampling import sample_categorical
-from components.functional.policies import epsilon_greedy_probabilities
+from components.functional.policies import align_with_leading_dims, epsilon_greedy_probabilities_unchecked
 from components.modules.schedules import ConstantSchedule, EpsilonSchedule
 
 __all__ = ["EpsilonGreedyActor"]
@@ -37,7 +37,7 @@ class EpsilonGreedyActor(TensorDictModuleBase):
     Reads ``action_value`` ``[*batch_shape, *extra, A]`` (e.g. written by :class:`QTable`) and writes
 
     * ``action``: int64 index ``[*batch_shape, *extra]``, drawn from ``π(·|s)`` of
-      :func:`epsilon_greedy_probabilities` -- one inverse-CDF draw per batch element
+      :func:`~components.functional.epsilon_greedy_probabilities` -- one inverse-CDF draw per batch element
       (:func:`~components.functional.sampling.sample_categorical`), so ties between greedy actions are
       broken uniformly at random;
     * ``action_log_prob``: ``log π(action|s)`` ``[*batch_shape, *extra]``, the log-probability of the action
@@ -170,7 +170,11 @@ class EpsilonGreedyActor(TensorDictModuleBase):
                 epsilon = self.schedule.value_at(states)
             else:
                 epsilon = self.epsilon
-            probabilities = epsilon_greedy_probabilities(q_values, epsilon)
+            # The schedule's ε lies in [0, 1] by its contract (checked when it was built), so the kernel is
+            # called without the per-call checks of epsilon_greedy_probabilities.
+            epsilon = epsilon.to(q_values.device, q_values.dtype)
+            epsilon = align_with_leading_dims(epsilon, q_values.shape[:-1], "epsilon")
+            probabilities = epsilon_greedy_probabilities_unchecked(q_values, epsilon.unsqueeze(-1))
             action = sample_categorical(probabilities, self.generator)
         else:
             action = q_values.argmax(-1)  # documented: the first maximal index

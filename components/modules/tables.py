@@ -108,7 +108,7 @@ class _LookupTable(TensorDictModuleBase):
         """
         self._check_observation(observation)
         extra_shape = observation.shape[len(self.batch_shape):]
-        if self.sparse_grad:
+        if self.sparse_grad and torch.is_grad_enabled() and self.table.requires_grad:  # (no graph: the plain gather)
             rows = _SparseRowLookup.apply(self.table, observation.long(), len(self.batch_shape))
             return rows.reshape(*self.batch_shape, *extra_shape, -1)
         table = self.table if self._has_action_dim else self.table.unsqueeze(-1)  # [*batch_shape, S, width]

@@ -175,10 +175,16 @@ def reset_finished(env, root, done: torch.Tensor):
 
     ``root`` is the next step's root tensordict; its ``observation`` and done flags are replaced by the
     reset's for those copies. The observation goes along with the ``_reset`` mask because a stateless env
-    (the finite MDPs) reads the other copies' states from it. Returns ``root``.
+    reads the other copies' states from it. An env with a ``reset_copies(mask)`` method
+    (:meth:`FiniteMDP.reset_copies <components.envs.FiniteMDP.reset_copies>`) is reset by it, the same
+    reset without TorchRL's generic bookkeeping. Returns ``root``.
     """
-    reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
-                                 batch_size=[done.shape[0]]))
+    reset_copies = getattr(env, "reset_copies", None)
+    if reset_copies is not None:
+        reset = reset_copies(done)
+    else:
+        reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
+                                     batch_size=[done.shape[0]]))
     root.set("observation", reset.get("observation"))
     for key in ("done", "terminated", "truncated"):
         root.set(key, reset.get(key))
@@ -260,20 +266,21 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
         window.discard(due)
 
         done = next_td.get("done").reshape(n_runs)
+        any_done = bool(done.any())
         stats.update(next_td.get("reward"), done)
         actor.step()
         actor.episode_done(done)
-        if done.any():
+        if any_done:
             if on_episode_end is not None:
                 on_episode_end(stats)
             signal.show(lambda: {"return": last_episode_return(stats)})
 
         # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
         root = next_td.exclude("reward").clone()
-        if done.any():
+        if any_done:
             reset_finished(env, root, done)
         if choose_first:  # A' was chosen before the update; only runs that restarted need a new action
-            if done.any():
+            if any_done:
                 with torch.no_grad():
                     fresh = policy(root.clone())
                 for key in fresh.keys():
