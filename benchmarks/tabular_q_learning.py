@@ -63,7 +63,7 @@ def engine_q_learning(task: str, runs: int, episodes: int, alpha: float, epsilon
     Q-learning on a flat table, ``steps_per_call`` steps per call, eagerly or through ``torch.compile``.
     Compiled, a first run of the same size compiles the step (about a minute, not counted); the timed run
     starts again from the initial tables and the seed's first uniform."""
-    engine = FusedTabularControl(make_env(task), runs=runs, target="q_learning", alpha=alpha, epsilon=epsilon,
+    engine = FusedTabularControl(make_env(task), runs=runs, bootstrap="q_learning", alpha=alpha, epsilon=epsilon,
                                  seed=seed, compile=compiled)
     if compiled:
         engine.run(episodes)

@@ -139,7 +139,7 @@ def learn(config: Config, progress=None, tracker: OnlineProgress | None = None):
                                    n_steps=config.n_steps, progress=progress, max_steps=config.max_steps,
                                    on_episode_end=tracker)
         return stats, q_table, env, actor
-    engine = FusedTabularControl(make_env(config.task), runs=config.runs, target=config.target, alpha=config.alpha,
+    engine = FusedTabularControl(make_env(config.task), runs=config.runs, bootstrap=config.target, alpha=config.alpha,
                                  epsilon=config.epsilon, gamma=config.gamma, init=config.init, seed=config.seed)
     print(f"{config.target}: compiling the fused step (about a minute), then {config.runs} runs")
     stats = engine.run(config.episodes, progress=progress, max_steps=config.max_steps)

@@ -193,6 +193,30 @@ def test_partial_reset_only_touches_masked_copies():
     assert env.state.tolist() == [start, 6, start, 8]
 
 
+def test_reset_copies_is_the_partial_reset_without_torchrls_bookkeeping():
+    """reset_copies(mask) draws the same start states as env.reset with a _reset mask (a random start
+    distribution, two envs seeded alike), keeps the other copies' states and clocks, and returns False flags."""
+    P = torch.full((4, 2, 4), 0.25)
+    model = FiniteModel.from_tensors(P, torch.zeros(4, 2, 4), torch.tensor([False, False, False, True]),
+                                     torch.tensor([0.2, 0.3, 0.5, 0.0]))
+    envs = [FiniteMDP(model, [50], seed=3, max_steps=5) for _ in range(2)]
+    for env in envs:
+        env.reset()
+        env.step(TensorDict(action=torch.zeros(50, dtype=torch.long), batch_size=[50]))
+    mask = torch.arange(50) % 3 == 0
+    before = envs[0].state
+    by_torchrl = envs[0].reset(TensorDict({"_reset": mask.unsqueeze(-1), "observation": before}, batch_size=[50]))
+    fast = envs[1].reset_copies(mask)
+    assert torch.equal(fast["observation"], by_torchrl["observation"]) and torch.equal(envs[1].state, envs[0].state)
+    assert torch.equal(fast["observation"][~mask], before[~mask])
+    assert not (fast["observation"][mask] == before[mask]).all()  # fresh draws (the start distribution is random)
+    for key in ("done", "terminated", "truncated"):
+        assert fast[key].shape == (50, 1) and not fast[key].any()
+    # the kept copies keep their clocks: one more step truncates none of them yet (limit 5, 2 steps taken)
+    step = envs[1].step(TensorDict(action=torch.zeros(50, dtype=torch.long), batch_size=[50]))
+    assert not step["next", "truncated"].any()
+
+
 def test_termination_and_truncation_flags():
     env = make_env("double-bandit", 2)
     rollout = env.rollout(100, break_when_any_done=False)

@@ -21,6 +21,12 @@ from torchrl.objectives.value.functional import td0_return_estimate, td1_return_
 
 from components.functional import (
     accumulating_trace,
+    bootstrap_values,
+    epsilon_greedy_probabilities,
+    epsilon_greedy_probabilities_unchecked,
+    greedy_probabilities_unchecked,
+    softmax_probabilities,
+    softmax_probabilities_unchecked,
     discounted_returns,
     dutch_trace,
     expected_sarsa_targets,
@@ -317,6 +323,39 @@ def test_expected_values_and_greedy_probabilities_match_loop():
         expected_values(q_values, probabilities), torch.tensor(expected, dtype=torch.float64).reshape(2, 5)
     )
     assert (greedy_probabilities(q_values) == 0.5).any(), "the data should contain ties"
+
+
+def test_softmax_probabilities_match_the_plain_definition_and_line_up_per_run_temperatures():
+    q_values = torch.tensor([[[1.0, 2.0, 0.0], [0.0, 0.0, 0.0]], [[3.0, -1.0, 2.0], [5.0, 5.0, 4.0]]])  # [2, 2, 3]
+    temperature = torch.tensor([0.5, 2.0])  # one τ per run (the leading dim)
+    expected = [[[math.exp(q / tau) for q in row] for row in run] for run, tau in zip(q_values.tolist(), [0.5, 2.0])]
+    expected = torch.tensor([[[e / sum(row) for e in row] for row in run] for run in expected])
+    torch.testing.assert_close(softmax_probabilities(q_values, temperature), expected)
+    torch.testing.assert_close(softmax_probabilities(q_values[0], 0.5), expected[0])
+    assert torch.equal(softmax_probabilities(q_values, 1.0), softmax_probabilities_unchecked(q_values, 1.0))
+    # a large τ approaches the uniform policy, a small one the greedy one
+    torch.testing.assert_close(softmax_probabilities(q_values, 1e6), torch.full_like(q_values, 1 / 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(softmax_probabilities(q_values[:1, :1], 1e-3), torch.tensor([[[0.0, 1.0, 0.0]]]))
+    for bad in (0.0, -1.0, float("nan"), float("inf"), torch.tensor([1.0, 0.0])):
+        with pytest.raises(ValueError, match="temperature"):
+            softmax_probabilities(q_values, bad)
+    with pytest.raises(ValueError, match="temperature.*line up"):
+        softmax_probabilities(q_values, torch.ones(3))
+
+
+def test_the_kernels_compute_what_the_checked_functions_compute():
+    """The unchecked kernels are the checked functions' math: same numbers on valid input, no checks."""
+    generator = torch.Generator().manual_seed(5)
+    q_values = torch.randint(0, 3, (4, 6, N_ACTIONS), generator=generator).float()
+    epsilon = torch.tensor([0.0, 0.1, 0.5, 1.0])
+    assert torch.equal(epsilon_greedy_probabilities(q_values, epsilon),
+                       epsilon_greedy_probabilities_unchecked(q_values, epsilon[:, None, None]))
+    assert torch.equal(greedy_probabilities(q_values), greedy_probabilities_unchecked(q_values))
+    assert torch.equal(greedy_probabilities(q_values), epsilon_greedy_probabilities(q_values, 0.0))
+    # the bootstrap rule: zero where terminated, even over a NaN; the value where only truncated
+    next_values = torch.tensor([1.5, float("nan"), -2.0])
+    terminated = torch.tensor([False, True, False])
+    assert bootstrap_values(next_values, terminated).tolist() == [1.5, 0.0, -2.0]
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -130,7 +130,7 @@ def test_the_engine_makes_exactly_the_lectures_updates(target, task):
     transitions, rewards and starts, and a time limit that truncates without cutting the bootstrap)."""
     env = make_env("cliff-walking") if task == "cliff-walking" else stochastic_mdp()
     runs, episodes, alpha, epsilon, seed, steps_per_call = 5, 12 if task == "cliff-walking" else 40, 0.5, 0.2, 7, 3
-    engine = FusedTabularControl(env, runs=runs, target=target, alpha=alpha, epsilon=epsilon, seed=seed,
+    engine = FusedTabularControl(env, runs=runs, bootstrap=target, alpha=alpha, epsilon=epsilon, seed=seed,
                                  compile=False, steps_per_call=steps_per_call)
     stats = engine.run(episodes)
     q, returns, lengths, steps = plain_td_control(env, runs, target, alpha, epsilon, episodes, seed, steps_per_call)
@@ -148,7 +148,7 @@ def test_compiled_and_eager_engines_agree_exactly(target):
     """The compiled step (one C++ loop nest) makes the same choices and the same updates as the eager one."""
     results = []
     for compiled in (False, True):
-        engine = FusedTabularControl(stochastic_mdp(), runs=16, target=target, alpha=0.3, epsilon=0.1, seed=2,
+        engine = FusedTabularControl(stochastic_mdp(), runs=16, bootstrap=target, alpha=0.3, epsilon=0.1, seed=2,
                                      compile=compiled, steps_per_call=2)
         stats = engine.run(25)
         results.append((engine.q_values.clone(), stats))
@@ -211,7 +211,7 @@ def test_the_composed_loop_and_the_engine_fed_the_same_uniforms_make_the_same_ep
     optimizer = torch.optim.SGD(q_table.parameters(), lr=alpha)
     composed = run_online_control(env, q_table, actor, loss, optimizer, episodes=episodes)
 
-    engine = FusedTabularControl(make_env("cliff-walking"), runs=runs, target=target, alpha=alpha, epsilon=epsilon,
+    engine = FusedTabularControl(make_env("cliff-walking"), runs=runs, bootstrap=target, alpha=alpha, epsilon=epsilon,
                                  compile=False, steps_per_call=steps_per_call,
                                  uniforms=engine_uniform_source(actor.draws, target, steps_per_call))
     fused = engine.run(episodes)
@@ -235,7 +235,7 @@ def test_runs_are_independent_and_the_seed_reproduces_them():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(target="watkins"), "target must be one of sarsa, expected_sarsa, q_learning"),
+    (dict(bootstrap="watkins"), "bootstrap must be one of sarsa, expected_sarsa, q_learning"),
     (dict(alpha=0.0), r"alpha must lie in \(0, 1\]"),
     (dict(alpha="fast"), r"alpha must be a number in \[0, 1\]"),
     (dict(epsilon=1.5), r"epsilon must lie in \[0, 1\]"),
@@ -277,7 +277,7 @@ def test_cliff_walking_with_the_compiled_engine_reproduces_example_6_6():
     of the difference. 100 runs: the engine's point is many runs at once."""
     results = {}
     for target in TARGETS:
-        engine = FusedTabularControl(make_env("cliff-walking"), runs=100, target=target, alpha=0.5, epsilon=0.1, seed=11)
+        engine = FusedTabularControl(make_env("cliff-walking"), runs=100, bootstrap=target, alpha=0.5, epsilon=0.1, seed=11)
         last = engine.run(300).returns[:, -100:].mean(1)
         results[target] = (last.mean().item(), last.std().item(), last.std().item() / len(last) ** 0.5)
     (sarsa, sarsa_sigma, sarsa_se), (expected, _, expected_se), (q, q_sigma, q_se) = (results[t] for t in TARGETS)

@@ -63,7 +63,7 @@ class FusedTabularControl:
             the copies); its ``P``, ``R``, terminal states, start distribution, ``gamma`` and ``max_steps``
             define the problem.
         runs: independent runs, stepped as one batch.
-        target: ``"sarsa"``, ``"expected_sarsa"`` or ``"q_learning"``.
+        bootstrap: the value of ``S'`` the target uses: ``"sarsa"``, ``"expected_sarsa"`` or ``"q_learning"``.
         alpha: step size α in (0, 1].
         epsilon: exploration rate ε in [0, 1] of the ε-greedy behaviour policy (constant).
         gamma: discount; default the env's.
@@ -83,27 +83,27 @@ class FusedTabularControl:
 
     Example:
         >>> from components.envs import make_env
-        >>> engine = FusedTabularControl(make_env("cliff-walking"), runs=100, target="q_learning",
+        >>> engine = FusedTabularControl(make_env("cliff-walking"), runs=100, bootstrap="q_learning",
         ...                              alpha=0.5, epsilon=0.1, compile=False)
         >>> stats = engine.run(episodes=20)
         >>> stats.returns.shape, engine.q_values.shape
         (torch.Size([100, 20]), torch.Size([100, 48, 4]))
     """
 
-    def __init__(self, env: FiniteMDP, *, runs: int, target: str = "q_learning", alpha: float = 0.5,
+    def __init__(self, env: FiniteMDP, *, runs: int, bootstrap: str = "q_learning", alpha: float = 0.5,
                  epsilon: float = 0.1, gamma: float | None = None, init: float = 0.0, seed: int = 0,
                  compile: bool = True, steps_per_call: int = 16, uniforms=None):
         if not isinstance(env, FiniteMDP):
             raise TypeError(f"env must be a FiniteMDP (a tabular task), got {type(env).__name__}; "
                             "use run_online_control for other environments")
-        if target not in TD_CONTROL_TARGETS:
-            raise ValueError(f"target must be one of {', '.join(TD_CONTROL_TARGETS)}, got {target!r}")
+        if bootstrap not in TD_CONTROL_TARGETS:
+            raise ValueError(f"bootstrap must be one of {', '.join(TD_CONTROL_TARGETS)}, got {bootstrap!r}")
         alpha = check_unit_interval(alpha, "alpha")
         if alpha == 0.0:
             raise ValueError("alpha must lie in (0, 1], got 0.0")
         if uniforms is not None and not callable(uniforms):
             raise TypeError(f"uniforms must be a function of the shape or None, got {type(uniforms).__name__}")
-        self.target, self.alpha, self.epsilon = target, alpha, check_unit_interval(epsilon, "epsilon")
+        self.bootstrap, self.alpha, self.epsilon = bootstrap, alpha, check_unit_interval(epsilon, "epsilon")
         self.gamma = env.gamma if gamma is None else check_unit_interval(gamma, "gamma")
         self.runs = check_count(runs, "runs")
         self.steps_per_call = check_count(steps_per_call, "steps_per_call")
@@ -112,7 +112,7 @@ class FusedTabularControl:
 
         # Uniform channels: one uniform per run, step and random choice the step makes.
         random_start = self.dynamics.fixed_start is None
-        channels = ["behaviour"] + ["next_action"] * (target == "sarsa")
+        channels = ["behaviour"] + ["next_action"] * (bootstrap == "sarsa")
         channels += ["transition"] * (self.dynamics.next_states is None) + ["start"] * random_start
         self.channels = tuple(channels)
         self._channel = {name: i for i, name in enumerate(channels)}
@@ -163,7 +163,7 @@ class FusedTabularControl:
             learning = finished < episodes
             values, first = self._rows(table, state)
             behaviour = self._draw_action(values, u[self._channel["behaviour"]])
-            action = behaviour if self.target != "sarsa" else torch.where(fresh, behaviour, action)
+            action = behaviour if self.bootstrap != "sarsa" else torch.where(fresh, behaviour, action)
 
             transition = u[self._channel["transition"]] if "transition" in self._channel else None
             next_state, reward, terminated, truncated, _ = finite_mdp_step(self.dynamics, state, action, clock,
@@ -171,10 +171,10 @@ class FusedTabularControl:
             done = terminated | truncated
 
             next_values, _ = self._rows(table, next_state)
-            if self.target == "sarsa":  # A' from S' before the update, as the book's box
+            if self.bootstrap == "sarsa":  # A' from S' before the update, as the book's box
                 next_action = self._draw_action(next_values, u[self._channel["next_action"]])
                 bootstrap = next_values.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
-            elif self.target == "expected_sarsa":
+            elif self.bootstrap == "expected_sarsa":
                 bootstrap = (epsilon_greedy_probabilities_unchecked(next_values, self.epsilon) * next_values).sum(-1)
             else:
                 bootstrap = next_values.amax(-1)
@@ -193,7 +193,7 @@ class FusedTabularControl:
             start = finite_mdp_start(self.dynamics, (self.runs,),
                                      uniform=u[self._channel["start"]] if "start" in self._channel else None)
             state = torch.where(done, start, next_state)
-            if self.target == "sarsa":
+            if self.bootstrap == "sarsa":
                 action = next_action
             fresh = done
         return state, action, fresh, clock, episode_return, finished, active_steps

@@ -163,15 +163,16 @@ plt.show()
 # thousands of seeds. :class:`~components.runtime.fused_control.FusedTabularControl` runs the same one-step
 # SARSA, Expected SARSA or Q-learning on a finite MDP with the whole step on bare tensors (a flat table
 # read and written by index, the model's transitions looked up) and, by default, fuses 16 steps into one
-# C++ loop nest with ``torch.compile``. It reuses the kit's ε-greedy formula, its inverse-CDF draw and the
-# one bootstrap rule of the TD targets, and ``tests/test_fused_control.py`` checks it against the
-# lecture's boxes fed the same random numbers. Compiling takes about a minute; after that it runs about
+# C++ loop nest with ``torch.compile``. It calls the same kernels of :mod:`components.functional` as the
+# loop above (the finite-MDP step, the ε-greedy probabilities, the inverse-CDF draw, the bootstrap rule,
+# the episode bookkeeping), and ``tests/test_fused_control.py`` checks that, fed the random numbers the
+# loop above drew, it makes the same episodes and tables. Compiling takes about a minute; after that it runs about
 # ten times faster than the plain-Python lecture loop (:doc:`/benchmarks`). Here it runs eagerly
 # (``compile=False``, the same code without the compilation), 1000 runs of Q-learning on cliff walking:
 
 from components.runtime.fused_control import FusedTabularControl
 
-engine = FusedTabularControl(make_env("cliff-walking"), runs=1000, target="q_learning", alpha=0.5, epsilon=0.1,
+engine = FusedTabularControl(make_env("cliff-walking"), runs=1000, bootstrap="q_learning", alpha=0.5, epsilon=0.1,
                              compile=False)
 stats = engine.run(episodes=200)
 last = stats.returns[:, -100:].mean(1)
