@@ -3,9 +3,10 @@
 Learning curves average "sum of rewards during episode" over independent runs, episode by episode
 (Sutton & Barto, 2nd ed., Figure 6.4). With the runs as a batch dimension every run finishes its
 episodes at its own time, so run ``i``'s ``k``-th episode is recorded in column ``k`` of a
-``[n_runs, max_episodes]`` table. :func:`update_episode_statistics` adds one step of every run; it has no
-data-dependent branch (a run that records nothing writes its old value back), so ``torch.compile``
-traces it. :class:`~components.runtime.episodes.EpisodeStats` (the composed loop) and
+``[n_runs, max_episodes]`` table. :func:`update_episode_statistics` adds one step of every run. It has no
+data-dependent branch or indexing, so ``torch.compile`` traces it: every run writes at every step, those
+that record nothing into a spare last column of the tables (a write without a read, which stays in
+cache). :class:`~components.runtime.episodes.EpisodeStats` (the composed loop) and
 :class:`~components.runtime.fused_control.FusedTabularControl` (the compiled engine) both call it.
 """
 
@@ -23,8 +24,9 @@ def update_episode_statistics(returns: torch.Tensor, lengths: torch.Tensor, fini
     column ``finished`` (if it is below ``max_episodes``), count it and restart ``G`` and ``L`` at 0.
 
     Args:
-        returns: ``[n_runs, max_episodes]`` returns of the finished episodes, updated in place.
-        lengths: ``[n_runs, max_episodes]`` their lengths, updated in place.
+        returns: ``[n_runs, max_episodes + 1]`` returns of the finished episodes, updated in place; the last
+            column is scratch (the runs that record nothing write there).
+        lengths: ``[n_runs, max_episodes + 1]`` their lengths, the same layout.
         finished: int64 ``[n_runs]``, episodes finished so far.
         episode_return: ``[n_runs]`` undiscounted return of the current episodes so far (``returns``' dtype).
         episode_length: int64 ``[n_runs]``, steps of the current episodes so far.
@@ -35,13 +37,10 @@ def update_episode_statistics(returns: torch.Tensor, lengths: torch.Tensor, fini
     """
     episode_return = episode_return + reward
     episode_length = episode_length + 1
-    max_episodes = returns.shape[-1]
-    # Every run writes column min(finished, max_episodes - 1); a run that records nothing writes back the
-    # value it read there, so there is no data-dependent indexing.
-    column = finished.clamp_max(max_episodes - 1).unsqueeze(-1)
-    recorded = (done & (finished < max_episodes)).unsqueeze(-1)
-    returns.scatter_(-1, column, torch.where(recorded, episode_return.unsqueeze(-1), returns.gather(-1, column)))
-    lengths.scatter_(-1, column, torch.where(recorded, episode_length.unsqueeze(-1), lengths.gather(-1, column)))
+    max_episodes = returns.shape[-1] - 1
+    column = torch.where(done & (finished < max_episodes), finished, max_episodes).unsqueeze(-1)
+    returns.scatter_(-1, column, episode_return.unsqueeze(-1))
+    lengths.scatter_(-1, column, episode_length.unsqueeze(-1))
     finished = finished + done
     episode_return = torch.where(done, 0.0, episode_return)
     episode_length = torch.where(done, 0, episode_length)

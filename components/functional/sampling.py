@@ -5,9 +5,10 @@ probability exceeds it: ``index = #{j : cdf_j <= u}``. Because ``u < cdf[-1]`` t
 index of positive probability even when round-off leaves the total a hair below 1: a zero-probability
 entry is never drawn.
 
-Used by :class:`~components.envs.FiniteMDP` for its transitions and start states, and by
+Used by the finite-MDP step for transitions and start states (:mod:`~components.functional.dynamics`), by
 :class:`~components.modules.EpsilonGreedyActor` for its actions (:func:`sample_categorical`), and by
-:class:`~components.runtime.fused_control.FusedTabularControl` with uniforms it drew beforehand. Rows up to
+:class:`~components.runtime.fused_control.FusedTabularControl` with uniforms it drew beforehand: no
+data-dependent branch, so ``torch.compile`` traces it. Rows up to
 16 entries are counted with one broadcast comparison, longer ones binary-searched
 (``torch.searchsorted``); both give the same index.
 

@@ -39,12 +39,29 @@ class EpisodeStats:
             raise ValueError(f"n_runs and max_episodes must be >= 1, got {n_runs} and {max_episodes}")
         self.n_runs = int(n_runs)
         self.max_episodes = int(max_episodes)
-        self.returns = torch.full((self.n_runs, self.max_episodes), float("nan"), dtype=torch.float64)
-        self.lengths = torch.zeros(self.n_runs, self.max_episodes, dtype=torch.long)
+        # One spare last column each, where update_episode_statistics writes the runs that record nothing.
+        self._returns = torch.full((self.n_runs, self.max_episodes + 1), float("nan"), dtype=torch.float64)
+        self._lengths = torch.zeros(self.n_runs, self.max_episodes + 1, dtype=torch.long)
         self.finished = torch.zeros(self.n_runs, dtype=torch.long)
         self.steps = 0
         self._current_return = torch.zeros(self.n_runs, dtype=torch.float64)
         self._current_length = torch.zeros(self.n_runs, dtype=torch.long)
+
+    @property
+    def returns(self) -> torch.Tensor:
+        return self._returns[:, : self.max_episodes]
+
+    @returns.setter
+    def returns(self, value: torch.Tensor) -> None:
+        self._returns = _with_spare_column(torch.as_tensor(value, dtype=torch.float64), float("nan"))
+
+    @property
+    def lengths(self) -> torch.Tensor:
+        return self._lengths[:, : self.max_episodes]
+
+    @lengths.setter
+    def lengths(self, value: torch.Tensor) -> None:
+        self._lengths = _with_spare_column(torch.as_tensor(value, dtype=torch.long), 0)
 
     def update(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
         """Add one step of every run; returns the ``[n_runs]`` mask of runs whose episode just ended.
@@ -57,7 +74,7 @@ class EpisodeStats:
         done = done.reshape(self.n_runs).bool()
         self.steps += 1
         self._current_return, self._current_length, self.finished = update_episode_statistics(
-            self.returns, self.lengths, self.finished, self._current_return, self._current_length, reward, done)
+            self._returns, self._lengths, self.finished, self._current_return, self._current_length, reward, done)
         return done
 
     @property
@@ -75,13 +92,18 @@ class EpisodeStats:
         return self.returns[:, :k]
 
     def state_dict(self) -> dict:
-        return {"returns": self.returns, "lengths": self.lengths, "finished": self.finished, "steps": self.steps,
+        return {"returns": self.returns.contiguous(), "lengths": self.lengths.contiguous(), "finished": self.finished, "steps": self.steps,
                 "current_return": self._current_return, "current_length": self._current_length}
 
     def load_state_dict(self, state: dict) -> None:
         self.returns, self.lengths, self.finished = state["returns"], state["lengths"], state["finished"]
         self.steps = state["steps"]
         self._current_return, self._current_length = state["current_return"], state["current_length"]
+
+
+def _with_spare_column(table: torch.Tensor, fill) -> torch.Tensor:
+    """``table`` ``[n_runs, K]`` with one more column filled with ``fill`` (the scratch column of the kernel)."""
+    return torch.cat([table, table.new_full((table.shape[0], 1), fill)], dim=1)
 
 
 class EpisodeCurveLog:

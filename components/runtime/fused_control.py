@@ -156,7 +156,7 @@ class FusedTabularControl:
         ``fresh`` marks runs whose action must be drawn at ``state`` (always, except for SARSA, whose
         ``A'`` was drawn at the previous step); ``clock`` counts the steps of the current episode.
         """
-        episodes = returns.shape[-1]
+        episodes = returns.shape[-1] - 1  # the tables' last column is the kernel's scratch
         active_steps = torch.zeros((), dtype=torch.long)
         for k in range(self.steps_per_call):
             u = uniforms[k]
@@ -214,8 +214,8 @@ class FusedTabularControl:
         if max_steps is not None:
             max_steps = check_count(max_steps, "max_steps")
         stats = EpisodeStats(self.runs, episodes)
-        returns = torch.full((self.runs, episodes), float("nan"))
-        lengths = torch.zeros(self.runs, episodes, dtype=torch.long)
+        returns = torch.full((self.runs, episodes + 1), float("nan"))  # the last column: scratch of the kernel
+        lengths = torch.zeros(self.runs, episodes + 1, dtype=torch.long)
         first = self._uniforms((self.runs,)) if "start" in self._channel else None
         state = finite_mdp_start(self.dynamics, (self.runs,), uniform=first)
         action = torch.zeros(self.runs, dtype=torch.long)
@@ -233,8 +233,8 @@ class FusedTabularControl:
                     self._table, uniforms, state, action, fresh, clock, episode_return, finished, returns, lengths)
                 steps += int(active_steps)
                 bar.update(finished)
-        stats.returns = returns.double()
-        stats.lengths = lengths
+        stats.returns = returns[:, :episodes].double()
+        stats.lengths = lengths[:, :episodes]
         stats.finished = finished
         stats.steps = steps
         return stats
