@@ -41,7 +41,7 @@ from components.checks import check_finite
 from components.loops.episodes import EpisodeCurveLog, EpisodeStats
 from components.loops.threads import single_thread
 
-__all__ = ["OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
+__all__ = ["EpisodeBar", "OnlineProgress", "ProgressSignal", "last_episode_return", "run_online_control", "reset_finished"]
 
 POSTFIX_EVERY_S = 0.5
 """Seconds between two updates of a progress bar's postfix by :class:`ProgressSignal` (the first is immediate)."""
@@ -79,6 +79,24 @@ class ProgressSignal:
             shown[name] = f"{value:.4g}" if isinstance(value, float) else value
         self.bar.set_postfix(shown, refresh=False)
         return True
+
+
+class EpisodeBar:
+    """Advances a tqdm-like bar by the episodes the slowest run has finished (of ``episodes``), for
+    :func:`run_online_control` and :class:`~components.loops.fused_control.FusedTabularControl`.
+    With ``bar=None`` it does nothing."""
+
+    def __init__(self, bar, episodes: int):
+        self.bar, self.episodes, self.shown = bar, int(episodes), 0
+
+    def update(self, finished: torch.Tensor) -> None:
+        """``finished``: ``[n_runs]`` episodes finished by each run so far."""
+        if self.bar is None:
+            return
+        slowest = int(finished.min().clamp_max(self.episodes))
+        if slowest > self.shown:
+            self.bar.update(slowest - self.shown)
+            self.shown = slowest
 
 
 def last_episode_return(stats: EpisodeStats) -> float:
@@ -157,10 +175,16 @@ def reset_finished(env, root, done: torch.Tensor):
 
     ``root`` is the next step's root tensordict; its ``observation`` and done flags are replaced by the
     reset's for those copies. The observation goes along with the ``_reset`` mask because a stateless env
-    (the finite MDPs) reads the other copies' states from it. Returns ``root``.
+    reads the other copies' states from it. An env with a ``reset_copies(mask)`` method
+    (:meth:`FiniteMDP.reset_copies <components.envs.FiniteMDP.reset_copies>`) is reset by it, the same
+    reset without TorchRL's generic bookkeeping. Returns ``root``.
     """
-    reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
-                                 batch_size=[done.shape[0]]))
+    reset_copies = getattr(env, "reset_copies", None)
+    if reset_copies is not None:
+        reset = reset_copies(done)
+    else:
+        reset = env.reset(TensorDict({"_reset": done.unsqueeze(-1), "observation": root.get("observation")},
+                                     batch_size=[done.shape[0]]))
     root.set("observation", reset.get("observation"))
     for key in ("done", "terminated", "truncated"):
         root.set(key, reset.get(key))
@@ -214,7 +238,7 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
     td = env.reset()
     with torch.no_grad():
         policy(td)
-    shown = 0
+    bar = EpisodeBar(progress, episodes)
     signal = ProgressSignal(progress)
     while not stats.all_finished:
         if max_steps is not None and stats.steps >= max_steps:
@@ -242,20 +266,21 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
         window.discard(due)
 
         done = next_td.get("done").reshape(n_runs)
+        any_done = bool(done.any())
         stats.update(next_td.get("reward"), done)
         actor.step()
         actor.episode_done(done)
-        if done.any():
+        if any_done:
             if on_episode_end is not None:
                 on_episode_end(stats)
             signal.show(lambda: {"return": last_episode_return(stats)})
 
         # S ← S', A ← A' (chosen now for Q-learning and Expected SARSA); reset finished runs.
         root = next_td.exclude("reward").clone()
-        if done.any():
+        if any_done:
             reset_finished(env, root, done)
         if choose_first:  # A' was chosen before the update; only runs that restarted need a new action
-            if done.any():
+            if any_done:
                 with torch.no_grad():
                     fresh = policy(root.clone())
                 for key in fresh.keys():
@@ -268,9 +293,5 @@ def _loop(env, policy, actor, loss_module, optimizer, stats, window, episodes, c
                 root = policy(root)
         td = root
 
-        if progress is not None:
-            slowest = int(stats.finished.min().clamp_max(episodes))
-            if slowest > shown:
-                progress.update(slowest - shown)
-                shown = slowest
+        bar.update(stats.finished)
     signal.show(lambda: {"return": last_episode_return(stats)}, force=True)  # the bar's last word is current

@@ -88,7 +88,7 @@ def train_tabular_control(agent: TabularControl, episodes: int, *, n_steps: int 
                                    on_episode_end=tracker)
         q_table = agent.q_table
     else:
-        print(f"{fused.target}: compiling the fused step (about a minute), then {fused.runs} runs")
+        print(f"{fused.bootstrap}: compiling the fused step (about a minute), then {fused.runs} runs")
         stats = fused.run(episodes, progress=progress, max_steps=max_steps)
         q_table = QTable(agent.env.n_states, agent.env.n_actions, batch_shape=[fused.runs], init=fused.q_values)
     if tracker is not None:
@@ -100,5 +100,5 @@ def train_tabular_control(agent: TabularControl, episodes: int, *, n_steps: int 
 def build_fused_control(task: str, runs: int, *, seed: int = 0, bootstrap: str = "sarsa", alpha: float = 0.5,
                  epsilon: float = 0.1, init: float = 0.0, gamma: float | None = None) -> FusedTabularControl:
     """The compiled engine with the settings of :func:`build_tabular_control` (finite MDPs, one-step)."""
-    return FusedTabularControl(make_env(task), runs=runs, target=bootstrap, alpha=alpha, epsilon=epsilon, gamma=gamma,
+    return FusedTabularControl(make_env(task), runs=runs, bootstrap=bootstrap, alpha=alpha, epsilon=epsilon, gamma=gamma,
                                init=init, seed=seed)

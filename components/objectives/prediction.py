@@ -49,7 +49,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import AUTO_LOSS_MASK_KEYS, LossModule
 
-from components.checks import check_all_in_interval, check_count, check_discount, check_unit_interval
+from components.checks import check_count, check_discount, check_tensor_in_range, check_unit_interval
 from components.functional import discounted_returns, lambda_returns, n_step_returns, td_targets
 from components.objectives.mc_control import first_visit_mask, sample_average_weights
 
@@ -77,7 +77,7 @@ class _PredictionLoss(LossModule):
         if step_size is None:
             self.step_size = None
         else:
-            step_size = check_all_in_interval(torch.as_tensor(step_size, dtype=torch.get_default_dtype()),
+            step_size = check_tensor_in_range(torch.as_tensor(step_size, dtype=torch.get_default_dtype()),
                                               "step_size", 0.0, math.inf)
             self.register_buffer("step_size", step_size)
 
@@ -417,7 +417,7 @@ class TDPredictionLoss(_PredictionLoss):
         if lmbda is None or not isinstance(lmbda, torch.Tensor):
             self.lmbda = None if lmbda is None else check_unit_interval(lmbda, "lmbda")
         else:
-            check_all_in_interval(lmbda, "lmbda", 0.0, 1.0)
+            check_tensor_in_range(lmbda, "lmbda", 0.0, 1.0)
             self.register_buffer("lmbda", lmbda.to(torch.get_default_dtype()))
 
     @property
