@@ -11,7 +11,9 @@ and reads top to bottom as ``Config`` -> ``build`` (the parts: env, network, act
 updater) -> ``train`` (run them for the budget) -> ``report`` (curves, figures, the summary numbers) ->
 ``main`` (parse the flags, open the run folder, call the three). A recipe never imports another: what
 several share is a component (``components.io.TDControlConfig``, ``components.loops.build_tabular_control``,
-``components.io.reporting.report_control``, ...); ``tests/test_layers.py`` checks it.
+``components.io.reporting.report_control``, ...); ``tests/test_layers.py`` checks it. Where recipes are one
+algorithm with other defaults (``sarsa``, ``expected_sarsa``, ``nstep_sarsa``, ``q_learning``), the steps
+are written once, in :mod:`components.io.td_control`, and each recipe is its ``Config`` and ``main``.
 
 Modules whose names start with ``_`` are helpers, not recipes.
 

@@ -139,7 +139,7 @@ def _fail(*args, **kwargs):
 
 
 @pytest.mark.parametrize("recipe, module, flags, episodes", [
-    ("sarsa", "recipes.sarsa", ["--episodes", "6", "--runs", "2"], 12),
+    ("sarsa", "components.io.td_control", ["--episodes", "6", "--runs", "2"], 12),  # its report step
     ("sarsa_lambda", "recipes.sarsa_lambda", ["--episodes", "6", "--runs", "2"], 12),
     ("mc_control", "recipes.mc_control", ["--episodes", "200", "--runs", "2", "--envs-per-run", "50",
                                           "--evaluations", "4"], 400),

@@ -28,6 +28,8 @@ Modules:
 * :mod:`.video` -- :func:`record_episode` (``--video``).
 * :mod:`.reporting` -- what the tabular recipes print and draw about a learned solution, and the tabular
   control recipes' report (:func:`~.reporting.report_control`, :func:`~.reporting.compare_bootstraps`).
+* :mod:`.td_control` -- the steps (build -> train -> report) of the sarsa, expected_sarsa, nstep_sarsa and
+  q_learning recipes, written once: :func:`~.td_control.run_td_control`.
 * :mod:`.checkpoint` -- :func:`save_training` / :func:`load_training` (``--resume``).
 """
 
