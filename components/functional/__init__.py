@@ -67,15 +67,10 @@ unchecked *kernel* with no data-dependent Python branch, no ``.item()`` and no r
 **Loops.** Nothing loops over batch elements. λ-returns and Monte-Carlo returns loop backwards over
 ``T``; n-step returns loop over ``n``; one-step targets and traces are single tensor expressions.
 
-Why not TorchRL's ``torchrl.objectives.value.functional``
-----------------------------------------------------------
-
-Its ``td0_return_estimate``, ``td1_return_estimate`` and ``td_lambda_return_estimate`` compute the same
-numbers as :func:`td_targets`, :func:`discounted_returns` (with ``next_values``) and
-:func:`lambda_returns` (the tests check this), but it zeroes terminal bootstraps by multiplying with
-``1 - terminated``, so a NaN or inf stored for a terminal next state turns the targets of the whole
-episode into NaN; it wants time at dim -2 with a trailing feature dim; and it has no n-step return,
-no SARSA / Expected SARSA / Q-learning targets and no eligibility traces.
+Why not TorchRL's ``torchrl.objectives.value.functional``: it computes the same TD(0), TD(1) and TD(λ)
+numbers (the tests check this) but multiplies terminal bootstraps by ``1 − terminated`` (a NaN stored for
+a terminal state poisons the episode) and has no n-step return, no control targets and no traces
+(:doc:`/design`, "Where the kit does not use TorchRL's part").
 """
 
 from components.functional.features import (
