@@ -12,8 +12,8 @@ batched run; the plots show their mean and standard error::
     python -m recipes sarsa --task windy-gridworld --episodes 170 --runs 10
 
 `--engine fused` runs the same one-step algorithm on a finite MDP through the compiled engine
-(:class:`~components.loops.fused_control.FusedTabularControl`): a minute to compile, then about 10x a
-plain-Python loop, for experiments with thousands of runs::
+(:class:`~components.loops.fused_control.FusedTabularControl`): it compiles first, then runs many times faster
+than a plain-Python loop (docs/benchmarks.rst), for experiments with thousands of runs::
 
     python -m recipes q_learning --engine fused --runs 10000 --episodes 500 --no-compare
 """

@@ -13,8 +13,8 @@ data-dependent branch, so ``torch.compile`` traces it. Rows up to
 (``torch.searchsorted``); both give the same index.
 
 Why not ``torch.multinomial``: for the many short rows of batched tabular agents (``[n_runs, A]``) it
-draws through ``exponential_`` and costs 4x (1000 rows of 4) to 7x (10 000 rows) a uniform draw and a
-comparison; both give a sample of the same distribution.
+draws through ``exponential_``, several times the cost of a uniform draw and a comparison
+(:doc:`/benchmarks`); both give a sample of the same distribution.
 
 :func:`spawn_seeds` gives a component the seed of its own random stream. Two ``torch.Generator`` objects
 seeded with the same integer produce the same stream, so an environment seeded with ``seed`` and an actor

@@ -247,7 +247,7 @@ class TDControlConfig(TabularTaskConfig):
 
     engine: str = "composed"
     """composed: the kit's modules and losses stepped by run_online_control (any task, n-step); fused: one
-    compiled step on bare tensors (finite MDPs, one-step targets; compiling takes about a minute)."""
+    compiled step on bare tensors (finite MDPs, one-step targets; compiling first takes a while, once per shape)."""
 
     def __post_init__(self):
         from components.checks import check_finite_number, check_interval, check_unit_interval

@@ -70,7 +70,7 @@ class FusedTabularControl:
         init: initial value of every ``Q(s, a)``.
         seed: seed of the engine's generator (through :func:`~components.functional.spawn_seeds`, so it
             never draws in step with an env or actor seeded with the same number).
-        compile: fuse the step with ``torch.compile`` (about a minute to compile, once per shape); False
+        compile: fuse the step with ``torch.compile`` (compiled once per shape, which takes a while: :doc:`/benchmarks`); False
             runs the same code eagerly.
         steps_per_call: steps per (compiled) call; more unrolls a bigger kernel.
         uniforms: optional source of the random numbers, ``uniforms(shape)`` returning a float tensor of
@@ -261,7 +261,7 @@ def _require_cpp_compiler() -> None:
         raise RuntimeError(
             "compile=True needs a C++ compiler for torch.compile's CPU backend (g++, or the compiler named "
             "in torch._inductor.config.cpp.cxx) and none was found; install one (e.g. `apt install g++`) "
-            "or pass compile=False (the same results, eager, about 5x slower)") from error
+            "or pass compile=False (the same results, eager, slower)") from error
 
 
 def _running_sum(probabilities: torch.Tensor) -> torch.Tensor:
