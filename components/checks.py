@@ -47,6 +47,7 @@ __all__ = [
     "check_same_shape",
     "check_action_values",
     "check_probabilities",
+    "check_probability_rows",
     "check_tensor_in_range",
     "check_indices",
 ]
@@ -378,14 +379,21 @@ def check_action_values(q_values, per_step_shape, name: str):
 def check_probabilities(probabilities, expected_shape, name: str):
     """``probabilities`` as a floating tensor of ``expected_shape`` whose rows (the last dim) are
     non-negative, finite and sum to 1 within :data:`PROBABILITY_ATOL`."""
-    import torch
-
     probabilities = check_float_tensor(probabilities, name)
     if probabilities.shape != expected_shape:
         raise ValueError(
             f"{name} must have the shape of the action values, {tuple(expected_shape)}, "
             f"got {tuple(probabilities.shape)}"
         )
+    check_probability_rows(probabilities, name)
+    return probabilities
+
+
+def check_probability_rows(probabilities, name: str):
+    """Check that the rows (the last dim) of the floating tensor ``probabilities`` are non-negative, finite and
+    sum to 1 within :data:`PROBABILITY_ATOL`; returns their sums (e.g. to renormalise exactly)."""
+    import torch
+
     if not torch.isfinite(probabilities).all() or (probabilities < 0).any():
         raise ValueError(f"{name} has negative or non-finite probabilities")
     sums = probabilities.sum(-1)
@@ -393,10 +401,10 @@ def check_probabilities(probabilities, expected_shape, name: str):
     if off.any():
         index = off.nonzero()[0].tolist()
         raise ValueError(
-            f"{name} must sum to 1 over actions (the last dim): {name}[{', '.join(map(str, index))}, :] "
+            f"rows of {name} must sum to 1 over actions (the last dim): {name}[{', '.join(map(str, index))}, :] "
             f"sums to {sums[tuple(index)].item():.6g}"
         )
-    return probabilities
+    return sums
 
 
 def check_tensor_in_range(value, name: str, low: float, high: float, *, open_low: bool = False):

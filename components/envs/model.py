@@ -17,11 +17,9 @@ from collections.abc import Sequence
 
 import torch
 
-from components.checks import check_discount
+from components.checks import PROBABILITY_ATOL, check_discount
 
 __all__ = ["FiniteModel"]
-
-_ATOL = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +122,7 @@ class FiniteModel:
             batch_text = f" of batch element {tuple(where[:-1])}" if where[:-1] else ""
             raise ValueError(f"P has negative probabilities (first in state {where[-1]}{batch_text})")
         row_sums = P.sum(-1)
-        bad_rows = ((row_sums - 1).abs() > _ATOL) & ~terminal[..., :, None]
+        bad_rows = ((row_sums - 1).abs() > PROBABILITY_ATOL) & ~terminal[..., :, None]
         if bad_rows.any():
             idx = bad_rows.nonzero()[0].tolist()
             raise ValueError(
@@ -157,9 +155,9 @@ class FiniteModel:
         if (initial[terminal] > 0).any():
             raise ValueError("initial puts probability on a terminal state; episodes must start elsewhere")
         initial_sums = initial.sum(-1, keepdim=True)
-        bad_sums = (initial_sums - 1).abs() > _ATOL
+        bad_sums = (initial_sums - 1).abs() > PROBABILITY_ATOL
         if bad_sums.any():
-            raise ValueError(f"initial must sum to 1 (a distribution over the states, within {_ATOL:g}), "
+            raise ValueError(f"initial must sum to 1 (a distribution over the states, within {PROBABILITY_ATOL:g}), "
                              f"got a sum of {initial_sums[bad_sums][0].item():.6g}")
         initial = initial / initial_sums  # exactly 1 after the check's slack
 

@@ -29,7 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
-from components.checks import check_positive, check_tensor_in_range
+from components.checks import check_positive, check_probability_rows, check_tensor_in_range
 from components.functional.importance import log_probabilities_of_actions
 from components.functional.policies import epsilon_greedy_probabilities, greedy_probabilities
 
@@ -37,7 +37,6 @@ __all__ = ["TargetPolicy", "TARGET_POLICY_FAMILIES"]
 
 TARGET_POLICY_FAMILIES = ("greedy", "epsilon_greedy", "softmax", "table")
 """The values of ``family=``: how π(·|s) is computed (from action values, or a table of probabilities)."""
-_PROBABILITY_ATOL = 1e-5  # the slack FiniteModel, the planners and the functional layer allow on rows
 
 
 class TargetPolicy(TensorDictModuleBase):
@@ -207,14 +206,5 @@ def _check_table(table) -> torch.Tensor:
         table = table.to(torch.get_default_dtype())
     if table.ndim < 2 or table.shape[-1] == 0 or table.shape[-2] == 0:
         raise ValueError(f"table must have shape [S, A] or [*runs, S, A] with S, A >= 1, got {list(table.shape)}")
-    if not torch.isfinite(table).all() or (table < 0).any():
-        index = (~torch.isfinite(table) | (table < 0)).nonzero()[0].tolist()
-        raise ValueError(f"table has a negative or non-finite probability at [{', '.join(map(str, index))}]: "
-                         f"{table[tuple(index)].item()}")
-    sums = table.sum(-1)
-    off = (sums - 1).abs() > _PROBABILITY_ATOL
-    if off.any():
-        index = off.nonzero()[0].tolist()
-        raise ValueError(f"table rows must sum to 1 over actions (the last dim): row [{', '.join(map(str, index))}] "
-                         f"sums to {sums[tuple(index)].item():.6g}")
+    check_probability_rows(table, "table")
     return table.clone()

@@ -40,7 +40,7 @@ import torch
 from components.checks import check_count as _check_count
 from components.checks import check_non_negative as _check_non_negative
 from components.checks import check_positive as _check_positive
-from components.checks import check_discount
+from components.checks import check_discount, check_probability_rows
 from components.envs.model import FiniteModel
 
 __all__ = [
@@ -57,7 +57,6 @@ __all__ = [
     "greedy_action_mask",
 ]
 
-_PROBABILITY_ATOL = 1e-5  # same slack FiniteModel.from_tensors allows on rows of P
 
 
 @dataclasses.dataclass(frozen=True)
@@ -524,15 +523,7 @@ def _policy_probabilities(model: FiniteModel, policy, name: str) -> torch.Tensor
                 f"{name} as probabilities must have shape [*batch, {n_states}, {n_actions}], "
                 f"got {tuple(policy.shape)}"
             )
-        if not torch.isfinite(policy).all() or (policy < 0).any():
-            raise ValueError(f"{name} has negative or non-finite probabilities")
-        row_sums = policy.sum(-1)
-        if ((row_sums - 1).abs() > _PROBABILITY_ATOL).any():
-            index = ((row_sums - 1).abs() > _PROBABILITY_ATOL).nonzero()[0].tolist()
-            raise ValueError(
-                f"rows of {name} must sum to 1 over actions: {name}[{', '.join(map(str, index))}, :] "
-                f"sums to {row_sums[tuple(index)].item():.6g}"
-            )
+        row_sums = check_probability_rows(policy, name)
         probabilities = policy.to(torch.float64) / row_sums.to(torch.float64).unsqueeze(-1)
     else:
         if policy.ndim < 1 or policy.shape[-1] != n_states:
