@@ -6,7 +6,8 @@ episodes at its own time, so run ``i``'s ``k``-th episode is recorded in column 
 ``[n_runs, max_episodes]`` table. :func:`update_episode_statistics` adds one step of every run. It has no
 data-dependent branch or indexing, so ``torch.compile`` traces it: every run writes at every step, those
 that record nothing into a spare last column of the tables (a write without a read, which stays in
-cache). :class:`~components.runtime.episodes.EpisodeStats` (the composed loop) and
+cache). The writes are an index assignment, which inductor compiles into a store per run (a ``scatter_``
+into the tables, the same numbers, made it copy them whole at every step). :class:`~components.runtime.episodes.EpisodeStats` (the composed loop) and
 :class:`~components.runtime.fused_control.FusedTabularControl` (the compiled engine) both call it.
 """
 
@@ -38,9 +39,10 @@ def update_episode_statistics(returns: torch.Tensor, lengths: torch.Tensor, fini
     episode_return = episode_return + reward
     episode_length = episode_length + 1
     max_episodes = returns.shape[-1] - 1
-    column = torch.where(done & (finished < max_episodes), finished, max_episodes).unsqueeze(-1)
-    returns.scatter_(-1, column, episode_return.unsqueeze(-1))
-    lengths.scatter_(-1, column, episode_length.unsqueeze(-1))
+    column = torch.where(done & (finished < max_episodes), finished, max_episodes)
+    run = torch.arange(returns.shape[0], device=returns.device)
+    returns[run, column] = episode_return
+    lengths[run, column] = episode_length
     finished = finished + done
     episode_return = torch.where(done, 0.0, episode_return)
     episode_length = torch.where(done, 0, episode_length)
