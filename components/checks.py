@@ -50,6 +50,7 @@ __all__ = [
     "check_probability_rows",
     "check_tensor_in_range",
     "check_indices",
+    "check_lambda",
 ]
 
 SEED_MAX = 2**63 - 1
@@ -428,6 +429,27 @@ def check_tensor_in_range(value, name: str, low: float, high: float, *, open_low
                  "[" + ", ".join(f"{v:g}" for v in distinct[:5]) + (", ...]" if len(distinct) > 5 else "]"))
         raise ValueError(f"{name} must lie in {interval}, got {shown}")
     return tensor
+
+
+def check_lambda(lmbda, rewards):
+    """λ of a λ-return as a float in [0, 1], or as a tensor of the shape of ``rewards`` ``[*B, T]`` (one λ
+    per step), then in ``rewards``' device and dtype."""
+    import torch
+
+    if isinstance(lmbda, torch.Tensor) and lmbda.ndim > 0:
+        lmbda = check_float_tensor(lmbda, "lmbda")
+        if lmbda.shape != rewards.shape:
+            raise ValueError(
+                f"lmbda as a tensor must have the shape of rewards, {tuple(rewards.shape)} ([*B, T], one λ "
+                f"per step), got {tuple(lmbda.shape)}"
+            )
+        if not ((lmbda >= 0) & (lmbda <= 1)).all():  # also rejects NaN
+            raise ValueError(
+                f"lmbda must lie in [0, 1] at every step, got values from {lmbda.min().item()} to "
+                f"{lmbda.max().item()}"
+            )
+        return lmbda.to(device=rewards.device, dtype=rewards.dtype)
+    return check_unit_interval(lmbda, "lmbda")
 
 
 def check_indices(x, n: int, name: str, what: str = "indices", hint: str = ""):

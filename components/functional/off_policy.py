@@ -56,7 +56,8 @@ from __future__ import annotations
 
 import torch
 
-from components.functional.returns import _check_lambda, _shift_left, n_step_returns
+from components.checks import check_lambda
+from components.functional.returns import n_step_returns, shift_left
 from components.checks import check_count as _check_count
 from components.checks import check_flags as _as_flags
 from components.checks import check_float_tensor as _as_float_tensor
@@ -178,9 +179,9 @@ def off_policy_n_step_sarsa_returns(
     stops[..., -1] = True  # a sum runs to the end of its episode or of the trajectory, whichever comes first
     still_inside = torch.ones_like(stops)  # step t+k belongs to t's episode and lies inside the trajectory
     for k in range(min(n, n_steps)):
-        stops_k = _shift_left(stops, k, fill=True)
-        terminated_k = _shift_left(terminated, k, fill=False)
-        ratio_k = _shift_left(ratios, k, fill=1.0)  # ρ of a_{t+k+1}
+        stops_k = shift_left(stops, k, fill=True)
+        terminated_k = shift_left(terminated, k, fill=False)
+        ratio_k = shift_left(ratios, k, fill=1.0)  # ρ of a_{t+k+1}
         last_k = still_inside & (stops_k | (k == n - 1))
         # a_{t+k+1} is followed (not the last step) or bootstrapped from (last step, s_{t+k+1} not terminal).
         uses_ratio = (still_inside & ~last_k) | (last_k & ~terminated_k & (not expected))
@@ -387,7 +388,7 @@ def off_policy_state_lambda_returns(
     for tensor in (values, next_values, ratios):
         dtype = torch.promote_types(dtype, tensor.dtype)
     rewards, values, ratios = rewards.to(dtype), values.to(dtype), ratios.to(dtype)
-    lmbda = _check_lambda(lmbda, rewards)
+    lmbda = check_lambda(lmbda, rewards)
     bootstrap = _bootstrap_values(next_values.to(dtype), terminated)
     episode_ends = done | terminated
     n_steps = rewards.shape[-1]

@@ -21,6 +21,7 @@ from components.checks import (
     check_flags,
     check_float_pair,
     check_float_tensor,
+    check_lambda,
     check_same_shape,
     check_unit_interval,
 )
@@ -117,9 +118,9 @@ def n_step_returns(rewards, next_values, terminated, done, gamma: float, n: int)
     # still_inside[..., t]: step t+k belongs to t's episode and lies inside the trajectory.
     still_inside = torch.ones_like(stops)
     for k in range(min(n, rewards.shape[-1])):
-        reward_k = _shift_left(rewards, k, fill=0.0)  # reward_k[..., t] = rewards[..., t+k]
-        stops_k = _shift_left(stops, k, fill=True)
-        bootstrap_k = _shift_left(bootstrap, k, fill=0.0)
+        reward_k = shift_left(rewards, k, fill=0.0)  # reward_k[..., t] = rewards[..., t+k]
+        stops_k = shift_left(stops, k, fill=True)
+        bootstrap_k = shift_left(bootstrap, k, fill=0.0)
         returns = returns + torch.where(still_inside, gamma**k * reward_k, 0.0)
         bootstraps_here = still_inside & (stops_k | (k == n - 1))
         returns = returns + torch.where(bootstraps_here, gamma ** (k + 1) * bootstrap_k, 0.0)
@@ -160,7 +161,7 @@ def lambda_returns(rewards, next_values, terminated, done, gamma: float, lmbda) 
     """
     gamma = check_unit_interval(gamma, "gamma")
     rewards, bootstrap, episode_ends = _check_trajectory(rewards, next_values, terminated, done)
-    lmbda = _check_lambda(lmbda, rewards)
+    lmbda = check_lambda(lmbda, rewards)
     return _lambda_recursion(rewards, bootstrap, episode_ends, gamma, lmbda)
 
 
@@ -197,25 +198,7 @@ def _check_trajectory(rewards, next_values, terminated, done):
     return rewards, bootstrap_values(next_values, terminated), done | terminated
 
 
-def _check_lambda(lmbda, rewards: torch.Tensor):
-    """λ as a float, or as a tensor like ``rewards`` for a per-step λ."""
-    if isinstance(lmbda, torch.Tensor) and lmbda.ndim > 0:
-        lmbda = check_float_tensor(lmbda, "lmbda")
-        if lmbda.shape != rewards.shape:
-            raise ValueError(
-                f"lmbda as a tensor must have the shape of rewards, {tuple(rewards.shape)} ([*B, T], one λ "
-                f"per step), got {tuple(lmbda.shape)}"
-            )
-        if not ((lmbda >= 0) & (lmbda <= 1)).all():  # also rejects NaN
-            raise ValueError(
-                f"lmbda must lie in [0, 1] at every step, got values from {lmbda.min().item()} to "
-                f"{lmbda.max().item()}"
-            )
-        return lmbda.to(device=rewards.device, dtype=rewards.dtype)
-    return check_unit_interval(lmbda, "lmbda")
-
-
-def _shift_left(x: torch.Tensor, k: int, fill) -> torch.Tensor:
+def shift_left(x: torch.Tensor, k: int, fill) -> torch.Tensor:
     """``x[..., t + k]`` at index ``t``, with ``fill`` past the end of the time axis."""
     if k == 0:
         return x

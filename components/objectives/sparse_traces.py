@@ -36,7 +36,7 @@ import torch
 from tensordict.utils import NestedKey
 
 from components.functional import accumulating_trace, replacing_trace
-from components.objectives.traces import EligibilityTraceUpdater, _to_param
+from components.objectives.traces import EligibilityTraceUpdater, broadcast_to_param
 
 __all__ = ["SparseTraceUpdater"]
 
@@ -190,7 +190,7 @@ class SparseTraceUpdater(EligibilityTraceUpdater):
         decay = self.gamma * self.lmbda
         per_run_decay = isinstance(decay, torch.Tensor)
         gamma, lmbda = (1.0, 1.0) if per_run_decay else (self.gamma, self.lmbda)
-        old_value = _to_param(decay, self.value, 1) * self.value if per_run_decay else self.value
+        old_value = broadcast_to_param(decay, self.value, 1) * self.value if per_run_decay else self.value
 
         index = torch.cat([self.index, new_index], 1)  # [n_runs, C + k]
         old = torch.cat([old_value, torch.zeros_like(new_x)], 1)

@@ -160,7 +160,7 @@ class EligibilityTraceUpdater:
         scale = self.alpha * delta if isinstance(self.alpha, float) else self.alpha.to(delta.dtype) * delta
         with torch.no_grad():
             for name, p in self.params.items():
-                p.add_(_to_param(scale, p, self.batch_dims) * self.traces[name])
+                p.add_(broadcast_to_param(scale, p, self.batch_dims) * self.traces[name])
         self._check_params()
 
     def step(self, estimate: torch.Tensor, td_error) -> None:
@@ -184,7 +184,7 @@ class EligibilityTraceUpdater:
         per_run_decay = isinstance(decay, torch.Tensor)
         # A per-run γλ is applied here; the functional traces then run with γ = λ = 1.
         gamma, lmbda = (1.0, 1.0) if per_run_decay else (self.gamma, self.lmbda)
-        decayed = {n: (_to_param(decay, t, self.batch_dims) * t if per_run_decay else t) for n, t in self.traces.items()}
+        decayed = {n: (broadcast_to_param(decay, t, self.batch_dims) * t if per_run_decay else t) for n, t in self.traces.items()}
         if self.trace == "accumulating":
             self.traces = {n: accumulating_trace(decayed[n], features[n], gamma, lmbda) for n in decayed}
         elif self.trace == "replacing":
@@ -357,8 +357,8 @@ class TrueOnlineTDLambda(EligibilityTraceUpdater):
         alpha = self.alpha if isinstance(self.alpha, float) else self.alpha.to(value.dtype)
         with torch.no_grad():
             for name, p in self.params.items():
-                trace_scale = _to_param(alpha * (delta + correction), p, self.batch_dims)
-                feature_scale = _to_param(alpha * correction, p, self.batch_dims)
+                trace_scale = broadcast_to_param(alpha * (delta + correction), p, self.batch_dims)
+                feature_scale = broadcast_to_param(alpha * correction, p, self.batch_dims)
                 p.add_(trace_scale * self.traces[name] - feature_scale * features[name])
         self.value_old = next_value.to(self.value_old.dtype).clone()
         self._check_params()
@@ -396,7 +396,7 @@ def _named_params(params) -> dict[str, torch.Tensor]:
     return named
 
 
-def _to_param(value, param: torch.Tensor, batch_dims: int):
+def broadcast_to_param(value, param: torch.Tensor, batch_dims: int):
     """A run-shaped tensor (or a number) reshaped to broadcast over ``param``'s trailing dims."""
     if not isinstance(value, torch.Tensor) or value.ndim == 0:
         return value
