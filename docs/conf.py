@@ -133,6 +133,8 @@ API_PACKAGES = (
     "components.data",
     "components.loops",
     "components.io",
+    "components.checks",
+    "components.text",
     "recipes",
 )
 
