@@ -199,7 +199,7 @@ for name, loss in [("TD(0)", TDPredictionLoss(V)), ("3-step", TDPredictionLoss(V
 # %%
 # Used on a whole episode at its end, these losses are the *offline* algorithms. The *online* n-step
 # TD of the book updates :math:`V(S_\tau)` at time :math:`\tau + n - 1` with the values of that moment;
-# :func:`~components.objectives.prediction.n_step_transitions` turns a trajectory into its n-step
+# :func:`~components.objectives.n_step_transitions` turns a trajectory into its n-step
 # transitions :math:`S_\tau \to S_{\tau+n}` (rewards summed, discount :math:`\gamma^n`), which the
 # one-step loss then consumes in order. And the *backward view* of TD(λ), with eligibility traces
 # :math:`e \leftarrow \gamma\lambda e + \nabla V(S_t)`, :math:`\theta \leftarrow \theta + \alpha \delta_t e`,

@@ -61,7 +61,7 @@ for bootstrap in ("sarsa", "q_learning"):
 # --------------------------
 #
 # Lecture 000's SARSA box reads, line by line, against the kit's loop
-# (:func:`~components.loops.online.run_online_control`):
+# (:func:`~components.loops.run_online_control`):
 #
 # ==================================================  ================================================
 # SARSA (lecture 000)                                 the kit

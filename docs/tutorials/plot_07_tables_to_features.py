@@ -95,7 +95,7 @@ for other in [(-0.5, 0.0), (-0.48, 0.001), (-0.4, 0.005), (0.2, 0.05)]:
 #
 # The book's set-up: ε = 0 (the −1 rewards make :math:`Q = 0` optimistic, so greedy actions explore),
 # step size 0.5/8 (α is per tiling), replacing traces. ``recipes/linear_sarsa_lambda.py`` builds it from
-# the pieces above (:func:`~components.modules.features.linear_q_network`) and the same
+# the pieces above (:func:`~components.modules.linear_q_network`) and the same
 # :class:`~components.objectives.EligibilityTraceUpdater` as the tabular SARSA(λ):
 
 from recipes import linear_sarsa_lambda
