@@ -112,7 +112,8 @@ def test_benchmarks_page_states_results_not_their_history():
     ("data", ["replay"]),
     ("modules", ["tables", "linear heads", "Q-networks", "ε-greedy"]),
     ("objectives", ["traces", "off-policy", "deep Q-learning"]),
-    ("runtime", ["checkpoints", "loggers", "loops"]),
+    ("loops", ["online TD control", "fused", "evaluation", "collection"]),
+    ("io", ["configuration", "run folder", "loggers", "checkpoints"]),
     ("envs", ["finite MDPs", "dm-control", "gymnasium"]),
 ])
 def test_package_summary_names_what_the_package_holds(package, words):

@@ -1,5 +1,6 @@
-"""What a run reads and writes: its configuration and command line, run folder, metrics, loggers, plots,
-video, reports and checkpoints.
+"""What a run reads and writes: configuration and CLI, run folder, metrics, loggers, plots, reports, checkpoints.
+
+Video (``--video``) and the TD-control family's recipe steps live here too.
 
 A recipe's ``main`` reads, top to bottom::
 
