@@ -205,8 +205,8 @@ class QTable(_LookupTable):
         table: the ``nn.Parameter`` ``[*batch_shape, S, A]``.
         values: a detached copy of ``table``, for plots.
 
-    Raises (when called):
-        ValueError: the observation is not an integer tensor, or its leading dims are not ``batch_shape``.
+    Raises:
+        ValueError: (when called) the observation is not an integer tensor, or its leading dims are not ``batch_shape``.
         IndexError: a state index lies outside ``[0, S - 1]`` (a :class:`~components.checks.IndexRangeError`,
             also a ``ValueError``; the message names the key and the range).
 
@@ -258,7 +258,8 @@ class VTable(_LookupTable):
         dtype: dtype of the table (as for :class:`QTable`).
         sparse_grad: a sparse gradient of the entries read (as for :class:`QTable`).
 
-    Raises (when called): as :class:`QTable`.
+    Raises:
+        ValueError: (when called) as :class:`QTable`.
     """
 
     def __init__(

@@ -36,7 +36,7 @@ from components.functional.policies import epsilon_greedy_probabilities, greedy_
 __all__ = ["TargetPolicy", "TARGET_POLICY_FAMILIES"]
 
 TARGET_POLICY_FAMILIES = ("greedy", "epsilon_greedy", "softmax", "table")
-"""The values of ``family=``: how π(·|s) is computed (from action values, or a table of probabilities)."""
+"""The values of ``family=``: how ``π(·|s)`` is computed (from action values, or a table of probabilities)."""
 
 
 class TargetPolicy(TensorDictModuleBase):
