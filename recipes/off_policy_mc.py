@@ -145,8 +145,55 @@ def log_spaced(n: int, per_decade: int) -> list[int]:
     return sorted({round(10 ** (i / per_decade)) for i in range(int(count))} | {1, n})
 
 
-def prediction(config: Config, run: RunDir, generator: torch.Generator, kept: dict) -> dict:
-    """Example 5.4: ordinary vs weighted IS for one blackjack state, MSE over runs (Figure 5.3)."""
+@dataclasses.dataclass
+class Prediction:
+    """Part (a), Example 5.4: ``runs`` x ``chunk`` copies of blackjack started in the example's state, the
+    uniformly random μ, and per IS weighting a V-table per run, its loss (π = stick on 20 or 21) and SGD."""
+
+    env: FiniteMDP
+    behaviour: TensorDictSequential
+    tables: dict[str, VTable]
+    losses: dict[str, OffPolicyMCLoss]
+    optimizers: dict[str, torch.optim.Optimizer]
+    true_value: float
+    """v_π(START) by policy evaluation on the model."""
+    points: list[int]
+    """Episodes per run after which the error is measured (log-spaced)."""
+    chunk: int
+    """Episodes per run collected at once."""
+
+
+@dataclasses.dataclass
+class Control:
+    """Part (b), the §5.7 box: ``control_runs`` x ``envs_per_run`` copies of the task, the optimum to compare
+    with, and per agent a Q-table, the ε-greedy μ, the loss (greedy π) and SGD."""
+
+    env: object
+    check: OptimalPolicyCheck
+    q: QTable
+    behaviour: TensorDictSequential
+    loss: OffPolicyMCLoss
+    optimizer: torch.optim.Optimizer
+    gamma: float
+    time_limit: int
+
+
+@dataclasses.dataclass
+class Parts:
+    """The two parts; ``prediction`` is None unless --task blackjack."""
+
+    prediction: Prediction | None
+    control: Control
+
+
+def build(config: Config, generator: torch.Generator) -> Parts:
+    """The parts of both experiments. The two behaviour policies draw from ``generator`` (prediction first)."""
+    return Parts(build_prediction(config, generator) if config.task == "blackjack" else None,
+                 build_control(config, generator))
+
+
+def build_prediction(config: Config, generator: torch.Generator) -> Prediction:
+    """Example 5.4's envs, μ, the tables, losses and SGD of both weightings, v_π(START) and the points."""
     base = make_env("blackjack")
     S, A, n, budget = base.n_states, base.n_actions, config.runs, config.episodes
     model = base.model.starting_in(START)  # every episode starts in the example's state
@@ -156,33 +203,115 @@ def prediction(config: Config, run: RunDir, generator: torch.Generator, kept: di
     env = FiniteMDP(model, batch_size=[n, chunk], seed=config.seed)
     behaviour = TensorDictSequential(QTable(S, A, [n]), EpsilonGreedyActor(A, 1.0, [n], generator=generator))
     tables = {w: VTable(S, [n], dtype=torch.float64) for w in IS_WEIGHTINGS}
-    kept["prediction"] = tables
     losses = {w: OffPolicyMCLoss(tables[w], gamma=1.0, target_policy=torch.eye(A)[target], weighting=w)
               for w in IS_WEIGHTINGS}
     optimizers = {w: torch.optim.SGD(tables[w].parameters(), lr=1.0) for w in IS_WEIGHTINGS}
+    return Prediction(env, behaviour, tables, losses, optimizers, true_value,
+                      log_spaced(budget, config.points_per_decade), chunk)
 
-    points = log_spaced(budget, config.points_per_decade)
+
+def build_control(config: Config, generator: torch.Generator) -> Control:
+    """The §5.7 box's envs, the optimum (value iteration on the task's model), Q, μ, the loss and SGD."""
+    n, E = config.control_runs, min(config.envs_per_run, config.control_episodes)
+    env = make_env(config.task, batch_size=[n, E], seed=config.seed + 1, max_steps=config.max_steps)
+    S, A, model = env.n_states, env.n_actions, env.model
+    gamma = env.gamma if config.gamma is None else config.gamma
+    time_limit = config.max_steps or env.max_steps or 1000
+    check = OptimalPolicyCheck(model, gamma=gamma, near_tie=config.near_tie, max_sweeps=env.max_steps or 10_000)
+    q = QTable(S, A, batch_shape=[n], init=config.init, dtype=torch.float64)
+    behaviour = TensorDictSequential(q, EpsilonGreedyActor(A, config.behaviour_epsilon, [n], generator=generator))
+    loss_module = OffPolicyMCLoss(q, gamma=gamma, target_policy="greedy", weighting=config.control_weighting)
+    optimizer = torch.optim.SGD(q.parameters(), lr=1.0)
+    return Control(env, check, q, behaviour, loss_module, optimizer, gamma, time_limit)
+
+
+def train(config: Config, run: RunDir, parts: Parts) -> dict:
+    """Run part (a) (if built), then part (b), each for its budget; returns what :func:`report` draws."""
+    trained = {}
+    if parts.prediction is not None:
+        trained["prediction"] = train_prediction(config, run, parts.prediction)
+    trained["control"] = train_control(config, run, parts.control)
+    return trained
+
+
+def train_prediction(config: Config, run: RunDir, part: Prediction) -> dict:
+    """Example 5.4: both weightings learn from the same episodes; the squared error of V(START) and the mean
+    estimate over runs at every point."""
+    n, budget, chunk, points = config.runs, config.episodes, part.chunk, part.points
     errors = {w: torch.zeros(n, len(points), dtype=torch.float64) for w in IS_WEIGHTINGS}
     estimates = {w: torch.zeros(n, len(points), dtype=torch.float64) for w in IS_WEIGHTINGS}
     bar = run.progress(total=budget, desc="prediction episodes per run", unit="ep")
     seen, steps, batch = 0, 0, None
     for stop in sorted(set(points) | set(range(chunk, budget, chunk))):
         if seen % chunk == 0:  # a fresh chunk of `chunk` episodes per run, one per env copy
-            batch = collect_episodes(env, behaviour, max_steps=100)
-        part = batch[:, seen % chunk: (stop - 1) % chunk + 1]  # episodes seen+1 .. stop of every run
-        steps += int(part["collector", "mask"].sum())
+            batch = collect_episodes(part.env, part.behaviour, max_steps=100)
+        episodes = batch[:, seen % chunk: (stop - 1) % chunk + 1]  # episodes seen+1 .. stop of every run
+        steps += int(episodes["collector", "mask"].sum())
         for w in IS_WEIGHTINGS:
-            sgd_step(losses[w], optimizers[w], part, stop)
+            sgd_step(part.losses[w], part.optimizers[w], episodes, stop)
         bar.update(stop - seen)
         seen = stop
         run.record_progress(env_steps=steps, episodes=seen * n)
         if stop in points:
             j = points.index(stop)
             for w in IS_WEIGHTINGS:
-                estimates[w][:, j] = tables[w].values[:, START]
-                errors[w][:, j] = (estimates[w][:, j] - true_value) ** 2
+                estimates[w][:, j] = part.tables[w].values[:, START]
+                errors[w][:, j] = (estimates[w][:, j] - part.true_value) ** 2
     bar.close()
+    return dict(errors=errors, estimates=estimates, steps=steps)
 
+
+def train_control(config: Config, run: RunDir, part: Control) -> dict:
+    """The §5.7 box, one update per batch of ``envs_per_run`` episodes per agent; after each, the fraction of
+    decision states (all, and the clear-cut ones) where the greedy action is optimal."""
+    n, E, budget = config.control_runs, min(config.envs_per_run, config.control_episodes), config.control_episodes
+    check = part.check
+    before = {key: run.results.get(key, 0) for key in ("env_steps", "episodes")}  # the prediction part's
+    batches = math.ceil(budget / E)
+    curve = {"all": torch.zeros(n, batches, dtype=torch.float64), "clear": torch.zeros(n, batches, dtype=torch.float64)}
+    x, steps, updates = [], 0, 0
+    bar = run.progress(total=budget, desc=f"control episodes per run ({config.task})", unit="ep")
+    for i in range(batches):
+        episodes = collect_episodes(part.env, part.behaviour, part.time_limit)
+        keep = min(E, budget - i * E)  # the last batch may use only some of the copies
+        episodes = episodes[:, :keep]
+        steps += int(episodes["collector", "mask"].sum())
+        updates += sgd_step(part.loss, part.optimizer, episodes, i)
+        x.append(i * E + keep)
+        curve["all"][:, i] = check.agreement(part.q.values, check.decision_states)
+        curve["clear"][:, i] = check.agreement(part.q.values, check.clear_states)
+        run.record_progress(env_steps=before["env_steps"] + steps, episodes=before["episodes"] + n * x[-1])
+        bar.update(keep)
+    bar.close()
+    return dict(x=x, curve=curve, steps=steps, updates=updates, envs_per_run=E)
+
+
+def save_tables(run: RunDir, parts: Parts):
+    """The checkpoint: the tables (and the control loss's importance-sampling counts) of both parts."""
+    kept = {}
+    if parts.prediction is not None:
+        kept["prediction"] = {w: table.state_dict() for w, table in parts.prediction.tables.items()}
+    kept["control"] = {"q": parts.control.q.state_dict(), "loss": parts.control.loss.state_dict()}
+    run.save_checkpoint(kept)
+
+
+def report(config: Config, run: RunDir, parts: Parts, trained: dict) -> dict:
+    """The curves of both parts (metrics.csv rows, mse.png, policy_agreement.png), run 0's greedy policy, and
+    the summary numbers."""
+    summary = {}
+    if parts.prediction is not None:
+        summary.update(report_prediction(config, run, parts.prediction, trained["prediction"]))
+    summary.update(report_control(config, run, parts.control, trained["control"]))
+    episodes = (summary.get("prediction_runs", 0) * summary.get("prediction_episodes", 0)
+                + config.control_runs * config.control_episodes)
+    return dict(env_steps=summary.get("prediction_env_steps", 0) + summary["control_env_steps"],
+                episodes=episodes, **summary)
+
+
+def report_prediction(config: Config, run: RunDir, part: Prediction, trained: dict) -> dict:
+    """Example 5.4 / Figure 5.3: the mean squared error of both weightings against episodes (log axis)."""
+    n, budget, points, true_value = config.runs, config.episodes, part.points, part.true_value
+    errors, estimates, steps = trained["errors"], trained["estimates"], trained["steps"]
     for j, episodes in enumerate(points):
         row = {"part": "prediction", "episodes": episodes}
         for w in IS_WEIGHTINGS:
@@ -208,38 +337,12 @@ def prediction(config: Config, run: RunDir, generator: torch.Generator, kept: di
     return results
 
 
-def control(config: Config, run: RunDir, generator: torch.Generator, kept: dict) -> dict:
-    """The §5.7 box: off-policy MC control with a greedy target; agreement with the optimal policy."""
-    n, E, budget = config.control_runs, min(config.envs_per_run, config.control_episodes), config.control_episodes
-    env = make_env(config.task, batch_size=[n, E], seed=config.seed + 1, max_steps=config.max_steps)
-    S, A, model = env.n_states, env.n_actions, env.model
-    gamma = env.gamma if config.gamma is None else config.gamma
-    time_limit = config.max_steps or env.max_steps or 1000
-
-    check = OptimalPolicyCheck(model, gamma=gamma, near_tie=config.near_tie, max_sweeps=env.max_steps or 10_000)
-    live_states, clear_states, agreement = check.decision_states, check.clear_states, check.agreement
-
-    q = QTable(S, A, batch_shape=[n], init=config.init, dtype=torch.float64)
-    behaviour = TensorDictSequential(q, EpsilonGreedyActor(A, config.behaviour_epsilon, [n], generator=generator))
-    loss_module = OffPolicyMCLoss(q, gamma=gamma, target_policy="greedy", weighting=config.control_weighting)
-    optimizer = torch.optim.SGD(q.parameters(), lr=1.0)
-    kept["control"] = {"q": q, "loss": loss_module}
-    before = {key: run.results.get(key, 0) for key in ("env_steps", "episodes")}  # the prediction part's
-    batches = math.ceil(budget / E)
-    curve = {"all": torch.zeros(n, batches, dtype=torch.float64), "clear": torch.zeros(n, batches, dtype=torch.float64)}
-    x, steps, updates = [], 0, 0
-    bar = run.progress(total=budget, desc=f"control episodes per run ({config.task})", unit="ep")
-    for i in range(batches):
-        episodes = collect_episodes(env, behaviour, time_limit)
-        keep = min(E, budget - i * E)  # the last batch may use only some of the copies
-        episodes = episodes[:, :keep]
-        steps += int(episodes["collector", "mask"].sum())
-        updates += sgd_step(loss_module, optimizer, episodes, i)
-        x.append(i * E + keep)
-        curve["all"][:, i], curve["clear"][:, i] = agreement(q.values, live_states), agreement(q.values, clear_states)
-        run.record_progress(env_steps=before["env_steps"] + steps, episodes=before["episodes"] + n * x[-1])
-        bar.update(keep)
-    bar.close()
+def report_control(config: Config, run: RunDir, part: Control, trained: dict) -> dict:
+    """The §5.7 box: agreement with the optimal policy against episodes, run 0's greedy policy drawn and
+    printed, and the value of every agent's greedy policy."""
+    n, budget, check = config.control_runs, config.control_episodes, part.check
+    live_states, clear_states = check.decision_states, check.clear_states
+    x, curve, steps = trained["x"], trained["curve"], trained["steps"]
     for i, episodes in enumerate(x):
         run.log(part="control", episodes=episodes, policy_agreement=curve["all"][:, i].mean().item(),
                 policy_agreement_clear=curve["clear"][:, i].mean().item())
@@ -250,7 +353,7 @@ def control(config: Config, run: RunDir, generator: torch.Generator, kept: dict)
                       f"ε_μ = {config.behaviour_epsilon:g}): {config.task}")
     run.save_figure(fig, "policy_agreement.png")
 
-    values = q.values
+    values = part.q.values
     greedy = values.argmax(-1)
     greedy_value = check.greedy_values(values)
     single = make_env(config.task, seed=config.seed)
@@ -262,14 +365,14 @@ def control(config: Config, run: RunDir, generator: torch.Generator, kept: dict)
           f"states, {agree_clear.mean():.1%} ± {standard_error(agree_clear):.1%} of the {len(clear_states)} clear-cut "
           f"ones; value of the greedy policy {greedy_value.mean():.4f} ± {standard_error(greedy_value):.4f}, "
           f"optimal {optimal_value:.4f} (mean ± s.e. over {n} runs)")
-    results = dict(control_runs=n, control_episodes=budget, control_env_steps=steps, control_updates=updates,
-                   envs_per_run=E, behaviour_epsilon=config.behaviour_epsilon, control_weighting=config.control_weighting,
-                   policy_agreement=agree.mean().item(), policy_agreement_se=standard_error(agree),
-                   policy_agreement_clear=agree_clear.mean().item(), policy_agreement_clear_se=standard_error(agree_clear),
-                   greedy_policy_value=greedy_value.mean().item(), greedy_policy_value_se=standard_error(greedy_value),
-                   optimal_value=optimal_value, decision_states=len(live_states), clear_states=len(clear_states),
-                   near_tie=config.near_tie)
-    return results
+    return dict(control_runs=n, control_episodes=budget, control_env_steps=steps, control_updates=trained["updates"],
+                envs_per_run=trained["envs_per_run"], behaviour_epsilon=config.behaviour_epsilon,
+                control_weighting=config.control_weighting,
+                policy_agreement=agree.mean().item(), policy_agreement_se=standard_error(agree),
+                policy_agreement_clear=agree_clear.mean().item(), policy_agreement_clear_se=standard_error(agree_clear),
+                greedy_policy_value=greedy_value.mean().item(), greedy_policy_value_se=standard_error(greedy_value),
+                optimal_value=optimal_value, decision_states=len(live_states), clear_states=len(clear_states),
+                near_tie=config.near_tie)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -277,22 +380,11 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_config(Config, argv)
     generator = seed_everything(config.seed)
     with RunDir.create("off_policy_mc", config) as run, single_thread():  # small tensors: one thread is faster
-        kept = {}  # {part: {name: module}}: the tables a checkpoint holds, at intervals and if the run stops early
-
-        def save_tables():
-            run.save_checkpoint({part: {name: module.state_dict() for name, module in modules.items()}
-                                 for part, modules in kept.items()})
-
-        run.keep(save_tables, every_s=CHECKPOINT_EVERY_S)
-        summary = {}
-        if config.task == "blackjack":
-            summary.update(prediction(config, run, generator, kept))
-        summary.update(control(config, run, generator, kept))
-        save_tables()
-        episodes = (summary.get("prediction_runs", 0) * summary.get("prediction_episodes", 0)
-                    + config.control_runs * config.control_episodes)
-        return run.write_summary(env_steps=summary.get("prediction_env_steps", 0) + summary["control_env_steps"],
-                                 episodes=episodes, **summary)
+        parts = build(config, generator)
+        run.keep(lambda: save_tables(run, parts), every_s=CHECKPOINT_EVERY_S)  # at intervals and on an early stop
+        trained = train(config, run, parts)
+        save_tables(run, parts)
+        return run.write_summary(**report(config, run, parts, trained))
 
 
 if __name__ == "__main__":
