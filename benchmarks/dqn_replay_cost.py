@@ -3,7 +3,7 @@
 Run: ``MUJOCO_GL=egl python benchmarks/dqn_replay_cost.py --tasks cartpole-swingup walker-walk --fill 250000``
 (``--updates``: gradient steps per timed block; ``--repeats``: blocks per variant). Prints a Markdown table.
 
-For each task it builds the recipe's agent (``dqn.build``, ``dqn.build_replay``, the recipe's defaults)
+For each task it builds the recipe's agent (``dqn.build_agent``, ``dqn.build_replay``, the recipe's defaults)
 four times: uniform or prioritized replay, with the episode-boundary cache of
 :func:`~components.data.make_replay_buffer` on (the recipe) or off (TorchRL's default). All four
 memories are filled with the same ``--fill`` agent steps: one batch of real steps (random actions, the
@@ -35,7 +35,7 @@ from recipes import dqn  # noqa: E402
 
 def one_batch_of_steps(config: dqn.Config, steps: int):
     """``steps`` agent steps of the untrained agent (ε = 1 at the start: random actions) on ``config.task``."""
-    make_agent_env, _, _, policy, _ = dqn.build(config, config.seed)
+    make_agent_env, _, _, policy, _ = dqn.build_agent(config, config.seed)
     collector = make_collector("single", make_agent_env, policy, frames_per_batch=steps, seed=config.seed)
     try:
         return flat_batch(next(iter(collector)))
@@ -45,7 +45,7 @@ def one_batch_of_steps(config: dqn.Config, steps: int):
 
 def filled_agent(config: dqn.Config, batch, fill: int, cache_boundaries: bool):
     """The recipe's loss, optimizer, target updater and replay, the replay holding ``fill`` agent steps."""
-    _, _, _, _, loss = dqn.build(config, config.seed)
+    _, _, _, _, loss = dqn.build_agent(config, config.seed)
     buffer = dqn.build_replay(config, cache_boundaries=cache_boundaries)
     agent = dict(loss=loss, optimizer=torch.optim.Adam(loss.parameters(), lr=config.lr),
                  target_updater=SoftUpdate(loss, tau=config.tau), buffer=buffer, batch=batch, copies=0,

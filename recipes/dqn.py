@@ -274,8 +274,10 @@ def make_training_env(task: str, action_repeat: int, head: str, action_bins: int
     return with_discrete_actions(env, action_bins)[0]
 
 
-def build(config: Config, seed: int):
-    """The env factory, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble)."""
+def build_agent(config: Config, seed: int):
+    """The env factory, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble):
+    ``(make_agent_env, env, network, policy, loss)``, ``env`` one copy (for the specs), ``policy`` the network
+    followed by the actor."""
     make_agent_env = functools.partial(make_training_env, config.task, config.action_repeat, config.head,
                                        config.action_bins)
     env = make_agent_env(seed)  # for the specs
@@ -316,173 +318,51 @@ BUDGET_FLAGS = ("frames", "eval_every", "eval_episodes", "checkpoint_every", "ra
 often it evaluates and saves, where Ray runs. Every other field defines the experiment and must match."""
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
-    config = parse_config(Config, argv)
-    seed_everything(config.seed)
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        return train(config)
-    finally:
-        torch.set_num_threads(previous_threads)
+@dataclasses.dataclass
+class Parts:
+    """What :func:`train` runs: the policy (network, then ε-greedy actor), the loss with its target network,
+    Adam and the soft target update, the replay memory, the collector that plays the policy in the training
+    envs, and the envs of the greedy evaluations (``--eval-episodes`` copies side by side)."""
+
+    policy: TensorDictSequential
+    actor: EpsilonGreedyActor
+    loss: DeepQLoss
+    optimizer: torch.optim.Optimizer
+    target_updater: SoftUpdate
+    buffer: object
+    collector: object
+    eval_env: object
 
 
-def train(config: Config) -> dict:
-    """Train in a new run folder (or continue ``--resume``'s): build the parts, collect, replay, update,
-    evaluate and checkpoint until ``--frames``; then :func:`report`. Returns the summary."""
-    checkpoint = None
-    if config.resume is not None:  # checked before a new run folder is made
-        checkpoint = open_checkpoint(config.resume)
-        check_same_experiment(config.resume, config, may_differ=BUDGET_FLAGS)
-        done = checkpoint.manifest["agent_steps"] * config.action_repeat
-        if done >= config.frames:
-            print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to do "
-                  f"(give a larger --frames to continue)")
-            return {"recipe": "dqn", "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
-    with RunDir.create("dqn", config) as run:
-        make_agent_env, env, network, policy, loss = build(config, config.seed)
-        eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
-                            **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
-        eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
-        actor = policy[1]
-        optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
-        target_updater = SoftUpdate(loss, tau=config.tau)
-        buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
-        collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
-                                   seed=config.seed, workers=config.workers, ray_address=config.ray_address)
-        # losses: those of the gradient steps since the last logged episode (their mean goes into its row);
-        # metrics_rows: rows written to metrics.csv (a resumed run copies that many from the saved run)
-        state = dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
-                     history=[], evals=[], eval_wall_s=[], wall_s_before=0.0, losses=[], metrics_rows=0)
-        if checkpoint is not None:
-            state = resume(checkpoint, loss, actor, optimizer, buffer, collector, run)
-
-        def log(**row):
-            run.log(**row)
-            state["metrics_rows"] += 1
-
-        def progress() -> dict:  # kept in run.results, so that an interrupted or failed run's summary has it
-            return dict(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
-                        action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"])
-        run.results.update(progress())
-
-        def wall_s() -> float:  # over the whole run, resumed parts included
-            return state["wall_s_before"] + run.wall_time_s
-
-        def save(reason: str):
-            state["wall_s"] = wall_s()
-            save_training(run, state=state, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer,
-                          collector=collector, reason=reason)
-
-        def evaluate():
-            env_steps = state["agent_steps"] * config.action_repeat
-            eval_env.set_seed(config.seed + 1 + len(state["evals"]))  # the same episodes after a resume
-            greedy = evaluate_policy(eval_env, policy, max_steps=100_000).mean().item()
-            state["evals"].append((env_steps, greedy))
-            state["eval_wall_s"].append(round(wall_s(), 1))
-            log(env_steps=env_steps, eval_return=greedy)
-            state["next_eval"] = env_steps + config.eval_every
-
-        bar = run.progress(total=config.frames, desc="env steps", unit="step")
-        bar.update(state["agent_steps"] * config.action_repeat)
-        signal = ProgressSignal(bar)  # postfix: the last training episode's return, the last loss, ε
-        losses, last_loss = state["losses"], None
-        try:
-            if not state["evals"]:
-                evaluate()  # the untrained policy
-            for batch in collector:
-                batch = flat_batch(batch)  # [workers, T] -> [workers·T], each worker's steps consecutive
-                buffer.extend(batch)
-                state["agent_steps"] += batch.numel()
-                env_steps = state["agent_steps"] * config.action_repeat
-                actor.step(batch.numel())
-                done = batch["next", "done"].reshape(-1)
-                for ret in batch["next", "episode_reward"].reshape(-1)[done].tolist():
-                    state["episodes"] += 1
-                    state["history"].append((env_steps, ret))
-                    log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
-                        epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
-                    losses.clear()
-                run.results.update(progress())
-                if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
-                    due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
-                    for _ in range(due):
-                        last_loss = update(config, loss, optimizer, target_updater, buffer, state["updates"])
-                        losses.append(last_loss)
-                        state["updates"] += 1
-                        run.results["updates"] = state["updates"]
-                    if due > 0:
-                        sync_weights(collector)  # workers act with the new weights
-                bar.update(batch.numel() * config.action_repeat)
-                signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
-                                     "loss": last_loss, "ε": actor.epsilon})
-                finished = env_steps >= config.frames
-                if env_steps >= state["next_eval"] or finished:
-                    evaluate()
-                if finished:
-                    break  # (before the collector steps on: a resumed run continues from exactly here)
-                if env_steps >= state["next_checkpoint"] and done[-1]:
-                    save("periodic")
-                    state["next_checkpoint"] += config.checkpoint_every
-            save("finished")
-        except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (RunTerminated)
-            save("interrupted")
-            how = "terminated (SIGTERM)" if isinstance(stop, RunTerminated) else "interrupted"
-            print(f"\n{how}: checkpoint saved in {run.path}; continue with --resume {run.path}")
-            raise
-        finally:
-            collector.shutdown()
-        bar.close()
-        return run.write_summary(**progress(), **report(config, run, state, eval_env, policy))
+def build(config: Config, run: RunDir) -> Parts:
+    """The parts of ``config`` (the agent of :func:`build_agent`, the evaluation envs, the optimizer, the target
+    update, the replay memory of :func:`build_replay`, with --storage memmap in the run folder, and the
+    collector, which starts its workers). The caller shuts the collector down."""
+    make_agent_env, env, _, policy, loss = build_agent(config, config.seed)
+    eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
+                        **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
+    eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    target_updater = SoftUpdate(loss, tau=config.tau)
+    buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
+    collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
+                               seed=config.seed, workers=config.workers, ray_address=config.ray_address)
+    return Parts(policy, policy[1], loss, optimizer, target_updater, buffer, collector, eval_env)
 
 
-def report(config: Config, run: RunDir, state: dict, eval_env, policy) -> dict:
-    """The greedy evaluations and the training episodes' returns against env steps, the video (--video), and
-    the summary numbers of the training ``state`` (returned, not yet written)."""
-    if state["evals"]:
-        x = torch.tensor([e[0] for e in state["evals"]])
-        fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
-                          "return", f"{config.head} DQN: {config.task}")
-        if state["history"]:
-            steps, returns = torch.tensor(state["history"]).T
-            fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
-            fig.axes[0].legend()
-        run.save_figure(fig, "returns.png")
-    if config.video:
-        print(f"video: {record_episode(eval_env, policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
-    final = state["evals"][-1][1] if state["evals"] else float("nan")
-    print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
-          f"({state['updates']} updates; outputs in {run.path})")
-    return dict(greedy_return=final, evaluations=[list(e) for e in state["evals"]],
-                evaluation_wall_s=state["eval_wall_s"],
-                final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
+def new_state(config: Config) -> dict:
+    """The training loop's state at the start of a run (what a checkpoint saves and :func:`resume` loads).
+    ``losses``: those of the gradient steps since the last logged episode (their mean goes into its row);
+    ``metrics_rows``: rows written to metrics.csv (a resumed run copies that many from the saved run)."""
+    return dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
+                history=[], evals=[], eval_wall_s=[], wall_s_before=0.0, losses=[], metrics_rows=0)
 
 
-def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
-    """One gradient step on a sampled mini-batch; returns the loss."""
-    sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
-    if config.slice_len is None:
-        sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
-    else:
-        if config.correction is None and config.n_steps > 1:
-            sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
-    out = loss(sample)
-    check_finite(step, loss=out["loss_td"], td_error=out["td_error"])
-    optimizer.zero_grad()
-    out["loss_td"].backward()
-    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-    optimizer.step()
-    target_updater.step()
-    if config.prioritized:
-        buffer.update_tensordict_priority(sample.reshape(-1))
-    return out["loss_td"].item()
-
-
-def resume(checkpoint, loss, actor, optimizer, buffer, collector, run) -> dict:
+def resume(checkpoint, parts: Parts, run: RunDir) -> dict:
     """Load ``checkpoint`` (from :func:`~components.io.checkpoint.open_checkpoint`) into the run's parts and
     copy the saved run's metrics.csv rows up to it into the new folder; returns the loop's state."""
-    state = load_training(checkpoint, loss=loss, actor=actor, optimizer=optimizer, buffer=buffer, collector=collector)
+    state = load_training(checkpoint, loss=parts.loss, actor=parts.actor, optimizer=parts.optimizer,
+                          buffer=parts.buffer, collector=parts.collector)
     state["wall_s_before"] = state["wall_s"]
     try:
         with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
@@ -507,6 +387,168 @@ def _number(text: str):
         except ValueError:
             pass
     return text
+
+
+def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
+    """Collect, replay, update and evaluate from ``state`` until ``--frames`` env steps, updating ``state`` (and
+    returning it). A checkpoint is saved at the first episode end after every ``--checkpoint-every`` env steps,
+    at the end, and on Ctrl-C or SIGTERM (then the interruption is raised on)."""
+    actor, buffer, collector, eval_env = parts.actor, parts.buffer, parts.collector, parts.eval_env
+    run.results.update(progress(config, state))
+
+    def log(**row):
+        run.log(**row)
+        state["metrics_rows"] += 1
+
+    def wall_s() -> float:  # over the whole run, resumed parts included
+        return state["wall_s_before"] + run.wall_time_s
+
+    def save(reason: str):
+        state["wall_s"] = wall_s()
+        save_training(run, state=state, loss=parts.loss, actor=actor, optimizer=parts.optimizer, buffer=buffer,
+                      collector=collector, reason=reason)
+
+    def evaluate():
+        env_steps = state["agent_steps"] * config.action_repeat
+        eval_env.set_seed(config.seed + 1 + len(state["evals"]))  # the same episodes after a resume
+        greedy = evaluate_policy(eval_env, parts.policy, max_steps=100_000).mean().item()
+        state["evals"].append((env_steps, greedy))
+        state["eval_wall_s"].append(round(wall_s(), 1))
+        log(env_steps=env_steps, eval_return=greedy)
+        state["next_eval"] = env_steps + config.eval_every
+
+    bar = run.progress(total=config.frames, desc="env steps", unit="step")
+    bar.update(state["agent_steps"] * config.action_repeat)
+    signal = ProgressSignal(bar)  # postfix: the last training episode's return, the last loss, ε
+    losses, last_loss = state["losses"], None
+    try:
+        if not state["evals"]:
+            evaluate()  # the untrained policy
+        for batch in collector:
+            batch = flat_batch(batch)  # [workers, T] -> [workers·T], each worker's steps consecutive
+            buffer.extend(batch)
+            state["agent_steps"] += batch.numel()
+            env_steps = state["agent_steps"] * config.action_repeat
+            actor.step(batch.numel())
+            done = batch["next", "done"].reshape(-1)
+            for ret in batch["next", "episode_reward"].reshape(-1)[done].tolist():
+                state["episodes"] += 1
+                state["history"].append((env_steps, ret))
+                log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
+                    epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
+                losses.clear()
+            run.results.update(progress(config, state))
+            if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
+                due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
+                for _ in range(due):
+                    last_loss = update(config, parts.loss, parts.optimizer, parts.target_updater, buffer,
+                                       state["updates"])
+                    losses.append(last_loss)
+                    state["updates"] += 1
+                    run.results["updates"] = state["updates"]
+                if due > 0:
+                    sync_weights(collector)  # workers act with the new weights
+            bar.update(batch.numel() * config.action_repeat)
+            signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
+                                 "loss": last_loss, "ε": actor.epsilon})
+            finished = env_steps >= config.frames
+            if env_steps >= state["next_eval"] or finished:
+                evaluate()
+            if finished:
+                break  # (before the collector steps on: a resumed run continues from exactly here)
+            if env_steps >= state["next_checkpoint"] and done[-1]:
+                save("periodic")
+                state["next_checkpoint"] += config.checkpoint_every
+        save("finished")
+    except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (RunTerminated)
+        save("interrupted")
+        how = "terminated (SIGTERM)" if isinstance(stop, RunTerminated) else "interrupted"
+        print(f"\n{how}: checkpoint saved in {run.path}; continue with --resume {run.path}")
+        raise
+    bar.close()
+    return state
+
+
+def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
+    """One gradient step on a sampled mini-batch; returns the loss."""
+    sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
+    if config.slice_len is None:
+        sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
+    else:
+        if config.correction is None and config.n_steps > 1:
+            sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
+    out = loss(sample)
+    check_finite(step, loss=out["loss_td"], td_error=out["td_error"])
+    optimizer.zero_grad()
+    out["loss_td"].backward()
+    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+    optimizer.step()
+    target_updater.step()
+    if config.prioritized:
+        buffer.update_tensordict_priority(sample.reshape(-1))
+    return out["loss_td"].item()
+
+
+def progress(config: Config, state: dict) -> dict:
+    """The counts of the training ``state`` that go into the summary (and into ``run.results`` as the run goes,
+    so that an interrupted or failed run's summary has them)."""
+    return dict(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
+                action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"])
+
+
+def report(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
+    """The greedy evaluations and the training episodes' returns against env steps, the video (--video), and
+    the summary numbers of the training ``state`` (returned, not yet written)."""
+    if state["evals"]:
+        x = torch.tensor([e[0] for e in state["evals"]])
+        fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
+                          "return", f"{config.head} DQN: {config.task}")
+        if state["history"]:
+            steps, returns = torch.tensor(state["history"]).T
+            fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
+            fig.axes[0].legend()
+        run.save_figure(fig, "returns.png")
+    if config.video:
+        print(f"video: {record_episode(parts.eval_env, parts.policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
+    final = state["evals"][-1][1] if state["evals"] else float("nan")
+    print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
+          f"({state['updates']} updates; outputs in {run.path})")
+    return dict(greedy_return=final, evaluations=[list(e) for e in state["evals"]],
+                evaluation_wall_s=state["eval_wall_s"],
+                final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary.
+
+    ``--resume``'s checkpoint is checked before a new run folder is made (and a budget already reached ends
+    the run here); in the folder, :func:`build` makes the parts, :func:`resume` loads the checkpoint into them
+    (else :func:`new_state`), :func:`train` runs them until ``--frames``, the collector is shut down, and
+    :func:`report` draws the curves and returns the summary numbers."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        checkpoint = None
+        if config.resume is not None:  # checked before a new run folder is made
+            checkpoint = open_checkpoint(config.resume)
+            check_same_experiment(config.resume, config, may_differ=BUDGET_FLAGS)
+            done = checkpoint.manifest["agent_steps"] * config.action_repeat
+            if done >= config.frames:
+                print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to "
+                      f"do (give a larger --frames to continue)")
+                return {"recipe": "dqn", "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
+        with RunDir.create("dqn", config) as run:
+            parts = build(config, run)
+            try:
+                state = resume(checkpoint, parts, run) if checkpoint is not None else new_state(config)
+                train(config, run, parts, state)
+            finally:
+                parts.collector.shutdown()
+            return run.write_summary(**progress(config, state), **report(config, run, parts, state))
+    finally:
+        torch.set_num_threads(previous_threads)
 
 
 if __name__ == "__main__":

@@ -241,7 +241,7 @@ def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecu
     from components.data import make_replay_buffer, sample_slices
     from components.loops.collection import flat_batch, make_collector, sync_weights
 
-    make_agent_env, _, network, policy, _ = dqn.build(dqn.Config(hidden=(8,), action_repeat=4, collector=kind), 0)
+    make_agent_env, _, network, policy, _ = dqn.build_agent(dqn.Config(hidden=(8,), action_repeat=4, collector=kind), 0)
     collector = make_collector(kind, make_agent_env, policy, frames_per_batch=100, seed=0, workers=2)
     buffer = make_replay_buffer(1000, 40, slice_len=5)
     try:
@@ -326,7 +326,7 @@ def test_the_actor_and_the_replay_draw_from_streams_of_their_own(tmp_path):
     """Seeded with the run's seed itself, the actor's generator would replay torch's global stream (which
     initialised the network) and the replay sampler's: each component gets a named stream instead."""
     config = dqn.parse_config(dqn.Config, [*TINY, "--seed", "5"])
-    *_, policy, _ = dqn.build(config, config.seed)
+    *_, policy, _ = dqn.build_agent(config, config.seed)
     actor_state = policy[1].generator.get_state()
     replay_state = dqn.build_replay(config)._rng.get_state()
     same_seed = torch.Generator().manual_seed(5).get_state()
