@@ -145,11 +145,9 @@ class RunLogger:
     def log_gif(self, name: str, gif_path, *, height: int, width: int) -> None:
         """Log the GIF file ``gif_path`` as the video ``name`` at :attr:`last_step`.
 
-        Why not TorchRL's ``log_video``: it takes frames and encodes them with moviepy (TensorBoard through
-        ``torch.utils.tensorboard``'s ``add_video``, which imports ``moviepy.editor``: gone in moviepy 2,
-        where it prints a message and logs nothing; W&B through ``wandb.Video`` on an array). The kit has
-        already encoded the GIF with Pillow, so the file goes as it is: to TensorBoard as the animated
-        image summary ``add_video`` would write, to W&B as ``wandb.Video(<file>)``. No moviepy needed.
+        The GIF the kit encoded with Pillow goes as it is: to TensorBoard as the animated image summary
+        ``add_video`` would write, to W&B as ``wandb.Video(<file>)``. Why not TorchRL's ``log_video``: it
+        encodes frames through ``moviepy.editor``, which moviepy 2 no longer has (TensorBoard then logs nothing).
         """
         gif_bytes = pathlib.Path(gif_path).read_bytes()
         for kind, logger in self.loggers.items():
