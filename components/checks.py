@@ -314,8 +314,6 @@ class IndexRangeError(ValueError, IndexError):
 
 def check_float_tensor(x, name: str):
     """``x`` as a real floating tensor (integers become the default dtype; float dtypes are kept)."""
-    import torch
-
     if x is None:
         raise ValueError(f"{name} is required, got None")
     x = torch.as_tensor(x)
@@ -329,8 +327,6 @@ def check_float_tensor(x, name: str):
 def check_float_pair(rewards, next_values, next_values_name: str):
     """``rewards`` and ``next_values`` checked with :func:`check_float_tensor` and cast to one floating
     dtype, the wider of the two."""
-    import torch
-
     rewards = check_float_tensor(rewards, "rewards")
     next_values = check_float_tensor(next_values, next_values_name)
     dtype = torch.promote_types(rewards.dtype, next_values.dtype)
@@ -339,8 +335,6 @@ def check_float_pair(rewards, next_values, next_values_name: str):
 
 def check_flags(x, name: str):
     """``x`` as a bool tensor; numeric 0/1 flags are accepted."""
-    import torch
-
     if x is None:
         raise ValueError(f"{name} is required, got None")
     x = torch.as_tensor(x)
@@ -393,8 +387,6 @@ def check_probabilities(probabilities, expected_shape, name: str):
 def check_probability_rows(probabilities, name: str):
     """Check that the rows (the last dim) of the floating tensor ``probabilities`` are non-negative, finite and
     sum to 1 within :data:`PROBABILITY_ATOL`; returns their sums (e.g. to renormalise exactly)."""
-    import torch
-
     if not torch.isfinite(probabilities).all() or (probabilities < 0).any():
         raise ValueError(f"{name} has negative or non-finite probabilities")
     sums = probabilities.sum(-1)
@@ -411,8 +403,6 @@ def check_probability_rows(probabilities, name: str):
 def check_tensor_in_range(value, name: str, low: float, high: float, *, open_low: bool = False):
     """``value`` (a number or a tensor) as a floating tensor after checking that every entry lies in
     ``[low, high]`` (``(low, high]`` with ``open_low``); ``high`` may be ``inf`` (then the interval is open)."""
-    import torch
-
     interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if high == float('inf') else ']'}"
     try:
         tensor = torch.as_tensor(value)
@@ -434,8 +424,6 @@ def check_tensor_in_range(value, name: str, low: float, high: float, *, open_low
 def check_lambda(lmbda, rewards):
     """λ of a λ-return as a float in [0, 1], or as a tensor of the shape of ``rewards`` ``[*B, T]`` (one λ
     per step), then in ``rewards``' device and dtype."""
-    import torch
-
     if isinstance(lmbda, torch.Tensor) and lmbda.ndim > 0:
         lmbda = check_float_tensor(lmbda, "lmbda")
         if lmbda.shape != rewards.shape:
@@ -460,8 +448,6 @@ def check_indices(x, n: int, name: str, what: str = "indices", hint: str = ""):
     ``IndexError``) naming ``name`` and the range. One reduction (``aminmax``) for the range, not a Python
     loop.
     """
-    import torch
-
     x = torch.as_tensor(x)
     if x.is_floating_point() or x.is_complex() or x.dtype == torch.bool:
         raise ValueError(f"{name} must hold integer {what} in [0, {n - 1}], got dtype {x.dtype}"

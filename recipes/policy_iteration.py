@@ -18,7 +18,7 @@ from components.envs import make_env
 from components.planning import policy_iteration
 from components.io import PlanningConfig, RunDir, parse_config
 from components.loops import seed_everything
-from components.io.reporting import report_solution
+from components.io.reporting import report_planning
 
 
 @dataclasses.dataclass
@@ -52,14 +52,10 @@ def train(config: Config, env):
 
 def report(config: Config, run: RunDir, env, result) -> dict:
     """The change per iteration (metrics.csv), the solution as text, JSON and pictures, and the summary numbers."""
-    for iteration, change in enumerate(result.deltas, start=1):
-        run.log(iteration=iteration, max_value_change=change)
     gamma = env.gamma if config.gamma is None else config.gamma
     status = "policy stable" if result.converged else "stopped before the policy was stable"
-    print(f"policy iteration on {config.task} (γ = {gamma:g}): {result.sweeps} iterations, {status}\n")
-    shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas, xlabel="iteration",
-                            title=f"policy iteration: {config.task}, γ = {gamma:g}")
-    print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+    shown = report_planning(run, env, result, method="policy iteration", task=config.task, gamma=gamma,
+                            unit="iteration", status=status)
     return dict(iterations=result.sweeps, converged=result.converged, gamma=gamma, **shown)
 
 

@@ -18,7 +18,7 @@ from components.envs import make_env
 from components.planning import value_iteration
 from components.io import PlanningConfig, RunDir, parse_config
 from components.loops import seed_everything
-from components.io.reporting import report_solution
+from components.io.reporting import report_planning
 
 
 @dataclasses.dataclass
@@ -48,14 +48,10 @@ def train(config: Config, env, max_sweeps: int):
 
 def report(config: Config, run: RunDir, env, result) -> dict:
     """The change per sweep (metrics.csv), the solution as text, JSON and pictures, and the summary numbers."""
-    for sweep, change in enumerate(result.deltas, start=1):
-        run.log(sweep=sweep, max_value_change=change)
     gamma = env.gamma if config.gamma is None else config.gamma
     status = "converged" if result.converged else "stopped at the sweep budget"
-    print(f"value iteration on {config.task} (γ = {gamma:g}): {result.sweeps} sweeps, {status}\n")
-    shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas,
-                            title=f"value iteration: {config.task}, γ = {gamma:g}")
-    print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+    shown = report_planning(run, env, result, method="value iteration", task=config.task, gamma=gamma,
+                            unit="sweep", status=status)
     return dict(sweeps=result.sweeps, converged=result.converged, gamma=gamma, **shown)
 
 

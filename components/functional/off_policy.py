@@ -56,15 +56,10 @@ from __future__ import annotations
 
 import torch
 
-from components.checks import check_lambda
+from components.checks import (check_count, check_flags, check_float_tensor, check_lambda, check_same_shape,
+                               check_unit_interval)
 from components.functional.returns import n_step_returns, shift_left
-from components.checks import check_count as _check_count
-from components.checks import check_flags as _as_flags
-from components.checks import check_float_tensor as _as_float_tensor
-from components.checks import check_same_shape as _check_same_shape
-from components.checks import check_unit_interval as _check_unit_interval
-from components.functional.td import bootstrap_values as _bootstrap_values
-from components.functional.td import td_targets
+from components.functional.td import bootstrap_values, td_targets
 
 __all__ = [
     "CORRECTIONS",
@@ -166,9 +161,9 @@ def off_policy_n_step_sarsa_returns(
         ``expected=True``). ``weights`` is 1 where no ratio enters (e.g. the last step before termination).
     """
     returns = n_step_returns(rewards, next_values, terminated, done, gamma, n)
-    n = _check_count(n, "n")
-    terminated = _as_flags(terminated, "terminated")
-    done = _as_flags(done, "done")
+    n = check_count(n, "n")
+    terminated = check_flags(terminated, "terminated")
+    done = check_flags(done, "done")
     next_ratios = _check_ratios(next_ratios, "next_ratios", returns.shape, ignored=terminated)
     weights = torch.ones(returns.shape, dtype=torch.promote_types(returns.dtype, next_ratios.dtype))
     n_steps = returns.shape[-1]
@@ -247,7 +242,7 @@ def trace_coefficients(correction: str, lmbda, *, target_probs=None, ratios=None
                 f"(got {'both' if ratios is not None else 'neither'})"
             )
         if log_ratios is not None:
-            log_ratios = _as_float_tensor(log_ratios, "log_ratios")
+            log_ratios = check_float_tensor(log_ratios, "log_ratios")
             if log_ratios.isnan().any() or (log_ratios == float("inf")).any():
                 raise ValueError("log_ratios must be finite or −inf (π = 0), got NaN or +inf")
             base = log_ratios.clamp(max=0.0).exp() if correction == "retrace" else log_ratios.exp()
@@ -259,7 +254,7 @@ def trace_coefficients(correction: str, lmbda, *, target_probs=None, ratios=None
     else:
         if target_probs is None:
             raise ValueError(f"correction={correction!r} needs target_probs= (π(a_t|s_t) of the actions taken)")
-        target_probs = _as_float_tensor(target_probs, "target_probs")
+        target_probs = check_float_tensor(target_probs, "target_probs")
         if not ((target_probs >= 0) & (target_probs <= 1 + 1e-6)).all():  # also rejects NaN
             raise ValueError(
                 f"target_probs must be probabilities in [0, 1], got values from "
@@ -312,20 +307,20 @@ def off_policy_lambda_returns(
     Returns:
         ``G``, shape ``[*B, T]``, in the widest floating dtype of the value inputs.
     """
-    gamma = _check_unit_interval(gamma, "gamma")
-    rewards = _as_float_tensor(rewards, "rewards")
-    action_values = _as_float_tensor(action_values, "action_values")
-    next_expected_values = _as_float_tensor(next_expected_values, "next_expected_values")
-    terminated = _as_flags(terminated, "terminated")
-    done = _as_flags(done, "done")
+    gamma = check_unit_interval(gamma, "gamma")
+    rewards = check_float_tensor(rewards, "rewards")
+    action_values = check_float_tensor(action_values, "action_values")
+    next_expected_values = check_float_tensor(next_expected_values, "next_expected_values")
+    terminated = check_flags(terminated, "terminated")
+    done = check_flags(done, "done")
     coefficients = _check_ratios(coefficients, "coefficients", None)
-    _check_same_shape(rewards.shape, action_values=action_values, next_expected_values=next_expected_values,
+    check_same_shape(rewards.shape, action_values=action_values, next_expected_values=next_expected_values,
                       coefficients=coefficients, terminated=terminated, done=done)
     dtype = rewards.dtype
     for tensor in (action_values, next_expected_values, coefficients):
         dtype = torch.promote_types(dtype, tensor.dtype)
     rewards, action_values, coefficients = rewards.to(dtype), action_values.to(dtype), coefficients.to(dtype)
-    bootstrap = _bootstrap_values(next_expected_values.to(dtype), terminated)
+    bootstrap = bootstrap_values(next_expected_values.to(dtype), terminated)
     episode_ends = done | terminated
     n_steps = rewards.shape[-1]
     if n_steps == 0:
@@ -375,21 +370,21 @@ def off_policy_state_lambda_returns(
     Returns:
         ``G^λs``, shape ``[*B, T]``.
     """
-    gamma = _check_unit_interval(gamma, "gamma")
-    rewards = _as_float_tensor(rewards, "rewards")
-    values = _as_float_tensor(values, "values")
-    next_values = _as_float_tensor(next_values, "next_values")
-    terminated = _as_flags(terminated, "terminated")
-    done = _as_flags(done, "done")
+    gamma = check_unit_interval(gamma, "gamma")
+    rewards = check_float_tensor(rewards, "rewards")
+    values = check_float_tensor(values, "values")
+    next_values = check_float_tensor(next_values, "next_values")
+    terminated = check_flags(terminated, "terminated")
+    done = check_flags(done, "done")
     ratios = _check_ratios(ratios, "ratios", None)
-    _check_same_shape(rewards.shape, values=values, next_values=next_values, ratios=ratios,
+    check_same_shape(rewards.shape, values=values, next_values=next_values, ratios=ratios,
                       terminated=terminated, done=done)
     dtype = rewards.dtype
     for tensor in (values, next_values, ratios):
         dtype = torch.promote_types(dtype, tensor.dtype)
     rewards, values, ratios = rewards.to(dtype), values.to(dtype), ratios.to(dtype)
     lmbda = check_lambda(lmbda, rewards)
-    bootstrap = _bootstrap_values(next_values.to(dtype), terminated)
+    bootstrap = bootstrap_values(next_values.to(dtype), terminated)
     episode_ends = done | terminated
     n_steps = rewards.shape[-1]
     if n_steps == 0:
@@ -412,9 +407,9 @@ def off_policy_state_lambda_returns(
 
 def _check_ratios(x, name: str, expected_shape, ignored=None) -> torch.Tensor:
     """``x`` as a floating tensor of finite values >= 0 (NaN allowed where ``ignored``)."""
-    x = _as_float_tensor(x, name)
+    x = check_float_tensor(x, name)
     if expected_shape is not None:
-        _check_same_shape(expected_shape, **{name: x})
+        check_same_shape(expected_shape, **{name: x})
     valid = torch.isfinite(x) & (x >= 0)
     if ignored is not None:
         valid = valid | ignored
@@ -429,7 +424,7 @@ def _check_ratios(x, name: str, expected_shape, ignored=None) -> torch.Tensor:
 def _check_step_lambda(lmbda, like: torch.Tensor):
     """λ as a float in [0, 1], or a tensor of ``like``'s shape with every entry in [0, 1]."""
     if isinstance(lmbda, torch.Tensor) and lmbda.ndim > 0:
-        lmbda = _as_float_tensor(lmbda, "lmbda")
+        lmbda = check_float_tensor(lmbda, "lmbda")
         if lmbda.shape != like.shape:
             raise ValueError(f"lmbda as a tensor must have the shape of the per-step input, {tuple(like.shape)}, "
                              f"got {tuple(lmbda.shape)}")
@@ -437,4 +432,4 @@ def _check_step_lambda(lmbda, like: torch.Tensor):
             raise ValueError(f"lmbda must lie in [0, 1] at every step, got values from {lmbda.min().item()} to "
                              f"{lmbda.max().item()}")
         return lmbda.to(like.dtype)
-    return _check_unit_interval(lmbda, "lmbda")
+    return check_unit_interval(lmbda, "lmbda")

@@ -41,6 +41,19 @@ def plot_convergence(deltas, xlabel: str = "sweep", title: str = ""):
     return fig
 
 
+def report_planning(run, env, result, *, method: str, task: str, gamma: float, unit: str, status: str) -> dict:
+    """What a planning recipe shows of a :class:`~components.planning.PlanningResult`: the change per ``unit``
+    (sweep or iteration) as metrics rows, one line with the ``status``, the solution (:func:`report_solution`)
+    and the value of the start distribution. Returns :func:`report_solution`'s summary numbers."""
+    for k, change in enumerate(result.deltas, start=1):
+        run.log(**{unit: k, "max_value_change": change})
+    print(f"{method} on {task} (γ = {gamma:g}): {result.sweeps} {unit}s, {status}\n")
+    shown = report_solution(run, env, result.values, result.policy, deltas=result.deltas, xlabel=unit,
+                            title=f"{method}: {task}, γ = {gamma:g}")
+    print(f"\nvalue of the start distribution: {shown['start_value']:.4f}   (outputs in {run.path})")
+    return shown
+
+
 def report_solution(run, env, values, policy, *, deltas=None, title: str = "", xlabel: str = "sweep",
                     print_text: bool = True, visited=None) -> dict:
     """Print and save a solved MDP: ``solution.txt``, ``solution.json``, ``policy.png`` (values,

@@ -37,10 +37,7 @@ import math
 
 import torch
 
-from components.checks import check_count as _check_count
-from components.checks import check_non_negative as _check_non_negative
-from components.checks import check_positive as _check_positive
-from components.checks import check_discount, check_probability_rows
+from components.checks import check_count, check_discount, check_non_negative, check_positive, check_probability_rows
 from components.envs.model import FiniteModel
 
 __all__ = [
@@ -171,7 +168,7 @@ def greedy_action_mask(Q: torch.Tensor, atol: float = 0.0) -> torch.Tensor:
     Q = torch.as_tensor(Q)
     if Q.ndim < 2 or not Q.is_floating_point():
         raise ValueError(f"Q must be a floating tensor of shape [*batch, S, A], got {Q.dtype} {tuple(Q.shape)}")
-    atol = _check_non_negative(atol, "atol")
+    atol = check_non_negative(atol, "atol")
     return Q >= Q.amax(-1, keepdim=True) - atol
 
 
@@ -252,8 +249,8 @@ def policy_evaluation(
         (improved) policy with respect to ``Q^π``.
     """
     gamma = _resolve_gamma(model, gamma)
-    tol = _check_positive(tol, "tol")
-    max_sweeps = _check_count(max_sweeps, "max_sweeps")
+    tol = check_positive(tol, "tol")
+    max_sweeps = check_count(max_sweeps, "max_sweeps")
     probabilities = _policy_probabilities(model, policy, "policy")
     P, r, terminal = _float64_parts(model)
     batch_shape = torch.broadcast_shapes(model.batch_shape, probabilities.shape[:-2])
@@ -294,8 +291,8 @@ def value_iteration(
         the greedy policy of ``Q_k``.
     """
     gamma = _resolve_gamma(model, gamma)
-    tol = _check_positive(tol, "tol")
-    max_sweeps = _check_count(max_sweeps, "max_sweeps")
+    tol = check_positive(tol, "tol")
+    max_sweeps = check_count(max_sweeps, "max_sweeps")
     P, r, terminal = _float64_parts(model)
     V = P.new_zeros(*model.batch_shape, model.n_states)
 
@@ -336,8 +333,8 @@ def q_value_iteration(
     Args and returns: as :func:`value_iteration`.
     """
     gamma = _resolve_gamma(model, gamma)
-    tol = _check_positive(tol, "tol")
-    max_sweeps = _check_count(max_sweeps, "max_sweeps")
+    tol = check_positive(tol, "tol")
+    max_sweeps = check_count(max_sweeps, "max_sweeps")
     P, r, terminal = _float64_parts(model)
     Q = P.new_zeros(*model.batch_shape, model.n_states, model.n_actions)
 
@@ -392,9 +389,9 @@ def policy_iteration(
         iterations, ``deltas[i]`` is ``max |V^{π_i} - V^{π_{i-1}}|`` (with ``V^{π_{-1}} = 0``).
     """
     gamma = _resolve_gamma(model, gamma)
-    tol = _check_positive(tol, "tol")
-    max_iterations = _check_count(max_iterations, "max_iterations")
-    max_sweeps = _check_count(max_sweeps, "max_sweeps")
+    tol = check_positive(tol, "tol")
+    max_iterations = check_count(max_iterations, "max_iterations")
+    max_sweeps = check_count(max_sweeps, "max_sweeps")
     P, r, terminal = _float64_parts(model)
     batch_shape, n_states, n_actions = model.batch_shape, model.n_states, model.n_actions
     if initial_policy is None:
