@@ -1,7 +1,7 @@
 """Learning on dm-control with the value-based recipes: return against env steps, greedy return, wall time.
 
-Runs, in one process, the linear agent (tile-coded SARSA(λ), ``recipes/linear_sarsa_lambda.py`` with its
-task presets) and the tabular agent (Q-learning on a discretized state, ``recipes/q_learning.py``) on the
+Runs, in one process, the linear agent (tile-coded SARSA(λ), ``recipes/sarsa_lambda.py`` with its
+task settings) and the tabular agent (Q-learning on a discretized state, ``recipes/q_learning.py``) on the
 chosen tasks, with a uniformly random policy measured in the same run as the baseline. Prints a Markdown
 table -- training return of the first and last ten episodes, the greedy policy's return after training
 (one episode per run, no exploration), env steps (control steps of the simulator) and wall time -- and
@@ -63,7 +63,7 @@ def main() -> None:
     args = parser.parse_args()
     common = ["--episodes", str(args.episodes), "--runs", str(args.runs), "--seed", str(args.seed)]
     agents = {
-        "linear SARSA(λ = 0.9), preset": ("linear_sarsa_lambda", common),
+        "linear SARSA(λ = 0.9), preset": ("sarsa_lambda", common),
         "tabular Q-learning, 6 bins/dim": ("q_learning", common + [
             "--no-compare", "--state-bins", "6", "--epsilon", "0.05", "--alpha", "0.2", "--gamma", "0.99",
             "--action-repeat", str(REPEAT), "--init", str(REPEAT / (1 - 0.99))]),

@@ -150,7 +150,7 @@ def test_missing_package_is_one_line_naming_the_extra(tmp_path, capsys, monkeypa
 def test_video_goes_to_tensorboard(tmp_path):
     from PIL import Image
 
-    run_recipe("linear_sarsa_lambda", ["--task", "cartpole-swingup", "--episodes", "1", "--runs", "2", "--max-steps", "40",
+    run_recipe("sarsa_lambda", ["--task", "cartpole-swingup", "--episodes", "1", "--runs", "2", "--max-steps", "40",
                                        "--lmbda", "0.5", "--epsilon", "0.1", "--video", "--no-progress",
                                        "--out", str(tmp_path), "--logger", "tensorboard"])
     gif = (tmp_path / "greedy_policy.gif").read_bytes()

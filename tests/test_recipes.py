@@ -126,9 +126,9 @@ def test_td_control_flags_are_checked(tmp_path, capsys):
             run_recipe("sarsa", argv + ["--out", str(tmp_path / "x")])
         assert exit_info.value.code == 2
         assert flag in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:
+    with pytest.raises(SystemExit) as exit_info:  # traces are not in the fused engine: sarsa_lambda has no --engine
         run_recipe("sarsa_lambda", ["--engine", "fused", "--out", str(tmp_path / "x")])
-    assert exit_info.value.code == 2 and "--engine must be composed" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--engine" in capsys.readouterr().err
 
 
 # --- runs that stop early report the progress they made and keep their work ------------------------

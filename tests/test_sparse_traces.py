@@ -102,8 +102,8 @@ def test_sparse_traces_give_the_tabular_sarsa_lambda_numbers_on_a_q_table():
     assert torch.allclose(dense_q, sparse_q, atol=1e-6) and dense_q.abs().sum() > 0
 
 
-def test_linear_sarsa_lambda_recipe_gives_the_same_numbers_with_sparse_and_dense_traces():
-    from recipes.linear_sarsa_lambda import Config, build, train
+def test_tile_coded_sarsa_lambda_recipe_gives_the_same_numbers_with_sparse_and_dense_traces():
+    from recipes.sarsa_lambda import Config, build, train
 
     results = {}
     for storage in ("sparse", "dense"):

@@ -31,7 +31,7 @@ from components.functional.features import (cartesian_grid, rbf_features, tile_c
 from components.modules.linear import LinearQ
 
 __all__ = ["TileCoder", "TileCoderGroups", "RBFFeatures", "OneHotFeatures", "FEATURE_KINDS", "TILE_GROUPS",
-           "tile_groups", "linear_q_network"]
+           "tile_groups", "linear_q_network", "one_hot_q_network"]
 
 
 class TileCoder(TensorDictModuleBase):
@@ -390,3 +390,19 @@ def linear_q_network(low, high, n_actions: int, runs: int, *, features: str = "t
         coder = RBFFeatures(low, high, num_centres=rbf_centres)
         head = LinearQ(coder.n_features, n_actions, batch_shape=[runs], init=init, feature_key=coder.out_keys[0])
     return TensorDictSequential(coder, head), head
+
+
+def one_hot_q_network(n_states: int, n_actions: int, runs: int, *, init: float = 0.0):
+    """The value network ``observation → one-hot features → Q(s, ·)`` over integer states, one weight set per run.
+
+    ``Q(s, a) = w_aᵀ φ(s)`` with ``φ(s)`` the one-hot vector of ``s`` is ``W[s, a]``: a table written as a
+    linear function (Sutton & Barto, 2nd ed., §9.3), so SGD and the trace updaters give it exactly the
+    numbers of a :class:`~components.modules.QTable` with the same ``init`` (``tests/test_linear.py``).
+
+    Returns:
+        ``(network, head)``: a ``TensorDictSequential`` reading ``observation`` and writing ``action_value``,
+        and its dense :class:`~components.modules.LinearQ` (``weight`` ``[runs, n_states, n_actions]``).
+    """
+    features = OneHotFeatures(n_states)
+    head = LinearQ(n_states, n_actions, batch_shape=[runs], init=init, feature_key=features.out_keys[0])
+    return TensorDictSequential(features, head), head

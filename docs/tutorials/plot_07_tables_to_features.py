@@ -94,17 +94,17 @@ for other in [(-0.5, 0.0), (-0.48, 0.001), (-0.4, 0.005), (0.2, 0.05)]:
 # ------------------------
 #
 # The book's set-up: ε = 0 (the −1 rewards make :math:`Q = 0` optimistic, so greedy actions explore),
-# step size 0.5/8 (α is per tiling), replacing traces. ``recipes/linear_sarsa_lambda.py`` builds it from
+# step size 0.5/8 (α is per tiling), replacing traces. ``recipes/sarsa_lambda.py`` (``--features tiles``) builds it from
 # the pieces above (:func:`~components.modules.linear_q_network`) and the same
 # :class:`~components.objectives.EligibilityTraceUpdater` as the tabular SARSA(λ):
 
-from recipes import linear_sarsa_lambda
+from recipes import sarsa_lambda
 
-config = linear_sarsa_lambda.Config(task="mountain-car", episodes=20, runs=5, progress=False)
+config = sarsa_lambda.Config(task="mountain-car", episodes=20, runs=5, progress=False)
 curves, networks = {}, {}
 for lmbda in (0.0, 0.9):
-    agent = linear_sarsa_lambda.build(config, lmbda)
-    stats = linear_sarsa_lambda.train(config, agent)
+    agent = sarsa_lambda.build(config, lmbda)
+    stats = sarsa_lambda.train(config, agent)
     curves[f"λ = {lmbda:g}"] = stats.lengths[:, :config.episodes].double()
     networks[lmbda] = agent.network  # the value network: tile coder, then the linear head
     print(f"λ = {lmbda:g}: steps per episode {curves[f'λ = {lmbda:g}'].mean(0)[[0, 4, 9, 19]].round().tolist()} "
@@ -119,7 +119,7 @@ fig.axes[0].set_yscale("log")
 # %%
 # The first episode is long -- the car has to discover that rocking back and forth is the way out --
 # and traces shorten the learning: the −1s of a long episode reach every recently active tile at once.
-# (``python -m recipes linear_sarsa_lambda --task mountain-car --episodes 50`` measures 284 steps per episode over the first
+# (``python -m recipes sarsa_lambda --task mountain-car --episodes 50`` measures 284 steps per episode over the first
 # 50 episodes for λ = 0 and 211 for λ = 0.9, 10 runs; the book's Figure 12.10 shows the same ordering.)
 #
 # What has been learned is best seen as the book draws it (Figure 10.1): the cost-to-go
@@ -202,7 +202,7 @@ fig.tight_layout()
 # kept only where they are non-zero (:class:`~components.objectives.SparseTraceUpdater`), because with
 # 128 active tiles per step the dense trace tensor would be most of the cost:
 
-balance = linear_sarsa_lambda.Config(task="cartpole-balance", progress=False)
+balance = sarsa_lambda.Config(task="cartpole-balance", progress=False)
 print({field: getattr(balance, field) for field in ("action_repeat", "init", "gamma", "epsilon", "tile_groups",
                                                    "observation_low", "observation_high", "episodes")})
 
@@ -211,9 +211,9 @@ print({field: getattr(balance, field) for field in ("action_repeat", "init", "ga
 #
 # ::
 #
-#     python -m recipes linear_sarsa_lambda                   # cartpole-balance, 5 episodes: a first look
-#     python -m recipes linear_sarsa_lambda --preset benchmark # 500 episodes: the result above 900
-#     python -m recipes linear_sarsa_lambda --task cartpole-swingup --episodes 300 --video
+#     python -m recipes sarsa_lambda --task cartpole-balance  # tile coding, 5 episodes: a first look
+#     python -m recipes sarsa_lambda --preset benchmark        # 500 episodes: the result above 900
+#     python -m recipes sarsa_lambda --task cartpole-swingup --episodes 300 --video
 #     python -m recipes q_learning --task cartpole-balance --no-compare --episodes 150 --action-repeat 4 --init 400 --gamma 0.99
 #
 # ``--video`` writes a GIF of the greedy policy.
