@@ -42,6 +42,7 @@ __all__ = [
     "PROBABILITY_ATOL",
     "IndexRangeError",
     "check_float_tensor",
+    "check_finite_tensor",
     "check_flags",
     "check_float_pair",
     "check_same_shape",
@@ -321,6 +322,23 @@ def check_float_tensor(x, name: str):
         raise ValueError(f"{name} must be a real floating tensor, got dtype {x.dtype}")
     if not x.is_floating_point():
         x = x.to(torch.get_default_dtype())
+    return x
+
+
+def check_finite_tensor(x, name: str, where=None):
+    """Check that the tensor ``x`` holds no NaN or infinity (only at the entries where the bool tensor
+    ``where`` is True, if given: a next value stored for a terminal state may be NaN); returns ``x``.
+
+    An argument check, for inputs of a checked function (``rewards`` of an advantage estimate); during a
+    run, :func:`check_finite` names the step instead.
+    """
+    bad = ~torch.isfinite(x)
+    if where is not None:
+        bad = bad & where
+    n_bad = int(bad.sum())
+    if n_bad:
+        scope = "" if where is None else " where they are read"
+        raise ValueError(f"{name} must be finite{scope}: {n_bad} of {x.numel()} entries are NaN or inf")
     return x
 
 

@@ -11,6 +11,9 @@ tested against a slow, obvious Python loop (``tests/test_functional.py``). The m
   environment's and the fused engine's), and the start-state draw.
 * :mod:`~components.functional.episodes` -- running episode returns and lengths of batched runs.
 * :mod:`~components.functional.returns` -- Monte-Carlo, n-step and λ-returns.
+* :mod:`~components.functional.policy_gradient` -- the weights of policy-gradient losses: generalized
+  advantage estimates, the episodic ``γ^t`` factor, advantage normalisation (the reward-to-go is
+  :func:`discounted_returns`).
 * :mod:`~components.functional.traces` -- accumulating, replacing and dutch eligibility traces.
 * :mod:`~components.functional.importance` -- importance ratios ``ρ = π/μ`` in log space.
 * :mod:`~components.functional.importance_sampling` -- Monte-Carlo importance sampling: episode ratios,
@@ -53,7 +56,7 @@ the trajectory was cut, the episode goes on.
 across a ``done``: no reward or value of the next episode enters a return of the previous one.
 
 **Numbers.** ``gamma`` and ``lmbda`` are Python floats in [0, 1] (``lmbda`` of :func:`lambda_returns`
-may also be a ``[*B, T]`` tensor); ``n`` is an integer >= 1. Any floating dtype works and is kept: a
+and :func:`generalized_advantage_estimates` may also be a ``[*B, T]`` tensor); ``n`` is an integer >= 1. Any floating dtype works and is kept: a
 target has the wider dtype of its value inputs, a trace keeps the dtype of ``trace`` (integer inputs
 become the default dtype). Bad input raises ``ValueError`` naming the argument and what is allowed.
 
@@ -61,7 +64,8 @@ become the default dtype). Bad input raises ``ValueError`` naming the argument a
 a ``ValueError`` naming the bad one (the checks are :mod:`components.checks`); the math itself is an
 unchecked *kernel* with no data-dependent Python branch, no ``.item()`` and no raise, which
 ``torch.compile`` can trace: :func:`bootstrap_values`, the ``*_unchecked`` policies, :func:`finite_mdp_step`,
-:func:`finite_mdp_start` and :func:`update_episode_statistics`. The composed path and the compiled engine
+:func:`finite_mdp_start`, :func:`update_episode_statistics` and
+:func:`generalized_advantage_estimates_unchecked`. The composed path and the compiled engine
 (:class:`~components.loops.fused_control.FusedTabularControl`) call the same kernels.
 
 **Loops.** Nothing loops over batch elements. λ-returns and Monte-Carlo returns loop backwards over
@@ -102,6 +106,12 @@ from components.functional.off_policy import (
     off_policy_state_lambda_returns,
     off_policy_td_targets,
     trace_coefficients,
+)
+from components.functional.policy_gradient import (
+    episode_discounts,
+    generalized_advantage_estimates,
+    generalized_advantage_estimates_unchecked,
+    normalize_advantages,
 )
 from components.functional.returns import discounted_returns, lambda_returns, n_step_returns
 from components.functional.sampling import sample_categorical, sample_from_cdf, spawn_seeds
@@ -171,6 +181,11 @@ __all__ = [
     "discounted_returns",
     "n_step_returns",
     "lambda_returns",
+    # policy-gradient weights
+    "generalized_advantage_estimates",
+    "generalized_advantage_estimates_unchecked",
+    "episode_discounts",
+    "normalize_advantages",
     # traces
     "accumulating_trace",
     "replacing_trace",
