@@ -130,6 +130,14 @@ def test_done_cuts_the_sum_and_truncation_bootstraps_by_hand():
     torch.testing.assert_close(continued[0, 0], delta[0] + 0.25 * delta[1] + 0.0625 * delta[2])
 
 
+def test_a_terminated_step_counts_as_done():
+    rewards, values, next_values, terminated, done = random_trajectory((3,), 25, 13)
+    assert (terminated & done).any()
+    expected = generalized_advantage_estimates(rewards, values, next_values, terminated, done, 0.9, 0.8)
+    actual = generalized_advantage_estimates(rewards, values, next_values, terminated, done & ~terminated, 0.9, 0.8)
+    torch.testing.assert_close(actual, expected)
+
+
 # ---------------------------------------------------------------------------------------------------
 # Identities: λ-return minus the value; λ = 1 Monte-Carlo; λ = 0 TD error
 # ---------------------------------------------------------------------------------------------------

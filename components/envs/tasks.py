@@ -91,6 +91,9 @@ def short_corridor_model() -> FiniteModel:
     "right" moves right and "left" moves left (left in the first state bumps into the wall); in the
     second state the actions are switched. In the book the agent cannot tell the states apart -- a
     policy-gradient recipe feeds it a constant feature; the environment still reports the true state.
+    If "right" has probability ``p`` in every state, the start state is worth ``v(p) = (2p - 4) / (p (1 - p))``,
+    best at ``p* = 2 - √2 ≈ 0.586`` with ``v(p*) = -(6 + 4√2) ≈ -11.657``
+    (:func:`components.planning.short_corridor_start_value`).
     """
     S, LEFT, RIGHT = 4, 0, 1
     P = torch.zeros(S, 2, S)
