@@ -267,7 +267,8 @@ def test_a_model_without_terminal_states_is_refused_with_gamma_one():
     model = double_bandit_model()
     with pytest.raises(ValueError, match=IMPROPER):
         policy_state_values(model, torch.full((2, 2), 0.5))
-    assert policy_state_values(model, torch.full((2, 2), 0.5), gamma=0.5).tolist() == pytest.approx([2.5, 2.5])  # 1.25 / (1 - γ)
+    values = policy_state_values(model, torch.full((2, 2), 0.5), gamma=0.5)
+    assert values.tolist() == pytest.approx([2.5, 2.5])  # r_π = 1.25 per step, / (1 - γ)
 
 
 @pytest.mark.parametrize(

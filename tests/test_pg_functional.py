@@ -194,7 +194,7 @@ def test_gae_equals_torchrl(gamma, lmbda, batch_shape, T):
     # TorchRL multiplies the next value by (1 - terminated), so a NaN there would poison it: finite values.
     # Its done must include the terminations (its λ-sum is cut by done only), as the kit's done does here.
     # γ and λ are exact in float32: TorchRL rounds γ and γλ to float32 (next test).
-    rewards, values, next_values, terminated, done = data = random_trajectory(
+    rewards, values, next_values, terminated, done = random_trajectory(
         batch_shape, T, seed_of("torchrl", gamma, lmbda, batch_shape, T), nan_at_terminal=False)
     done = done | terminated
     advantage, value_target = torchrl_gae(rewards, values, next_values, terminated, done, gamma, lmbda)

@@ -45,7 +45,8 @@ __all__ = [
 ]
 
 
-def generalized_advantage_estimates(rewards, values, next_values, terminated, done, gamma: float, lmbda) -> torch.Tensor:
+def generalized_advantage_estimates(rewards, values, next_values, terminated, done, gamma: float,
+                                    lmbda) -> torch.Tensor:
     """Generalized advantage estimate: the ``(γλ)``-discounted sum of the TD errors to the episode's end.
 
     ``Â_t = Σ_{k=0}^{e-t} (γλ)^k δ_{t+k}``,   ``δ_t = r_t + γ (1 - terminated_t) V(s_{t+1}) - V(s_t)``
