@@ -14,6 +14,10 @@
   :class:`OneHotFeatures`, and :func:`linear_q_network` (``observation → features → LinearQ``).
 * :class:`MLPQ` / :class:`DecoupledQ` -- Q-networks for deep Q-learning: an MLP over a discrete action set
   and DecQN's per-dimension head (``Q(s, a) = mean_d Q_d(s, a_d)``), both optionally dueling.
+* Policies for policy gradients (:mod:`components.modules.policies`), TorchRL ``ProbabilisticActor`` s writing
+  ``action`` and ``action_log_prob``: :func:`softmax_table_policy`, :func:`softmax_linear_policy`,
+  :func:`action_feature_softmax_policy`, :func:`mlp_categorical_policy`, :func:`gaussian_policy`; their
+  heads (:func:`policy_head`), :func:`policy_probabilities` and :func:`policy_entropy`.
 * :class:`TargetPolicy` -- a target policy as data: ``π(·|s)`` (greedy, ε-greedy, softmax or a given table) and
   ``log π(a|s)`` of stored actions, for off-policy corrections.
 """
@@ -32,6 +36,9 @@ from components.modules.features import (FEATURE_KINDS, TILE_GROUPS, OneHotFeatu
                                          linear_q_network, tile_groups)
 from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.tables import QTable, VTable
+from components.modules.policies import (GAUSSIAN_STDS, ActionFeatureLogits, GaussianHead, action_feature_softmax_policy,
+                                         gaussian_policy, mlp_categorical_policy, policy_entropy, policy_head,
+                                         policy_probabilities, softmax_linear_policy, softmax_table_policy)
 from components.modules.target_policy import TARGET_POLICY_FAMILIES, TargetPolicy
 
 __all__ = [
@@ -59,4 +66,15 @@ __all__ = [
     "StateVisitSchedule",
     "TargetPolicy",
     "TARGET_POLICY_FAMILIES",
+    "softmax_table_policy",
+    "softmax_linear_policy",
+    "action_feature_softmax_policy",
+    "mlp_categorical_policy",
+    "gaussian_policy",
+    "ActionFeatureLogits",
+    "GaussianHead",
+    "GAUSSIAN_STDS",
+    "policy_head",
+    "policy_probabilities",
+    "policy_entropy",
 ]

@@ -101,8 +101,8 @@ class _QHead(TensorDictModuleBase):
     def action_values(self, observation: torch.Tensor) -> torch.Tensor:
         """The head's output ``[*B, *out_shape]`` for observations ``[*B, observation_dim]``."""
         if observation.shape[-1:] != (self.observation_dim,):
-            raise ValueError(f"{type(self).__name__} expects observations [..., {self.observation_dim}], "
-                             f"got {list(observation.shape)}")
+            raise ValueError(f"{type(self).__name__} expects observations [..., {self.observation_dim}] in "
+                             f"{self.observation_key!r}, got {list(observation.shape)}")
         features = self.trunk(observation.to(self.advantage.weight.dtype))
         out = self.advantage(features).unflatten(-1, self.out_shape)
         if self.dueling:  # Q = V + A − mean A (per dimension for the decoupled head)
