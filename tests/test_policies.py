@@ -239,6 +239,18 @@ def test_bounded_gaussian_stores_the_log_prob_of_the_action_sent_and_stays_in_bo
     assert (dist.log_prob(mesh).exp().sum() * cell).item() == pytest.approx(1.0, abs=0.02)
 
 
+def test_bounded_gaussian_entropy_is_estimated_from_samples():
+    """With a small σ, tanh is nearly linear over the draws: H ≈ H(N(μ, σ²)) + log(r (1 − tanh² μ))."""
+    torch.manual_seed(0)
+    actor = gaussian_policy(1, 1, low=-1.0, high=1.0, std_init=0.05, init=0.3)
+    td = TensorDict(features=torch.ones(1), batch_size=[])
+    expected = 0.5 * math.log(2 * math.pi * math.e * 0.05**2) + math.log(1 - math.tanh(0.3) ** 2)
+    entropy = policy_entropy(actor, td, num_samples=4000)
+    assert entropy.item() == pytest.approx(expected, abs=0.01)
+    entropy.backward()  # differentiable (pathwise): d/dlog σ of the estimate ≈ 1
+    assert policy_head(actor).log_std.grad.item() == pytest.approx(1.0, abs=0.05)
+
+
 # --------------------------------------------------------------------------- deterministic actions
 def test_deterministic_exploration_takes_the_argmax_and_the_mean():
     table = _randomise(softmax_table_policy(S, A, [RUNS]))

@@ -15,16 +15,11 @@ actions); :func:`policy_probabilities` and :func:`policy_entropy` are the two re
 The head (whose parameters an optimizer trains, and which tests inspect) is :func:`policy_head` ``(actor)``;
 ``actor.parameters()`` holds the same parameters.
 
-==================================  ===================================================  ===============
-factory                             ``π(a|s, θ)``                                        §
-==================================  ===================================================  ===============
-:func:`softmax_table_policy`        ``softmax_a h(s, a)``, ``h`` a table ``[runs, S, A]`` 13.1, eq. 13.2
-:func:`softmax_linear_policy`       ``softmax_a θ_aᵀ φ(s)`` (dense or tile indices)       13.1, eq. 13.3
-:func:`action_feature_softmax_      ``softmax_a θᵀ x(s, a)`` (the book's form)             13.1, eq. 13.3
-policy`
-:func:`mlp_categorical_policy`      ``softmax_a f_θ(s)_a``, an MLP (CartPole)             13.1
-:func:`gaussian_policy`             ``N(μ(s, θ), σ(s, θ)²)``, tanh-squashed if bounded    13.7, eq. 13.19-20
-==================================  ===================================================  ===============
+* :func:`softmax_table_policy` -- ``softmax_a h(s, a)`` with ``h`` a table ``[n_runs, S, A]`` (§13.1, eq. 13.2);
+* :func:`softmax_linear_policy` -- ``softmax_a θ_aᵀ φ(s)``, dense features or tile indices (§13.1, eq. 13.3);
+* :func:`action_feature_softmax_policy` -- ``softmax_a θᵀ x(s, a)``, the book's own form (§13.1, eq. 13.3);
+* :func:`mlp_categorical_policy` -- ``softmax_a f_θ(s)_a``, an MLP (CartPole; §13.1);
+* :func:`gaussian_policy` -- ``N(μ(s, θ), σ(s, θ)²)``, tanh-squashed when bounded (§13.7, eqs. 13.19-13.20).
 
 The tabular and linear policies keep one parameter set per independent run (``batch_shape=[n_runs]``,
 as :class:`~components.modules.QTable` and :class:`~components.modules.LinearQ`, which they reuse); the
@@ -483,8 +478,9 @@ def policy_entropy(actor: ProbabilisticActor, inputs, *, num_samples: int = 64) 
 
     Exact where the distribution has a closed form (softmax: ``−Σ_a π log π``; Gaussian:
     ``Σ_d ½ ln(2πe σ_d²)``). A tanh-squashed Gaussian has none: its entropy is then estimated as the mean
-    of ``−log π(a|s)`` over ``num_samples`` draws (unbiased and differentiable, TorchRL's PPO loss makes the
-    same fallback with one draw). ``inputs`` as for :func:`policy_probabilities`.
+    of ``−log π(a|s)`` over ``num_samples`` reparameterised draws (unbiased, with a pathwise gradient;
+    TorchRL's PPO loss makes the same fallback, with ``samples_mc_entropy`` draws). ``inputs`` as for
+    :func:`policy_probabilities`.
     """
     dist = actor.get_dist(_as_tensordict(actor, inputs))
     try:
