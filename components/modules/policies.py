@@ -282,7 +282,9 @@ class GaussianHead(TensorDictModuleBase):
       :class:`~tensordict.nn.NormalParamExtractor` into ``μ`` and ``σ = exp(·)`` (eq. 13.20 over the
       network's last hidden layer), the ``σ`` outputs starting at ``std_init``.
 
-    Use :func:`gaussian_policy` to build it.
+    Use :func:`gaussian_policy` to build it. The kit's own module because TorchRL's Gaussian actors take
+    ``loc`` and ``scale`` from one network, while the linear policy here keeps ``θ_μ``, ``θ_σ`` (or the
+    log-std) per independent run.
     """
 
     def __init__(self, mean: TensorDictModuleBase, action_dim: int, batch_shape: torch.Size, std: str,
