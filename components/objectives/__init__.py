@@ -1,4 +1,4 @@
-"""Losses and updaters: prediction, MC control, one action-value loss (TD to deep Q-learning), traces, off-policy MC.
+"""Losses and updaters: prediction, MC control, one action-value loss (TD to deep Q-learning), traces, off-policy MC, REINFORCE (policy gradient).
 
 TorchRL ``LossModule`` subclasses that read TensorDict keys and call :mod:`components.functional` for the math.
 
@@ -20,6 +20,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   where they are non-zero, for linear heads over tile coding (and large Q-tables).
 * :mod:`~components.objectives.off_policy_mc` -- off-policy Monte-Carlo prediction and control by ordinary
   or weighted importance sampling, in the book's incremental form (cumulative weights).
+* :mod:`~components.objectives.policy_gradient` -- REINFORCE, the Monte-Carlo policy gradient, with or without a
+  learned state-value baseline (:class:`PolicyGradientLoss`).
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
@@ -29,6 +31,7 @@ from components.objectives.deep_q import DeepQLoss
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
 from components.objectives.sparse_traces import SparseTraceUpdater
+from components.objectives.policy_gradient import PolicyGradientLoss, advantages, episode_step_index
 
 __all__ = [
     "MCPredictionLoss",
@@ -48,4 +51,7 @@ __all__ = [
     "SparseTraceUpdater",
     "OffPolicyMCLoss",
     "IS_WEIGHTINGS",
+    "PolicyGradientLoss",
+    "advantages",
+    "episode_step_index",
 ]
