@@ -1,4 +1,4 @@
-"""The loops that run an agent: online TD control, the fused tabular engine, evaluation, collection.
+"""The loops that run an agent: online TD control, the fused tabular engine, evaluation, collection, episodic policy gradients.
 
 Every loop takes its parts (env, value network, actor, loss, optimizer) as arguments and returns what it
 measured; none writes files: progress and metrics go to the objects the caller passes in (a run folder of
@@ -12,6 +12,8 @@ measured; none writes files: progress and metrics go to the objects the caller p
   from plain settings) and :func:`train_tabular_control` (either engine).
 * :mod:`.evaluation` -- :func:`evaluate_policy`: greedy returns of complete episodes.
 * :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
+* :mod:`.episodic` -- :func:`run_episodic_policy_gradient`: REINFORCE, one whole episode per run and one
+  update per batch of episodes (:func:`play_episodes`).
 * :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
 * :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`.
 """
@@ -23,6 +25,7 @@ check_import_order("components.loops")
 
 from .episodes import FINAL_WINDOW, EpisodeCurveLog, EpisodeStats, final_returns
 from .evaluation import evaluate_policy
+from .episodic import play_episodes, run_episodic_policy_gradient
 from .fused_control import FusedTabularControl
 from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_finished, run_online_control
 from .tabular_control import TabularControl, build_fused_control, build_tabular_control, train_tabular_control
@@ -35,6 +38,8 @@ __all__ = [
     "FINAL_WINDOW",
     "final_returns",
     "evaluate_policy",
+    "play_episodes",
+    "run_episodic_policy_gradient",
     "FusedTabularControl",
     "OnlineProgress",
     "ProgressSignal",

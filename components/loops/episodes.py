@@ -77,6 +77,30 @@ class EpisodeStats:
             self._returns, self._lengths, self.finished, self._current_return, self._current_length, reward, done)
         return done
 
+    def record(self, returns: torch.Tensor, lengths: torch.Tensor, steps: int | None = None) -> None:
+        """Record one whole episode of every run at once (for loops that play whole episodes, e.g.
+        :func:`~components.loops.episodic.run_episodic_policy_gradient`).
+
+        Args:
+            returns: ``[n_runs]`` undiscounted returns of the episodes.
+            lengths: ``[n_runs]`` their numbers of steps.
+            steps: env steps the batch took (default: the longest episode; runs step together).
+
+        Raises:
+            ValueError: a run has an unfinished episode from :meth:`update` (it would be mixed in).
+        """
+        if bool((self._current_length != 0).any()):
+            raise ValueError("EpisodeStats.record: some runs have an episode in progress (from update()); "
+                             "record whole episodes only between episodes")
+        returns = torch.as_tensor(returns).reshape(self.n_runs).to(torch.float64)
+        lengths = torch.as_tensor(lengths).reshape(self.n_runs).to(torch.long)
+        column = self.finished.clamp_max(self.max_episodes)  # the spare last column takes what does not fit
+        run = torch.arange(self.n_runs)
+        self._returns[run, column] = returns
+        self._lengths[run, column] = lengths
+        self.finished = self.finished + 1
+        self.steps += int(lengths.max()) if steps is None else int(steps)
+
     @property
     def all_finished(self) -> bool:
         """Whether every run has finished ``max_episodes`` episodes."""
