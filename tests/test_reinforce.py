@@ -344,3 +344,35 @@ def test_bad_settings_are_refused():
     td, *_ = hand_trajectory()
     with pytest.raises(KeyError, match="'action'"):
         PolicyGradientLoss(actor)(td.exclude("action"))
+
+
+def test_loop_advances_the_progress_bar_once_per_batch_of_episodes():
+    class Bar:
+        def __init__(self):
+            self.n, self.postfix = 0, None
+
+        def update(self, n):
+            self.n += n
+
+        def set_postfix(self, values, refresh=True):
+            self.postfix = values
+
+    env = make_env("short-corridor", batch_size=[3], seed=8)
+    actor, table = constant_feature_actor(3, p_right=0.5)
+    bar = Bar()
+    optimizer = torch.optim.SGD(table.parameters(), lr=0.0)
+    stats = run_episodic_policy_gradient(env, actor, PolicyGradientLoss(actor), optimizer, episodes=3, max_steps=100,
+                                         progress=bar)
+    assert bar.n == 3
+    assert float(bar.postfix["return"]) == pytest.approx(stats.returns[:, -1].mean().item(), rel=1e-3)
+
+
+def test_keys_can_be_renamed():
+    actor, _ = softmax_actor(2, logits=torch.randn(2, S, A))
+    td, *_ = hand_trajectory()
+    expected = PolicyGradientLoss(actor, gamma=0.9)(td.clone())["loss_actor"]
+    renamed = td.rename_key_(("collector", "mask"), "valid").rename_key_(("next", "reward"), ("next", "r"))
+    loss = PolicyGradientLoss(actor, gamma=0.9)
+    loss.set_keys(mask="valid", reward="r", advantage="delta")
+    torch.testing.assert_close(loss(renamed)["loss_actor"], expected)
+    assert "delta" in renamed.keys()

@@ -259,7 +259,8 @@ def collect_episodes(env, policy, max_steps: int) -> TensorDictBase:
     element's first episode and False after it ended.
 
     TorchRL's ``env.rollout(..., break_when_any_done=False, break_when_all_done=True)`` plays until every
-    element has finished an episode (elements that finish early start new ones, which the mask hides);
+    element has finished an episode (in torchrl 0.15 an element that finished is not stepped again: its
+    later rows repeat its last transition, which the mask hides);
     the mask is the layout :class:`EpisodeBuffer` hands out and the Monte-Carlo losses read. An episode
     still running after ``max_steps`` steps is cut there (its last step is not ``done``).
     """

@@ -31,7 +31,7 @@ from components.objectives.deep_q import DeepQLoss
 from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
 from components.objectives.sparse_traces import SparseTraceUpdater
-from components.objectives.policy_gradient import PolicyGradientLoss, advantages, episode_step_index
+from components.objectives.policy_gradient import PolicyGradientLoss, baseline_advantages, episode_step_index
 
 __all__ = [
     "MCPredictionLoss",
@@ -52,6 +52,6 @@ __all__ = [
     "OffPolicyMCLoss",
     "IS_WEIGHTINGS",
     "PolicyGradientLoss",
-    "advantages",
+    "baseline_advantages",
     "episode_step_index",
 ]

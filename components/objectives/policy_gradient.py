@@ -34,7 +34,7 @@ divides by the number of valid steps (mini-batches of a network shared by all ep
 ``action_log_prob`` (the behaviour's, written when acting) is only checked.
 
 **The advantage** ``G_t − b(S_t)`` is computed by :meth:`PolicyGradientLoss.targets` (the Monte-Carlo
-return) and :func:`advantages`; a one-step actor-critic (§13.5) would replace only the target by
+return) and :func:`baseline_advantages`; a one-step actor-critic (§13.5) would replace only the target by
 ``R_{t+1} + γ v̂(S_{t+1}, w)`` and multiply by the running ``I = γ^t`` the same way.
 
 What is TorchRL's and what is not: the loss is a TorchRL :class:`~torchrl.objectives.LossModule` with its
@@ -62,13 +62,13 @@ from components.checks import check_choice, check_discount
 from components.functional import discounted_returns
 from components.objectives._inputs import per_step_entry
 
-__all__ = ["PolicyGradientLoss", "advantages", "episode_step_index", "REDUCTIONS"]
+__all__ = ["PolicyGradientLoss", "baseline_advantages", "episode_step_index", "REDUCTIONS"]
 
 REDUCTIONS = ("sum", "mean")
 """The values of ``reduction=``: the sum over runs and steps (each run's own update) or the mean over valid steps."""
 
 
-def advantages(targets: torch.Tensor, baseline: torch.Tensor | None) -> torch.Tensor:
+def baseline_advantages(targets: torch.Tensor, baseline: torch.Tensor | None) -> torch.Tensor:
     """``δ_t = target_t − b(S_t)`` (detached): the weight of ``∇ ln π(A_t|S_t)`` in the policy gradient.
 
     ``targets`` is ``G_t`` for REINFORCE (§13.3-13.4); ``baseline`` ``v̂(S_t, w)`` or None for ``b = 0``.
@@ -289,7 +289,7 @@ class PolicyGradientLoss(LossModule):
         values = self.state_values(tensordict, mask) if self.critic_network is not None else None
         if values is not None:
             returns = returns.to(values.dtype)
-        advantage = advantages(returns, values)
+        advantage = baseline_advantages(returns, values)
         log_prob = self.log_probabilities(tensordict, mask)
         weight = (advantage * self.step_discounts(tensordict, mask)).to(log_prob.dtype)
         out = {"loss_actor": self._reduce(-weight * log_prob, mask)}
