@@ -42,10 +42,13 @@ from torch import nn
 from components.checks import check_count, check_indices
 from components.modules._initial import filled
 
-__all__ = ["LinearQ", "LinearV"]
+__all__ = ["LinearHead", "LinearQ", "LinearV"]
 
 
-class _LinearHead(TensorDictModuleBase):
+class LinearHead(TensorDictModuleBase):
+    """What the linear heads share: one weight ``[*batch_shape, F, width]`` per run and the read
+    :meth:`linear_values` (dense ``φ @ W`` or sparse ``Σ_j W[index_j]``); subclasses say which key they write."""
+
     def __init__(self, n_features: int, width: int | None, batch_shape, init, sparse: bool,
                  feature_key: NestedKey, out_key: NestedKey, dtype):
         super().__init__()
@@ -68,7 +71,7 @@ class _LinearHead(TensorDictModuleBase):
         with torch.no_grad():
             self.weight.copy_(self._init)
 
-    def _values(self, features: torch.Tensor) -> torch.Tensor:
+    def linear_values(self, features: torch.Tensor) -> torch.Tensor:
         """``φ @ W`` (dense) or ``Σ_j W[index_j]`` (sparse), ``[*batch_shape, *extra, width]``."""
         key, n = self.feature_key, len(self.batch_shape)
         if features.shape[:n] != self.batch_shape or features.ndim < n + 1:
@@ -95,7 +98,7 @@ class _LinearHead(TensorDictModuleBase):
                 f"in_keys={self.in_keys}, out_keys={self.out_keys})")
 
 
-class LinearQ(_LinearHead):
+class LinearQ(LinearHead):
     """Linear action values ``Q(s, ·) = φ(s)ᵀ W`` as a TensorDict module, one ``W`` per independent run.
 
     Reads ``features`` (dense ``[*batch_shape, *extra, F]`` floats, or with ``sparse=True`` the indices of
@@ -126,11 +129,11 @@ class LinearQ(_LinearHead):
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_key, self._values(tensordict.get(self.feature_key)))
+        tensordict.set(self.out_key, self.linear_values(tensordict.get(self.feature_key)))
         return tensordict
 
 
-class LinearV(_LinearHead):
+class LinearV(LinearHead):
     """Linear state values ``V(s) = wᵀ φ(s)`` as a TensorDict module, one ``w`` per independent run.
 
     Reads ``features`` as :class:`LinearQ` does and writes ``state_value`` ``[*batch_shape, *extra, 1]``
@@ -145,6 +148,6 @@ class LinearV(_LinearHead):
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_key, self._values(tensordict.get(self.feature_key)))
+        tensordict.set(self.out_key, self.linear_values(tensordict.get(self.feature_key)))
         return tensordict
 

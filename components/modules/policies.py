@@ -48,7 +48,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
 from components.checks import check_bounds, check_choice, check_count, check_positive
-from components.modules.linear import LinearQ, _LinearHead
+from components.modules.linear import LinearQ, LinearHead
 from components.modules.q_networks import MLPQ
 from components.modules.tables import QTable
 
@@ -168,7 +168,7 @@ def softmax_linear_policy(n_features: int, n_actions: int, batch_shape: Sequence
     return _categorical_actor(module, head.n_actions, action_key, logits_key)
 
 
-class ActionFeatureLogits(_LinearHead):
+class ActionFeatureLogits(LinearHead):
     """Linear preferences over action-dependent features, ``h(s, a, θ) = θᵀ x(s, a)`` (§13.1, eq. 13.3).
 
     Reads ``action_features`` ``[*batch_shape, *extra, A, F]`` -- one feature vector ``x(s, a)`` per action
@@ -212,7 +212,7 @@ class ActionFeatureLogits(_LinearHead):
         if self.n_actions is not None and features.shape[-2] != self.n_actions:
             raise ValueError(f"{self.feature_key!r} must have {self.n_actions} actions in its second-to-last dim "
                              f"([..., n_actions, features]), got shape {list(features.shape)}")
-        tensordict.set(self.out_key, self._values(features).squeeze(-1))
+        tensordict.set(self.out_key, self.linear_values(features).squeeze(-1))
         return tensordict
 
 
@@ -310,7 +310,7 @@ class GaussianHead(TensorDictModuleBase):
             loc, scale = self.split(out)
         elif self.log_std_head is not None:
             loc = out
-            log_scale = self.log_std_head._values(tensordict.get(self.log_std_head.feature_key))
+            log_scale = self.log_std_head.linear_values(tensordict.get(self.log_std_head.feature_key))
             scale = self.std_init * log_scale.exp()
         else:
             loc = out
