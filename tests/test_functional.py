@@ -17,6 +17,7 @@ import zlib
 
 import pytest
 import torch
+from random_data import random_flags
 from torchrl.objectives.value.functional import td0_return_estimate, td1_return_estimate, td_lambda_return_estimate
 
 from components.functional import (
@@ -74,19 +75,7 @@ def random_trajectory(batch_shape, T, seed=0) -> Trajectory:
     def normal(*size):
         return torch.randn(size, generator=generator, dtype=torch.float64)
 
-    def coin(probability):
-        return torch.rand(shape, generator=generator) < probability
-
-    done = coin(0.3)
-    terminated = done & coin(0.5)
-    flat_done, flat_terminated = done.view(-1, T), terminated.view(-1, T)
-    if T >= 7:  # every trajectory gets a termination and a truncation in the middle
-        flat_done[:, T // 3] = flat_terminated[:, T // 3] = True
-        flat_done[:, 2 * T // 3], flat_terminated[:, 2 * T // 3] = True, False
-    # The three ways a trajectory ends: cut while the episode runs, truncated, terminated.
-    flat_done[0, -1], flat_terminated[0, -1] = False, False
-    flat_done[1, -1], flat_terminated[1, -1] = True, False
-    flat_done[2, -1], flat_terminated[2, -1] = True, True
+    done, terminated = random_flags(shape, generator)
 
     next_q_values = normal(*shape, N_ACTIONS)
     next_probabilities = torch.softmax(2 * normal(*shape, N_ACTIONS), dim=-1)

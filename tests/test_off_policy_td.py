@@ -21,6 +21,7 @@ import zlib
 
 import pytest
 import torch
+from random_data import random_flags
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -77,21 +78,6 @@ class Data:
     coefficients: torch.Tensor  # c_t, some 0, some > 1
     next_q_values: torch.Tensor  # [*B, T, A], NaN where terminated
     next_probabilities: torch.Tensor
-
-
-def random_flags(shape, generator):
-    T = shape[-1]
-    done = torch.rand(shape, generator=generator) < 0.3
-    terminated = done & (torch.rand(shape, generator=generator) < 0.5)
-    flat_done, flat_terminated = done.view(-1, T), terminated.view(-1, T)
-    if T >= 7:  # a termination and a truncation in the middle of every row
-        flat_done[:, T // 3] = flat_terminated[:, T // 3] = True
-        flat_done[:, 2 * T // 3], flat_terminated[:, 2 * T // 3] = True, False
-    # The three ways a trajectory ends: cut while running, truncated, terminated.
-    flat_done[0, -1], flat_terminated[0, -1] = False, False
-    flat_done[1, -1], flat_terminated[1, -1] = True, False
-    flat_done[2, -1], flat_terminated[2, -1] = True, True
-    return done, terminated
 
 
 def random_data(batch_shape, T, seed) -> Data:

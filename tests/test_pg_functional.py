@@ -12,6 +12,7 @@ import zlib
 
 import pytest
 import torch
+from random_data import random_flags
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from components.functional import (
@@ -46,15 +47,7 @@ def random_trajectory(batch_shape, T, seed, consistent=False, nan_at_terminal=Tr
     def normal():
         return torch.randn(shape, generator=generator, dtype=torch.float64)
 
-    done = torch.rand(shape, generator=generator) < 0.3
-    terminated = done & (torch.rand(shape, generator=generator) < 0.5)
-    flat_done, flat_terminated = done.view(-1, T), terminated.view(-1, T)
-    if T >= 7:  # a termination and a truncation in the middle of every row
-        flat_done[:, T // 3] = flat_terminated[:, T // 3] = True
-        flat_done[:, 2 * T // 3], flat_terminated[:, 2 * T // 3] = True, False
-    flat_done[0, -1], flat_terminated[0, -1] = False, False  # cut while running
-    flat_done[1, -1], flat_terminated[1, -1] = True, False  # truncated
-    flat_done[2, -1], flat_terminated[2, -1] = True, True  # terminated
+    done, terminated = random_flags(shape, generator)
     rewards, values, next_values = normal(), normal(), normal()
     if consistent:
         following = torch.cat([values[..., 1:], next_values[..., -1:]], dim=-1)
