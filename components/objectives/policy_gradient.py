@@ -205,16 +205,20 @@ class PolicyGradientLoss(LossModule):
 
         An episode ends at a ``done``, at the last valid step before padding and at the trajectory's end.
         """
-        keys = self.tensor_keys
-        rewards = self._per_step(tensordict, ("next", keys.reward))
-        rewards = rewards if rewards.is_floating_point() else rewards.to(torch.get_default_dtype())
-        self._check_finite(rewards, mask, ("next", keys.reward))
-        done = self._per_step(tensordict, ("next", keys.done)).bool()
+        rewards = self.rewards(tensordict, mask)
+        done = self._per_step(tensordict, ("next", self.tensor_keys.done)).bool()
         ends = done.clone()
         ends[..., :-1] |= mask[..., :-1] & ~mask[..., 1:]  # the last valid step before padding ends its episode
-        rewards = torch.where(mask, rewards.detach(), torch.zeros_like(rewards))
         returns = discounted_returns(rewards, ends, self.gamma)
         return torch.where(mask, returns, torch.zeros_like(returns))
+
+    def rewards(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
+        """``R_{t+1}`` ``[*B, T]`` (floating, no gradient), checked finite at the valid steps, 0 outside the mask."""
+        key = ("next", self.tensor_keys.reward)
+        rewards = self._per_step(tensordict, key)
+        rewards = rewards if rewards.is_floating_point() else rewards.to(torch.get_default_dtype())
+        self._check_finite(rewards, mask, key)
+        return torch.where(mask, rewards.detach(), torch.zeros_like(rewards))
 
     def state_values(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
         """``v̂(S_t, w)`` ``[*B, T]`` of the critic (with its gradient)."""
@@ -279,23 +283,35 @@ class PolicyGradientLoss(LossModule):
         return per_step.sum() / mask.sum().clamp_min(1)
 
     # ------------------------------------------------------------------ loss
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
+    def step_terms(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor | float | None]:
+        """The per-step pieces of the loss, ``[*B, T]``: ``mask``; ``target`` (``G_t``, detached, 0 outside
+        the mask); ``value`` (``v̂(S_t, w)`` with its gradient, None without a critic); ``advantage``
+        (``target − b(S_t)``, detached); ``log_prob`` (``ln π(A_t|S_t, θ)`` with its gradient);
+        ``step_discount`` (``γ^t``, or the number 1.0). :meth:`forward` reduces them; an updater (e.g.
+        eligibility traces) can use them per step."""
         if tensordict.batch_dims < 1:
             raise ValueError(f"{type(self).__name__} needs trajectories [*B, T] with time last, got batch_size "
                              f"{list(tensordict.batch_size)}")
         mask = self.valid_steps(tensordict)
-        returns = self.targets(tensordict, mask)
+        targets = self.targets(tensordict, mask)
         values = self.state_values(tensordict, mask) if self.critic_network is not None else None
         if values is not None:
-            returns = returns.to(values.dtype)
-        advantage = baseline_advantages(returns, values)
+            targets = targets.to(values.dtype)
+        advantage = baseline_advantages(targets, values)
         log_prob = self.log_probabilities(tensordict, mask)
-        weight = (advantage * self.step_discounts(tensordict, mask)).to(log_prob.dtype)
+        return {"mask": mask, "target": targets, "value": values, "advantage": advantage, "log_prob": log_prob,
+                "step_discount": self.step_discounts(tensordict, mask)}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        terms = self.step_terms(tensordict)
+        mask, targets, values, advantage, log_prob = (terms[k] for k in ("mask", "target", "value", "advantage",
+                                                                          "log_prob"))
+        weight = (advantage * terms["step_discount"]).to(log_prob.dtype)
         out = {"loss_actor": self._reduce(-weight * log_prob, mask)}
         if values is not None:
-            out["loss_value"] = self._reduce(0.5 * (returns - values).pow(2), mask)
+            out["loss_value"] = self._reduce(0.5 * (targets - values).pow(2), mask)
         zero = torch.zeros_like(advantage)
-        tensordict.set(keys.value_target, torch.where(mask, returns, zero).detach())
+        tensordict.set(keys.value_target, torch.where(mask, targets, zero).detach())
         tensordict.set(keys.advantage, torch.where(mask, advantage, zero))
         return TensorDict(out, batch_size=[])
