@@ -1,4 +1,4 @@
-"""The loops that run an agent: online TD control, the fused tabular engine, evaluation, collection, episodic policy gradients.
+"""The loops that run an agent: online TD control, the fused tabular engine, evaluation, collection, episodic policy gradients, online actor-critic.
 
 Every loop takes its parts (env, value network, actor, loss, optimizer) as arguments and returns what it
 measured; none writes files: progress and metrics go to the objects the caller passes in (a run folder of
@@ -14,6 +14,8 @@ measured; none writes files: progress and metrics go to the objects the caller p
 * :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
 * :mod:`.episodic` -- :func:`run_episodic_policy_gradient`: REINFORCE, one whole episode per run and one
   update per batch of episodes (:func:`play_episodes`).
+* :mod:`.actor_critic` -- :func:`run_online_actor_critic`: one-step actor-critic (a loss and optimizers) or
+  actor-critic with eligibility traces (an updater), step by step on batched envs.
 * :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
 * :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`.
 """
@@ -26,6 +28,7 @@ check_import_order("components.loops")
 from .episodes import FINAL_WINDOW, EpisodeCurveLog, EpisodeStats, final_returns
 from .evaluation import evaluate_policy
 from .episodic import play_episodes, run_episodic_policy_gradient
+from .actor_critic import run_online_actor_critic
 from .fused_control import FusedTabularControl
 from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_finished, run_online_control
 from .tabular_control import TabularControl, build_fused_control, build_tabular_control, train_tabular_control
@@ -40,6 +43,7 @@ __all__ = [
     "evaluate_policy",
     "play_episodes",
     "run_episodic_policy_gradient",
+    "run_online_actor_critic",
     "FusedTabularControl",
     "OnlineProgress",
     "ProgressSignal",

@@ -1,4 +1,4 @@
-"""Losses and updaters: prediction, MC control, one action-value loss (TD to deep Q-learning), traces, off-policy MC, REINFORCE (policy gradient).
+"""Losses and updaters: prediction, MC control, one action-value loss (TD to deep Q-learning), traces, off-policy MC, REINFORCE (policy gradient), actor-critic.
 
 TorchRL ``LossModule`` subclasses that read TensorDict keys and call :mod:`components.functional` for the math.
 
@@ -22,6 +22,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   or weighted importance sampling, in the book's incremental form (cumulative weights).
 * :mod:`~components.objectives.policy_gradient` -- REINFORCE, the Monte-Carlo policy gradient, with or without a
   learned state-value baseline (:class:`PolicyGradientLoss`).
+* :mod:`~components.objectives.actor_critic` -- one-step actor-critic (:class:`ActorCriticLoss`) and
+  actor-critic with eligibility traces (:class:`ActorCriticTraces`, two trace updaters).
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
@@ -32,6 +34,7 @@ from components.objectives.off_policy_mc import IS_WEIGHTINGS, OffPolicyMCLoss
 from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOnlineTDLambda, control_trace_step
 from components.objectives.sparse_traces import SparseTraceUpdater
 from components.objectives.policy_gradient import PolicyGradientLoss, baseline_advantages, episode_step_index
+from components.objectives.actor_critic import ActorCriticLoss, ActorCriticTraces
 
 __all__ = [
     "MCPredictionLoss",
@@ -54,4 +57,6 @@ __all__ = [
     "PolicyGradientLoss",
     "baseline_advantages",
     "episode_step_index",
+    "ActorCriticLoss",
+    "ActorCriticTraces",
 ]
