@@ -10,6 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import A2CLoss, ValueEstimators
 
 from components.envs import make_env, random_walk_model, short_corridor_model
@@ -244,14 +245,12 @@ def test_traces_runs_are_independent_and_masked_runs_do_not_move():
 
 
 def test_traces_refuse_shared_parameters():
-    table = QTable(S, A, batch_shape=[2], out_key="logits")
     actor = softmax_table_policy(S, A, [2])
     critic = TensorDictModule(lambda x: x, in_keys=["observation"], out_keys=["state_value"])
     critic.table = policy_head(actor).table  # a parameter of both
     with pytest.raises(ValueError, match="share parameters"):
         ActorCriticTraces(actor, critic, gamma=0.9, lmbda_actor=0.5, lmbda_critic=0.5, alpha_actor=0.1,
                           alpha_critic=0.1)
-    del table
 
 
 # ----------------------------------------------------------------------------- the critic learns v_π
@@ -289,7 +288,6 @@ def constant_state_actor(n_runs, p_right):
     table = QTable(1, 2, batch_shape=[n_runs], observation_key="feature", out_key="logits", dtype=F64)
     with torch.no_grad():
         table.table[..., 1] = math.log(p_right / (1 - p_right))
-    from torchrl.modules import ProbabilisticActor
     actor = ProbabilisticActor(TensorDictSequential(feature, table), in_keys=["logits"],
                                distribution_class=torch.distributions.Categorical, return_log_prob=True)
     return actor, table

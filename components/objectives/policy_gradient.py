@@ -34,8 +34,9 @@ divides by the number of valid steps (mini-batches of a network shared by all ep
 ``action_log_prob`` (the behaviour's, written when acting) is only checked.
 
 **The advantage** ``G_t − b(S_t)`` is computed by :meth:`PolicyGradientLoss.targets` (the Monte-Carlo
-return) and :func:`baseline_advantages`; a one-step actor-critic (§13.5) would replace only the target by
-``R_{t+1} + γ v̂(S_{t+1}, w)`` and multiply by the running ``I = γ^t`` the same way.
+return) and :func:`baseline_advantages`; the one-step actor-critic (§13.5,
+:class:`~components.objectives.ActorCriticLoss`) replaces only the target by ``R_{t+1} + γ v̂(S_{t+1}, w)``
+and multiplies by the running ``I = γ^t`` the same way (:meth:`PolicyGradientLoss.step_terms`).
 
 What is TorchRL's and what is not: the loss is a TorchRL :class:`~torchrl.objectives.LossModule` with its
 keys (``action``, ``action_log_prob``, ``state_value``, ``advantage``, ``value_target``, ``("next",
