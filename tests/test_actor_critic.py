@@ -298,8 +298,9 @@ def constant_state_actor(n_runs, p_right):
 @pytest.mark.parametrize("use_traces", [False, True])
 def test_short_corridor_p_right_rises_from_0_1(use_traces):
     """At p = 0.1 the exact gradient of J(p) = v_start(p) is positive (J(0.11) > J(0.1); the maximum is at
-    p ≈ 0.59). With the critic started at v_π (so δ is an unbiased advantage, γ = 1), the expected
-    actor-critic step is that gradient: over 64 runs p(right) rises."""
+    p ≈ 0.59). The actor sees one constant state, the critic (a VTable) the true state; with the critic started at
+    v_π (so δ is an unbiased advantage, γ = 1), the expected actor-critic step is that gradient: over 64 runs
+    p(right) rises (to about 0.24 on average after 8 episodes with these seeds; every run rose)."""
     assert short_corridor_start_value(0.11) > short_corridor_start_value(0.1)
     torch.manual_seed(7)
     n_runs = 64
@@ -317,8 +318,8 @@ def test_short_corridor_p_right_rises_from_0_1(use_traces):
         optimizers = [torch.optim.SGD(table.parameters(), lr=2e-3), torch.optim.SGD(critic.parameters(), lr=0.01)]
     run_online_actor_critic(env, actor, learner, optimizers, episodes=8)
     after = torch.softmax(table.table.detach()[:, 0], -1)[:, 1]
-    assert after.mean() > 0.13
-    assert (after > 0.1).double().mean() > 0.7
+    assert after.mean() > 0.15
+    assert (after > 0.1).double().mean() > 0.9
 
 
 # ----------------------------------------------------------------------------- TorchRL's A2CLoss
