@@ -13,7 +13,8 @@
 * Features: :class:`TileCoder`, :class:`TileCoderGroups` (tile coding), :class:`RBFFeatures`,
   :class:`OneHotFeatures`, and :func:`linear_q_network` (``observation → features → LinearQ``).
 * :class:`MLPQ` / :class:`DecoupledQ` -- Q-networks for deep Q-learning: an MLP over a discrete action set
-  and DecQN's per-dimension head (``Q(s, a) = mean_d Q_d(s, a_d)``), both optionally dueling.
+  and DecQN's per-dimension head (``Q(s, a) = mean_d Q_d(s, a_d)``), both optionally dueling;
+  :class:`RunMLP` -- one MLP per independent run (TorchRL's ``MultiAgentMLP``, the runs leading).
 * Policies for policy gradients (:mod:`components.modules.policies`), TorchRL ``ProbabilisticActor`` s writing
   ``action`` and ``action_log_prob``: :func:`softmax_table_policy`, :func:`softmax_linear_policy`,
   :func:`action_feature_softmax_policy`, :func:`mlp_categorical_policy`, :func:`gaussian_policy`; their
@@ -35,6 +36,7 @@ from components.modules.linear import LinearQ, LinearV
 from components.modules.features import (FEATURE_KINDS, TILE_GROUPS, OneHotFeatures, RBFFeatures, TileCoder, TileCoderGroups,
                                          linear_q_network, tile_groups)
 from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
+from components.modules.run_mlp import RunMLP
 from components.modules.tables import QTable, VTable
 from components.modules.policies import (GAUSSIAN_STDS, ActionFeatureLogits, GaussianHead, action_feature_softmax_policy,
                                          gaussian_policy, mlp_categorical_policy, policy_entropy, policy_head,
@@ -57,6 +59,7 @@ __all__ = [
     "MLPQ",
     "DecoupledQ",
     "joint_action_value",
+    "RunMLP",
     "EpsilonGreedyActor",
     "EpsilonSchedule",
     "ConstantSchedule",

@@ -50,6 +50,7 @@ from torchrl.modules.distributions import IndependentNormal, TanhNormal
 from components.checks import check_bounds, check_choice, check_count, check_positive
 from components.modules.linear import LinearQ, LinearHead
 from components.modules.q_networks import MLPQ
+from components.modules.run_mlp import RunMLP
 from components.modules.tables import QTable
 
 __all__ = [
@@ -240,7 +241,8 @@ def action_feature_softmax_policy(n_features: int, n_actions: int, batch_shape: 
 
 def mlp_categorical_policy(observation_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64), *,
                            activation: str = "tanh", observation_key: NestedKey = "observation",
-                           action_key: NestedKey = "action", logits_key: NestedKey = "logits") -> ProbabilisticActor:
+                           action_key: NestedKey = "action", logits_key: NestedKey = "logits",
+                           runs: int | None = None) -> ProbabilisticActor:
     """Soft-max over the outputs of an MLP, ``π(a|s, θ) = softmax_a f_θ(s)_a`` (§13.1, "the action
     preferences can be parameterized arbitrarily ... e.g. by a deep artificial neural network").
 
@@ -254,13 +256,20 @@ def mlp_categorical_policy(observation_dim: int, n_actions: int, hidden: Sequenc
         hidden: hidden-layer widths.
         activation: ``"tanh"`` (default), ``"relu"``, ``"elu"`` or ``"silu"``.
         observation_key, action_key, logits_key: keys read and written.
+        runs: None (one network for the whole batch), or ``n_runs`` independent networks, one per run
+            (:class:`~components.modules.RunMLP`: observations ``[n_runs, *extra, observation_dim]``), as the
+            tables and linear policies keep one θ per run.
 
     Returns:
-        the actor; ``policy_head(actor)`` is the ``MLPQ``.
+        the actor; ``policy_head(actor)`` is the ``MLPQ`` (or the ``RunMLP``).
 
     Raises:
         ValueError: (when called) an observation whose last dim is not ``observation_dim`` (naming the key).
     """
+    if runs is not None:
+        head = RunMLP(observation_dim, n_actions, runs, hidden, activation=activation, in_key=observation_key,
+                      out_key=logits_key)
+        return _categorical_actor(head, head.out_features, action_key, logits_key)
     head = MLPQ(observation_dim, n_actions, hidden, activation=activation, observation_key=observation_key,
                 action_value_key=logits_key)
     return _categorical_actor(head, head.n_actions, action_key, logits_key)
