@@ -1,0 +1,248 @@
+"""What the policy-gradient recipes (``reinforce``, and an ``actor_critic`` to come) write about their runs.
+
+The runs of one batch are split into consecutive blocks of equal size, one per *setting* (a step size, or a
+pair of actor and critic step sizes); :class:`Setting` names them. The report
+(:func:`report_policy_gradient`) draws the return of every episode, mean ± standard error over a setting's
+runs, against the optimum ``v*`` where it is known (the short corridor's ``−(6 + 4√2)``, a finite MDP's value
+iteration), the learned action probabilities (the corridor: ``π(right)`` per episode against
+``p* = 2 − √2``; a table: run 0's most probable action in every state, drawn on the grid), one metrics row per
+episode, the headline numbers (the mean return of the last episodes per setting, with its standard error; the
+exact value ``J(θ)`` of the learned stochastic policies on finite MDPs; greedy returns) and the final
+checkpoint. :class:`PolicyProgress` follows the training (``on_episode_end``): progress, the probability
+history, and checkpoints every minute and when the run is stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from components.functional import standard_error
+from components.io.plots import plot_curves
+from components.loops.online import CHECKPOINT_EVERY_S
+from components.planning import SHORT_CORRIDOR_OPTIMAL_P, SHORT_CORRIDOR_OPTIMAL_VALUE, policy_objective
+from components.text import format_table
+
+__all__ = ["Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES"]
+
+FINAL_EPISODES = 100
+"""The headline return is the mean over each run's last this many episodes (all of them in shorter runs)."""
+
+
+def step_size_text(alpha: float) -> str:
+    """``2^-12`` for a power of two, else ``%g``."""
+    if alpha > 0:
+        exponent = math.log2(alpha)
+        if abs(exponent - round(exponent)) < 1e-9:
+            return f"2^{int(round(exponent))}"
+    return f"{alpha:g}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One block of runs: the actor's step size and the critic's (0: no baseline)."""
+
+    alpha: float
+    alpha_w: float = 0.0
+
+    @property
+    def name(self) -> str:
+        """Metric-column name, e.g. ``reinforce_2^-13`` or ``baseline_2^-9_w_2^-6``."""
+        if self.alpha_w:
+            return f"baseline_{step_size_text(self.alpha)}_w_{step_size_text(self.alpha_w)}"
+        return f"reinforce_{step_size_text(self.alpha)}"
+
+    @property
+    def label(self) -> str:
+        """Legend text, e.g. ``REINFORCE α=2^-13`` or ``with baseline α^θ=2^-9, α^w=2^-6``."""
+        if self.alpha_w:
+            return f"with baseline α^θ={step_size_text(self.alpha)}, α^w={step_size_text(self.alpha_w)}"
+        return f"REINFORCE α={step_size_text(self.alpha)}"
+
+
+class PolicyProgress:
+    """``on_episode_end(stats)`` of a policy-gradient loop: records progress in the run folder, the action
+    probabilities after every episode (:meth:`history`, corridor and tables), and keeps a checkpoint of the
+    agents (every ``every_s`` seconds and when the run is stopped early; :meth:`save` writes it).
+
+    Args:
+        run_dir: the run's :class:`~components.io.RunDir`.
+        agents: the :class:`~components.loops.policy_agents.PolicyAgents` trained.
+        env_steps_per_step: env steps one batched step counts (runs x action repeat).
+        env_steps_before, episodes_before: progress of earlier parts of the same run (added).
+    """
+
+    def __init__(self, run_dir, agents, *, env_steps_per_step: int, env_steps_before: int = 0,
+                 episodes_before: int = 0, every_s: float = CHECKPOINT_EVERY_S):
+        self.run_dir, self.agents = run_dir, agents
+        self.env_steps_per_step = int(env_steps_per_step)
+        self.env_steps_before, self.episodes_before = int(env_steps_before), int(episodes_before)
+        self.stats = None
+        self._history: list[torch.Tensor] = []
+        run_dir.keep(self.save, every_s=every_s)
+
+    def __call__(self, stats) -> None:
+        self.stats = stats
+        if self.agents.kind == "corridor":  # π(right) of every run after this episode
+            self._history.append(self.agents.probabilities()[:, 1].clone())
+        self.run_dir.record_progress(**self.progress())
+
+    def history(self) -> torch.Tensor | None:
+        """``[n_runs, episodes]``: π(right) after every episode (the corridor), else None."""
+        return torch.stack(self._history, -1) if self._history else None
+
+    def progress(self) -> dict:
+        steps, episodes = (self.stats.steps, self.stats.total_episodes) if self.stats is not None else (0, 0)
+        return {"env_steps": self.env_steps_before + steps * self.env_steps_per_step,
+                "episodes": self.episodes_before + episodes}
+
+    def save(self) -> dict:
+        state = self.agents.state_dict()
+        if self.stats is not None:
+            state["episode_stats"] = self.stats.state_dict()
+        history = self.history()
+        if history is not None:
+            state["p_right"] = history
+        self.run_dir.save_checkpoint(state)
+        return self.progress()
+
+
+def optimum(agents) -> tuple[float | None, float | None]:
+    """``(v*, p*)``: the optimal value of the start where it is known, and the corridor's best π(right)."""
+    if agents.kind == "corridor":
+        return SHORT_CORRIDOR_OPTIMAL_VALUE, SHORT_CORRIDOR_OPTIMAL_P
+    if agents.kind == "finite":
+        from components.io.reporting import OptimalPolicyCheck
+
+        return OptimalPolicyCheck(agents.env.model, gamma=agents.gamma).optimal_value, None
+    return None, None
+
+
+def _blocks(values: torch.Tensor, settings: list[Setting]) -> dict[Setting, torch.Tensor]:
+    runs = values.shape[0] // len(settings)
+    return {s: values[k * runs:(k + 1) * runs] for k, s in enumerate(settings)}
+
+
+def exact_values(agents) -> torch.Tensor | None:
+    """``J(θ)`` ``[n_runs]`` of every run's stochastic policy on the task's model (finite MDPs), else None."""
+    probabilities = agents.probabilities()
+    if probabilities is None:
+        return None
+    model = agents.env.model
+    if agents.kind == "corridor":  # one row for every state
+        probabilities = probabilities.unsqueeze(-2).expand(-1, model.n_states, -1)
+    try:
+        return policy_objective(model, probabilities.double(), agents.gamma)
+    except ValueError:  # an improper policy with γ = 1 (never reaches the goal from some state)
+        return None
+
+
+def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title: str, history=None,
+                           greedy_returns: torch.Tensor | None = None, video_policy=None, video_steps: int = 1000) -> dict:
+    """The figures, metrics rows, printed table, checkpoint and headline numbers of a policy-gradient run.
+
+    Args:
+        run: the :class:`~components.io.RunDir`.
+        agents: the trained :class:`~components.loops.policy_agents.PolicyAgents` (all settings' runs in one
+            batch; for a network trained setting by setting, the last one's: only its env is used, for video).
+        stats: the :class:`~components.loops.EpisodeStats` of all runs, blocks of runs in ``settings`` order.
+        settings: the settings, one per block.
+        title: the figures' title.
+        history: ``[n_runs, episodes]`` π(right) after every episode (the corridor), or None.
+        greedy_returns: ``[n_runs]`` the greedy policy's returns (tasks without a model), or None.
+        video_policy: film one episode of this policy on ``agents.env`` (dm-control; ``--video``), or None.
+
+    Returns:
+        the summary numbers (a dict for :meth:`RunDir.write_summary`), without ``env_steps``.
+    """
+    returns = stats.completed_returns().float()
+    episodes = returns.shape[1]
+    x = torch.arange(1, episodes + 1)
+    by_setting = _blocks(returns, settings)
+    v_star, p_star = optimum(agents)
+
+    fig = plot_curves(x, {s.label: r for s, r in by_setting.items()}, "episode",
+                      f"return of the episode (mean ± s.e. over {len(next(iter(by_setting.values())))} runs)", title)
+    if v_star is not None:
+        fig.axes[0].axhline(v_star, color="black", linestyle="--", linewidth=1, label=f"v* = {v_star:.3g}")
+        fig.axes[0].legend(loc="lower right")
+    run.save_figure(fig, "returns.png")
+
+    p_by_setting = _blocks(history, settings) if history is not None else {}
+    if p_by_setting:
+        fig = plot_curves(x, {s.label: p for s, p in p_by_setting.items()}, "episode", "π(right) after the episode",
+                          title)
+        fig.axes[0].axhline(p_star, color="black", linestyle="--", linewidth=1, label=f"p* = 2 − √2 ≈ {p_star:.3f}")
+        fig.axes[0].legend(loc="lower right")
+        run.save_figure(fig, "action_probabilities.png")
+    elif agents.kind == "finite":
+        probabilities = agents.probabilities()
+        from components.envs import make_env
+
+        single = make_env(agents.task)
+        try:
+            from components.planning import policy_state_values
+
+            values = policy_state_values(single.model, probabilities[0].double(), agents.gamma)
+        except ValueError:
+            values = None
+        fig = single.render(values=values, policy=probabilities[0].argmax(-1),
+                            title=f"run 0 of {settings[0].label}: most probable action, v_π")
+        run.save_figure(fig, "action_probabilities.png")
+        run.save_text("action_probabilities.txt", format_table(
+            [[single.model.state_names[s] if single.model.state_names else s,
+              *[f"{p:.3f}" for p in probabilities[0, s].tolist()]] for s in range(probabilities.shape[1])],
+            ["state", *(single.model.action_names or [str(a) for a in range(probabilities.shape[-1])])]))
+
+    for k in range(episodes):
+        row = {"episode": k + 1}
+        for s, r in by_setting.items():
+            row[f"return_{s.name}"] = r[:, k].mean().item()
+            row[f"return_{s.name}_se"] = standard_error(r[:, k])
+        for s, p in p_by_setting.items():
+            row[f"p_right_{s.name}"] = p[:, k].mean().item()
+        run.log(**row)
+
+    values = exact_values(agents)
+    values_by_setting = _blocks(values, settings) if values is not None else {}
+    greedy_by_setting = _blocks(greedy_returns, settings) if greedy_returns is not None else {}
+    window = min(FINAL_EPISODES, episodes)
+    results, rows = {}, []
+    for s, r in by_setting.items():
+        final, area = r[:, -window:].mean(1), r.mean(1)
+        results[f"final_mean_return_{s.name}"], results[f"final_mean_return_{s.name}_se"] = final.mean().item(), standard_error(final)
+        results[f"mean_return_{s.name}"], results[f"mean_return_{s.name}_se"] = area.mean().item(), standard_error(area)
+        row = [s.label, f"{final.mean():.2f} ± {standard_error(final):.2f}", f"{area.mean():.2f} ± {standard_error(area):.2f}"]
+        if s in p_by_setting:
+            p = p_by_setting[s][:, -1]
+            results[f"final_p_right_{s.name}"], results[f"final_p_right_{s.name}_se"] = p.mean().item(), standard_error(p)
+            results[f"min_p_right_{s.name}"] = p_by_setting[s].min().item()
+            row.append(f"{p.mean():.3f} ± {standard_error(p):.3f}")
+        if s in values_by_setting:
+            v = values_by_setting[s]
+            results[f"policy_value_{s.name}"], results[f"policy_value_{s.name}_se"] = v.mean().item(), standard_error(v)
+            row.append(f"{v.mean():.3f} ± {standard_error(v):.3f}")
+        if s in greedy_by_setting:
+            g = greedy_by_setting[s].double()
+            results[f"greedy_return_{s.name}"], results[f"greedy_return_{s.name}_se"] = g.mean().item(), standard_error(g)
+            row.append(f"{g.mean():.1f} ± {standard_error(g):.1f}")
+        rows.append(row)
+    headers = ["setting", f"return, last {window} episodes", f"return, all {episodes} episodes"]
+    headers += ["final π(right)"] * bool(p_by_setting) + ["J(θ) exact"] * bool(values_by_setting)
+    headers += ["greedy return"] * bool(greedy_by_setting)
+    print(f"\n{title}: mean ± s.e. over runs")
+    print(format_table(rows, headers))
+    if v_star is not None:
+        results["optimal_value"] = v_star
+        print(f"optimum v* = {v_star:.4f}" + (f" at p* = {p_star:.4f}" if p_star is not None else ""))
+    if p_star is not None:
+        results["optimal_p_right"] = p_star
+    if video_policy is not None:
+        from components.io.video import record_episode
+
+        print(f"video: {record_episode(agents.env, video_policy, run.path / 'greedy_policy.gif', max_steps=video_steps)}")
+    print(f"(outputs in {run.path})")
+    results["settings"] = [dataclasses.asdict(s) | {"name": s.name} for s in settings]
+    return results

@@ -1,0 +1,227 @@
+"""The parts of a policy-gradient agent for a task: env, policy (actor), optional critic, per-run step sizes.
+
+Used by the ``reinforce`` recipe (episodic, §13.3-13.4) and meant for an ``actor_critic`` recipe (online,
+§13.5): :func:`build_policy_agents` returns the env and modules, whatever loop trains them. What a task gets
+depends on its kind (:func:`policy_kind`):
+
+* ``"corridor"`` -- the short corridor of Example 13.1, whose agent cannot tell its states apart. The book's
+  parameterisation: the action features ``x(s, right) = [1, 0]`` and ``x(s, left) = [0, 1]`` in every state
+  (:func:`corridor_action_features`), ``h(s, a, θ) = θᵀ x(s, a)`` (:func:`~components.modules.action_feature_softmax_policy`),
+  so ``π(right) = softmax(θ)_0``; the critic ``v̂(s, w) = w`` is one number per run (a constant feature).
+* ``"finite"`` -- the other finite MDPs: a softmax table ``θ[s, a]`` per run, the critic a ``VTable``.
+* ``"network"`` -- gymnasium tasks (CartPole-v1): an MLP categorical policy and an MLP critic (TorchRL's
+  ``MLP`` through :class:`~components.modules.MLPQ`); one network for all runs, the runs being the env's batch.
+* ``"tiles"`` -- dm-control tasks: a linear softmax over tile-coded observations and the discretized actions
+  (:func:`~components.envs.wrappers.with_discrete_actions`), a tile-coded linear critic; one parameter set per run.
+  A linear softmax rather than a Gaussian: its parameters are per run, so several step sizes share one batch
+  (as on the tables), and it reads the same tile coding as ``sarsa_lambda``'s agents on these tasks.
+
+**Several step sizes in one batch** (the kit's convention: tabular step sizes are weights on the loss, used
+with SGD at lr = 1). The runs are split into ``settings`` consecutive blocks of ``runs`` runs; block ``k``
+learns with ``α_k``. A loss summed over runs (``reduction="sum"``) reaches run ``i``'s parameters only through
+run ``i``'s term, so weighting that term by ``α_i`` is multiplying the gradient of run ``i``'s parameters by
+``α_i``: :func:`per_run_step_sizes` does it with a gradient hook, and ``SGD(lr=1)`` then makes each run's
+update exactly its own, at its own step size. A critic step size of 0 with ``v̂ = 0`` at the start is no
+baseline at all: REINFORCE with and without a baseline can share a batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import ProbabilisticActor
+
+from components.envs import make_env, task_kind
+from components.envs.wrappers import observation_ranges, with_discrete_actions
+from components.modules import (LinearV, MLPQ, TileCoderGroups, VTable, action_feature_softmax_policy,
+                                mlp_categorical_policy, policy_head, policy_probabilities, softmax_linear_policy,
+                                softmax_table_policy, tile_groups)
+
+__all__ = ["POLICY_KINDS", "PolicyAgents", "build_policy_agents", "corridor_action_features", "per_run_step_sizes",
+           "policy_kind", "setting_of_runs", "logit_of"]
+
+POLICY_KINDS = ("corridor", "finite", "network", "tiles")
+"""What :func:`policy_kind` returns: the short corridor, other finite MDPs, gymnasium tasks, dm-control tasks."""
+
+#: The book's action features of Example 13.1 (rows: the env's actions, 0 = left, 1 = right).
+CORRIDOR_FEATURES = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+
+#: The observation ranges of the tile coding on cartpole-balance (as sarsa_lambda's agents: the balancing region).
+TILE_RANGES = {"cartpole-balance": ((-1.5, -1.0, -0.4, -2.0, -3.0), (1.5, 1.0, 0.4, 2.0, 3.0))}
+
+
+def policy_kind(task: str) -> str:
+    """One of :data:`POLICY_KINDS` for a task name (ValueError for an unknown task, as ``make_env``)."""
+    kind = task_kind(task)
+    if task == "short-corridor":
+        return "corridor"
+    return {"finite": "finite", "gym": "network", "dm_control": "tiles"}.get(kind) or _unsupported(task, kind)
+
+
+def _unsupported(task: str, kind: str):
+    raise ValueError(f"task {task!r} ({kind}) has no policy-gradient agent here; use a finite MDP, a gymnasium "
+                     f"classic-control task or a dm-control task")
+
+
+def logit_of(p: float) -> float:
+    """``ln(p / (1 − p))``: the preference gap that gives a two-action softmax probability ``p``."""
+    return math.log(p / (1.0 - p))
+
+
+def corridor_action_features() -> TensorDictModule:
+    """``observation -> action_features [*batch, 2, 2]``: ``x(s, left) = [0, 1]``, ``x(s, right) = [1, 0]`` in every
+    state (Example 13.1: the agent cannot tell the states apart), and ``state_feature`` = 0, the constant
+    feature of the critic ``v̂(s, w) = w``."""
+    def features(observation):
+        return (CORRIDOR_FEATURES.to(torch.get_default_dtype()).expand(*observation.shape, 2, 2),
+                torch.zeros_like(observation))
+    return TensorDictModule(features, in_keys=["observation"], out_keys=["action_features", "state_feature"])
+
+
+def setting_of_runs(settings: int, runs: int) -> torch.Tensor:
+    """``[settings * runs]`` int64: the setting (block) of every run, ``0 0 ... 1 1 ...``."""
+    return torch.arange(settings).repeat_interleave(runs)
+
+
+def per_run_step_sizes(module: torch.nn.Module, step_sizes: torch.Tensor) -> list:
+    """Multiply the gradient of every per-run parameter of ``module`` (leading dim ``n_runs``) by its run's step
+    size ``step_sizes [n_runs]``: run ``i``'s loss term weighted by ``α_i`` (see the module). Use with
+    ``SGD(lr=1)``. Returns the hook handles."""
+    handles = []
+    for parameter in module.parameters():
+        if parameter.shape[:1] != step_sizes.shape:
+            raise ValueError(f"per-run step sizes need parameters with a leading run dim of {len(step_sizes)}, got "
+                             f"shape {list(parameter.shape)} (a network shared by all runs takes one step size)")
+        weight = step_sizes.to(parameter.dtype).reshape(-1, *([1] * (parameter.ndim - 1)))
+        handles.append(parameter.register_hook(lambda grad, weight=weight: grad * weight))
+    return handles
+
+
+@dataclasses.dataclass
+class PolicyAgents:
+    """A batch of policy-gradient agents on one task.
+
+    Attributes:
+        task, kind: the task's name and :func:`policy_kind`.
+        env: the batched env, ``batch_size = [n_runs]`` (actions discretized on dm-control).
+        actor: the policy, a ``ProbabilisticActor`` reading ``observation`` and writing ``action`` and
+            ``action_log_prob`` (features computed inside).
+        critic: a module reading ``observation`` and writing ``state_value``, or None.
+        n_runs: the env's batch (``settings * runs``).
+        per_run: True if the parameters are per run (tables, linear heads): several step sizes in one batch.
+        gamma: the discount.
+        n_actions: the number of (discrete) actions.
+        probe: inputs whose action probabilities the report shows (the corridor: its one feature row; a table:
+            None, every state), or None where there is nothing to show (networks, tiles).
+    """
+
+    task: str
+    kind: str
+    env: object
+    actor: ProbabilisticActor
+    critic: object | None
+    n_runs: int
+    per_run: bool
+    gamma: float
+    n_actions: int
+    probe: object = None
+
+    @property
+    def actor_head(self) -> torch.nn.Module:
+        """The module holding θ (the optimizer's and the checkpoint's)."""
+        return policy_head(self.actor)
+
+    def probabilities(self) -> torch.Tensor | None:
+        """``π(·|s)`` ``[n_runs, A]`` on the corridor, ``[n_runs, S, A]`` on a table; None otherwise."""
+        if self.kind == "corridor":
+            with torch.no_grad():
+                return policy_probabilities(self.actor, self.probe)
+        if self.kind == "finite":
+            with torch.no_grad():
+                return policy_probabilities(self.actor)
+        return None
+
+    def state_dict(self) -> dict:
+        """The parameters, as tensors (a checkpoint that loads with ``torch.load(weights_only=True)``)."""
+        state = {"actor": self.actor_head.state_dict()}
+        if self.critic is not None:
+            state["critic"] = self.critic.state_dict()
+        return state
+
+
+def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool = False, gamma: float | None = None,
+                        max_steps: int | None = None, p_init: float | None = None, hidden: Sequence[int] = (64, 64),
+                        action_bins: int = 3, action_repeat: int = 1, tilings: int = 8, tiles: int = 8,
+                        groups: str = "pairs") -> PolicyAgents:
+    """The env and modules of ``n_runs`` policy-gradient agents on ``task`` (see the module for what each kind gets).
+
+    Args:
+        task: a task name (``make_env``'s).
+        n_runs: independent runs (the env's batch).
+        seed: the env's seed (the network's initial weights come from torch's global generator: seed it first).
+        baseline: also build a critic ``v̂(s, w)`` (zero at the start on the tables and linear heads).
+        gamma: the discount; default: the task's own (finite MDPs), else 0.99.
+        max_steps: the env's time limit (default: the task's own).
+        p_init: the corridor only: the initial probability of "right" (default 0.5); elsewhere the policy starts
+            uniform (tables, linear heads) or at a network's random initialisation.
+        hidden: the networks' hidden layers.
+        action_bins, action_repeat, tilings, tiles, groups: dm-control: values per action dimension, control steps
+            per agent step, and the tile coding (as ``sarsa_lambda``'s).
+    """
+    kind = policy_kind(task)
+    critic = None
+    if kind in ("corridor", "finite"):
+        env = make_env(task, batch_size=[n_runs], seed=seed, max_steps=max_steps)
+        gamma = env.gamma if gamma is None else gamma
+        n_actions = env.n_actions
+        if kind == "corridor":
+            init = torch.zeros(n_runs, 2)
+            init[:, 0] = logit_of(0.5 if p_init is None else p_init)  # θ_right − θ_left = logit p, split evenly
+            init = init - init.mean(-1, keepdim=True)
+            features = corridor_action_features()
+            head = policy_head(action_feature_softmax_policy(2, 2, [n_runs], init=init))
+            actor = _categorical(TensorDictSequential(features, head), n_actions)
+            if baseline:
+                critic = TensorDictSequential(features, VTable(1, [n_runs], observation_key="state_feature"))
+            probe = TensorDict({"observation": torch.zeros(n_runs, dtype=torch.long)}, batch_size=[n_runs])
+        else:
+            actor = softmax_table_policy(env.n_states, n_actions, [n_runs])
+            critic = VTable(env.n_states, [n_runs]) if baseline else None
+            probe = None
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions, probe)
+
+    repeat = {"action_repeat": action_repeat} if action_repeat != 1 else {}
+    env = make_env(task, batch_size=[n_runs], seed=seed, max_steps=max_steps, **repeat)
+    env, n_actions = with_discrete_actions(env, action_bins)
+    gamma = 0.99 if gamma is None else gamma
+    dims = env.observation_spec["observation"].shape[-1]
+    if kind == "network":
+        actor = mlp_categorical_policy(dims, n_actions, hidden)
+        critic = MLPQ(dims, 1, hidden, activation="tanh", action_value_key="state_value") if baseline else None
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, False, gamma, n_actions)
+    if task in TILE_RANGES:
+        low, high = (torch.tensor(r, dtype=torch.float64) for r in TILE_RANGES[task])
+    else:
+        low, high = observation_ranges(env)
+    coder = TileCoderGroups(low, high, tile_groups(len(low), groups, tilings, tiles, 65_536))
+    actor = softmax_linear_policy(coder.n_features, n_actions, [n_runs], sparse=True, features=coder,
+                                  feature_key=coder.out_keys[0])
+    if baseline:
+        critic = TensorDictSequential(coder, LinearV(coder.n_features, [n_runs], sparse=True,
+                                                     feature_key=coder.out_keys[0]))
+    return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions)
+
+
+def _categorical(module, n_actions: int) -> ProbabilisticActor:
+    """``module`` (writing ``logits``) followed by a sampling categorical distribution, as the kit's policies."""
+    from tensordict.nn import InteractionType
+    from torchrl.data import Categorical as CategoricalSpec
+
+    return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"], spec=CategoricalSpec(n_actions),
+                              distribution_class=torch.distributions.Categorical, return_log_prob=True,
+                              default_interaction_type=InteractionType.RANDOM)

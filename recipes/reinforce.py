@@ -1,0 +1,263 @@
+"""REINFORCE: Monte-Carlo policy gradient, with or without a state-value baseline (S&B §13.3-13.4, Figures 13.1-13.2; note 004).
+
+After every episode S_0, A_0, R_1, ..., S_T of every run (Sutton & Barto's boxes, p. 328 and p. 330)::
+
+    for t = 0, ..., T − 1:
+        G ← Σ_{k=t+1}^{T} γ^{k−t−1} R_k
+        δ ← G − v̂(S_t, w)                          (no baseline: v̂ = 0)
+        w ← w + α^w δ ∇v̂(S_t, w)
+        θ ← θ + α^θ γ^t δ ∇ ln π(A_t|S_t, θ)
+
+(one SGD step on PolicyGradientLoss, every step's term computed with the θ of the episode's start).
+The default is the short corridor of Example 13.1 at the book's step sizes 2^-12, 2^-13, 2^-14 (Figure 13.1),
+all in one batch of runs (each run's step size is a weight on its loss, SGD at lr = 1). The book's
+parameterisation: x(s, right) = [1, 0], x(s, left) = [0, 1] in every state (the agent cannot tell them
+apart); it starts at θ = (−1.47, 1.47), π(right) = 1/(1 + e^2.94) ≈ 0.05, the start of the reference
+implementation of the book's figures, where the first episodes return about −82::
+
+    python -m recipes reinforce                      # Figure 13.1, 30 runs x 300 episodes (~40 s)
+    python -m recipes reinforce --preset book        # Figure 13.1 at full size, 100 runs x 1000 episodes
+    python -m recipes reinforce --baseline           # Figure 13.2: α^θ = 2^-9, α^w = 2^-6 against 2^-13
+    python -m recipes reinforce --preset book-baseline
+    python -m recipes reinforce --task gridworld-4x3 --baseline      # a softmax table and a V-table
+    python -m recipes reinforce --task CartPole-v1                   # an MLP policy, Adam
+    python -m recipes reinforce --task cartpole-balance --video      # tile-coded softmax, dm-control
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar, Literal
+
+import torch
+
+from components.io import BaseConfig, Preset, RunDir, check_counts, parse_config
+from components.io.policy_gradient import PolicyProgress, Setting, report_policy_gradient, step_size_text
+from components.loops import EpisodeStats, evaluate_policy, run_episodic_policy_gradient, seed_everything
+from components.loops.policy_agents import build_policy_agents, per_run_step_sizes, policy_kind
+from components.objectives import PolicyGradientLoss
+
+#: The corridor's initial π(right): θ = (−1.47, 1.47), the reference implementation's "left ε-greedy" start.
+BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
+
+#: What each kind of task takes for the fields the command line leaves unset. The corridor's are the book's;
+#: the others were chosen by a few runs (the table: the 4x3 grid's returns lie in [−1, 1]; CartPole: Adam).
+TASK_SETTINGS = {
+    "corridor": dict(alpha=(2**-12, 2**-13, 2**-14), baseline_alpha=(2**-9,), alpha_w=2**-6, compare_alpha=(2**-13,),
+                     runs=30, episodes=300, max_steps=10_000, optimizer="sgd"),
+    "finite": dict(alpha=(0.1, 0.4), baseline_alpha=(0.4,), alpha_w=0.1, compare_alpha=(0.4,), runs=10,
+                   episodes=500, max_steps=1000, optimizer="sgd"),
+    "network": dict(alpha=(0.01,), baseline_alpha=(0.01,), alpha_w=0.01, compare_alpha=(), runs=8, episodes=100,
+                    max_steps=None, optimizer="adam"),
+    "tiles": dict(alpha=(0.05,), baseline_alpha=(0.05,), alpha_w=0.1, compare_alpha=(), runs=4, episodes=10,
+                  max_steps=None, optimizer="sgd", action_repeat=4),
+}
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """REINFORCE (§13.3), or with --baseline REINFORCE with a learned state-value baseline (§13.4)."""
+
+    PRESETS: ClassVar[dict[str, Preset]] = {
+        "book": Preset(("--task", "short-corridor", "--runs", "100", "--episodes", "1000"),
+                       "S&B Figure 13.1: REINFORCE on the short corridor, α = 2^-12, 2^-13, 2^-14, 100 runs x 1000 episodes"),
+        "book-baseline": Preset(("--task", "short-corridor", "--baseline", "--runs", "100", "--episodes", "1000"),
+                                "S&B Figure 13.2: with a baseline (α^θ = 2^-9, α^w = 2^-6) against REINFORCE at 2^-13, "
+                                "100 runs x 1000 episodes"),
+    }
+
+    task: str = "short-corridor"
+    """Task: short-corridor (Example 13.1, the default), another finite MDP (gridworld-4x3, ...: a softmax table),
+    a gymnasium classic-control id (CartPole-v1: an MLP) or a dm-control task (cartpole-balance: tile coding)."""
+
+    baseline: bool = False
+    """Learn a state-value baseline v̂(s, w) and subtract it from the return (§13.4). The corridor's v̂ is one
+    number per run (the states look alike); a table's is a V-table; CartPole's an MLP."""
+
+    alpha: tuple[float, ...] | None = None
+    """Actor step sizes α^θ, one block of --runs runs each, all in one batch (a network: one after the other).
+    Default: the book's 2^-12 2^-13 2^-14 on the corridor (2^-9 with --baseline); 0.1 0.4 on other finite MDPs;
+    0.01 (Adam's learning rate) on CartPole; 0.05 on dm-control."""
+
+    alpha_w: float | None = None
+    """--baseline: the critic's step size α^w. Default: 2^-6 on the corridor (the book's), 0.1 on a table."""
+
+    compare_alpha: tuple[float, ...] | None = None
+    """--baseline: also run REINFORCE without a baseline at these step sizes, in the same batch and figure.
+    Default: 2^-13 on the corridor (Figure 13.2), 0.4 on other finite MDPs, none elsewhere."""
+
+    runs: int | None = None
+    """Independent runs per step size (--preset book: 100). Default: 30 on the corridor, 10 on finite MDPs; a network's
+    episodes per update (the env's batch) 8; 4 on dm-control."""
+
+    episodes: int | None = None
+    """Budget: episodes per run (= updates). Default: 300 on the corridor (--preset book: 1000), 500 on finite MDPs,
+    100 on CartPole, 10 on dm-control."""
+
+    gamma: float | None = None
+    """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 for the corridor), 0.99 elsewhere."""
+
+    p_right: float | None = None
+    """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
+
+    discount_steps: bool = True
+    """Weigh step t's actor term by γ^t (the book's box; the gradient of J = v_π(s_0)); --no-discount-steps drops it."""
+
+    optimizer: Literal["sgd", "adam"] | None = None
+    """sgd (the book's update; per-run step sizes) or adam (networks; one step size per network). Default: sgd,
+    adam on gymnasium tasks."""
+
+    max_steps: int | None = None
+    """Time limit per episode in agent steps (the episode is cut, nothing bootstrapped). Default: 10 000 on the
+    corridor, 1000 on other finite MDPs, the task's own elsewhere (CartPole-v1: 500; dm-control: 1000 control steps)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Networks: hidden-layer widths of the policy (and the critic)."""
+
+    action_repeat: int | None = None
+    """dm-control: control steps per agent step. Default 4."""
+
+    action_bins: int = 3
+    """dm-control: values per action dimension (the bounds included) of the discretized actions."""
+
+    tilings: int = 8
+    """dm-control: tile coding's number of tilings (over the pairs of observation dimensions)."""
+
+    tiles: int = 8
+    """dm-control: tiles per dimension."""
+
+    eval_episodes: int = 1
+    """Gymnasium and dm-control: greedy episodes per run after training, whose mean return the summary reports."""
+
+    video: bool = False
+    """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
+
+    def __post_init__(self):
+        from components.checks import check_discount, check_interval, check_positive
+
+        super().__post_init__()
+        try:
+            kind = policy_kind(self.task)
+        except ValueError as error:
+            raise ValueError(f"--task: {error}") from None
+        settings = TASK_SETTINGS[kind]
+        if self.compare_alpha is not None and not self.baseline:
+            raise ValueError("--compare-alpha adds REINFORCE runs next to the baseline's: it needs --baseline")
+        if self.alpha is None:
+            self.alpha = settings["baseline_alpha" if self.baseline else "alpha"]
+        for name in ("alpha_w", "compare_alpha", "runs", "episodes", "max_steps", "optimizer", "action_repeat"):
+            if getattr(self, name) is None:
+                setattr(self, name, settings.get(name, 1))
+        if not self.alpha:
+            raise ValueError("--alpha needs at least one step size")
+        for value in (*self.alpha, *(self.compare_alpha if self.baseline else ())):
+            check_positive(value, "--alpha" if value in self.alpha else "--compare-alpha")
+        check_positive(self.alpha_w, "--alpha-w")
+        check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--max-steps", self.max_steps),
+                     ("--action-repeat", self.action_repeat), ("--tilings", self.tilings), ("--tiles", self.tiles),
+                     ("--eval-episodes", self.eval_episodes), *(("--hidden", h) for h in self.hidden))
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+        if self.p_right is not None:
+            if kind != "corridor":
+                raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
+            check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
+        if self.optimizer == "adam" and kind != "network":
+            raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
+                             f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
+        if self.video and kind != "tiles":
+            raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
+        if self.action_repeat != 1 and kind != "tiles":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
+
+    def settings(self) -> list[Setting]:
+        """The blocks of runs: the baseline's step sizes (or plain REINFORCE's), then the comparison's."""
+        if not self.baseline:
+            return [Setting(a) for a in self.alpha]
+        return [Setting(a, self.alpha_w) for a in self.alpha] + [Setting(a) for a in self.compare_alpha]
+
+
+def build(config: Config, settings: list[Setting]):
+    """The agents of ``settings`` (one batch: runs x settings), the loss, and the optimizers: SGD at lr = 1 with the
+    step sizes as per-run weights (gradient hooks), or Adam at lr = α for a network (one setting)."""
+    per_setting = len(settings)
+    agents = build_policy_agents(config.task, config.runs * per_setting, seed=config.seed,
+                                 baseline=config.baseline, gamma=config.gamma, max_steps=config.max_steps,
+                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right,
+                                 hidden=config.hidden, action_bins=config.action_bins,
+                                 action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
+    loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
+                              reduction="sum" if agents.per_run else "mean")
+    if agents.per_run:
+        alphas = torch.tensor([s.alpha for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
+        per_run_step_sizes(agents.actor_head, alphas)
+        optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
+        if agents.critic is not None:
+            alphas_w = torch.tensor([s.alpha_w for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
+            per_run_step_sizes(agents.critic, alphas_w)
+            optimizers.append(torch.optim.SGD(agents.critic.parameters(), lr=1.0))
+    else:
+        (setting,) = settings
+        make = torch.optim.Adam if config.optimizer == "adam" else torch.optim.SGD
+        optimizers = [make(agents.actor.parameters(), lr=setting.alpha)]
+        if agents.critic is not None:
+            optimizers.append(make(agents.critic.parameters(), lr=setting.alpha_w))
+    return agents, loss, optimizers
+
+
+def train(config: Config, run: RunDir, settings: list[Setting]):
+    """Train every setting's runs for ``config.episodes`` episodes (one batch; a network: one batch per setting).
+    Returns the last agents, the episode statistics of all runs (blocks in ``settings`` order) and the π(right)
+    history (the corridor), the greedy returns (tasks without a model) and the env steps."""
+    batches = [settings] if policy_kind(config.task) != "network" else [[s] for s in settings]
+    parts, histories, greedy, env_steps, agents = [], [], [], 0, None
+    for batch in batches:
+        agents, loss, optimizers = build(config, batch)
+        bar = run.progress(total=config.episodes, desc="episodes per run" if len(batches) == 1 else
+                           f"α = {step_size_text(batch[0].alpha)}", unit="ep")
+        tracker = PolicyProgress(run, agents, env_steps_per_step=agents.n_runs * config.action_repeat,
+                                 env_steps_before=env_steps, episodes_before=sum(p.total_episodes for p in parts))
+        stats = run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=config.episodes,
+                                             max_steps=config.max_steps or 100_000, progress=bar,
+                                             on_episode_end=tracker)
+        bar.close()
+        tracker.save()
+        env_steps = tracker.progress()["env_steps"]
+        parts.append(stats)
+        histories.append(tracker.history())
+        if agents.kind in ("network", "tiles"):  # the greedy policy's return, before the next setting's agents
+            greedy.append(evaluate_policy(agents.env, agents.actor, episodes=config.eval_episodes,
+                                          max_steps=config.max_steps or 100_000).mean(1))
+    stats = EpisodeStats(sum(p.n_runs for p in parts), config.episodes)
+    stats.returns = torch.cat([p.returns for p in parts])
+    stats.lengths = torch.cat([p.lengths for p in parts])
+    stats.finished = torch.cat([p.finished for p in parts])
+    stats.steps = sum(p.steps for p in parts)
+    history = torch.cat(histories) if histories[0] is not None else None
+    return agents, stats, history, torch.cat(greedy) if greedy else None, env_steps
+
+
+def report(config: Config, run: RunDir, settings: list[Setting], agents, stats, history, greedy) -> dict:
+    """Curves, probabilities, metrics and summary numbers (components.io.policy_gradient)."""
+    method = "REINFORCE with baseline" if config.baseline else "REINFORCE"
+    return report_policy_gradient(run, agents, stats, settings, title=f"{method}: {config.task}", history=history,
+                                  greedy_returns=greedy, video_policy=agents.actor if config.video else None,
+                                  video_steps=config.max_steps or 1000)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    settings = config.settings()
+    with RunDir.create("reinforce", config) as run:
+        agents, stats, history, greedy, env_steps = train(config, run, settings)
+        results = report(config, run, settings, agents, stats, history, greedy)
+        return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
+                                 episodes_per_run=config.episodes, baseline=config.baseline, gamma=agents.gamma,
+                                 **results)
+
+
+if __name__ == "__main__":
+    main()
