@@ -45,7 +45,7 @@ BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
 #: the others were chosen by a few runs (the table: the 4x3 grid's returns lie in [−1, 1]; CartPole: Adam).
 TASK_SETTINGS = {
     "corridor": dict(alpha=(2**-12, 2**-13, 2**-14), baseline_alpha=(2**-9,), alpha_w=2**-6, compare_alpha=(2**-13,),
-                     runs=30, episodes=300, max_steps=10_000, optimizer="sgd"),
+                     runs=20, episodes=200, max_steps=10_000, optimizer="sgd", floor=0.05),
     "finite": dict(alpha=(0.1, 0.4), baseline_alpha=(0.4,), alpha_w=0.1, compare_alpha=(0.4,), runs=10,
                    episodes=500, max_steps=1000, optimizer="sgd"),
     "network": dict(alpha=(0.01,), baseline_alpha=(0.01,), alpha_w=0.01, compare_alpha=(), runs=8, episodes=100,
@@ -88,11 +88,11 @@ class Config(BaseConfig):
     Default: 2^-13 on the corridor (Figure 13.2), 0.4 on other finite MDPs, none elsewhere."""
 
     runs: int | None = None
-    """Independent runs per step size (--preset book: 100). Default: 30 on the corridor, 10 on finite MDPs; a network's
+    """Independent runs per step size (--preset book: 100). Default: 20 on the corridor, 10 on finite MDPs; a network's
     episodes per update (the env's batch) 8; 4 on dm-control."""
 
     episodes: int | None = None
-    """Budget: episodes per run (= updates). Default: 300 on the corridor (--preset book: 1000), 500 on finite MDPs,
+    """Budget: episodes per run (= updates). Default: 200 on the corridor (--preset book: 1000), 500 on finite MDPs,
     100 on CartPole, 10 on dm-control."""
 
     gamma: float | None = None
@@ -100,6 +100,11 @@ class Config(BaseConfig):
 
     p_right: float | None = None
     """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
+
+    floor: float | None = None
+    """Finite MDPs: the smallest probability ε a two-action softmax may give (PreferenceFloor: preferences raised,
+    gradient straight through), as the reference code of the book's Figures 13.1-13.2. Default: 0.05 on the
+    corridor (without it α^θ = 2^-9 throws runs to π(right) = 0 or 1, which never leave the corridor), 0 elsewhere."""
 
     discount_steps: bool = True
     """Weigh step t's actor term by γ^t (the book's box; the gradient of J = v_π(s_0)); --no-discount-steps drops it."""
@@ -146,9 +151,10 @@ class Config(BaseConfig):
             raise ValueError("--compare-alpha adds REINFORCE runs next to the baseline's: it needs --baseline")
         if self.alpha is None:
             self.alpha = settings["baseline_alpha" if self.baseline else "alpha"]
-        for name in ("alpha_w", "compare_alpha", "runs", "episodes", "max_steps", "optimizer", "action_repeat"):
+        for name, default in (("alpha_w", None), ("compare_alpha", None), ("runs", None), ("episodes", None),
+                              ("max_steps", None), ("optimizer", None), ("action_repeat", 1), ("floor", 0.0)):
             if getattr(self, name) is None:
-                setattr(self, name, settings.get(name, 1))
+                setattr(self, name, settings.get(name, default))
         if not self.alpha:
             raise ValueError("--alpha needs at least one step size")
         for value in (*self.alpha, *(self.compare_alpha if self.baseline else ())):
@@ -163,6 +169,10 @@ class Config(BaseConfig):
             if kind != "corridor":
                 raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
             check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
+        if self.floor:
+            if kind not in ("corridor", "finite"):
+                raise ValueError(f"--floor applies to the softmax policies of finite MDPs; {self.task!r} is not one")
+            check_interval(self.floor, "--floor", 0, 0.5)
         if self.optimizer == "adam" and kind != "network":
             raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
                              f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
@@ -184,7 +194,7 @@ def build(config: Config, settings: list[Setting]):
     per_setting = len(settings)
     agents = build_policy_agents(config.task, config.runs * per_setting, seed=config.seed,
                                  baseline=config.baseline, gamma=config.gamma, max_steps=config.max_steps,
-                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right,
+                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right, floor=config.floor,
                                  hidden=config.hidden, action_bins=config.action_bins,
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
@@ -216,7 +226,7 @@ def train(config: Config, run: RunDir, settings: list[Setting]):
         agents, loss, optimizers = build(config, batch)
         bar = run.progress(total=config.episodes, desc="episodes per run" if len(batches) == 1 else
                            f"α = {step_size_text(batch[0].alpha)}", unit="ep")
-        tracker = PolicyProgress(run, agents, env_steps_per_step=agents.n_runs * config.action_repeat,
+        tracker = PolicyProgress(run, agents, env_steps_per_step=config.action_repeat,
                                  env_steps_before=env_steps, episodes_before=sum(p.total_episodes for p in parts))
         stats = run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=config.episodes,
                                              max_steps=config.max_steps or 100_000, progress=bar,

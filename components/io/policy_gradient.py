@@ -70,7 +70,7 @@ class PolicyProgress:
     Args:
         run_dir: the run's :class:`~components.io.RunDir`.
         agents: the :class:`~components.loops.policy_agents.PolicyAgents` trained.
-        env_steps_per_step: env steps one batched step counts (runs x action repeat).
+        env_steps_per_step: env steps one agent step counts (the action repeat).
         env_steps_before, episodes_before: progress of earlier parts of the same run (added).
     """
 
@@ -94,7 +94,10 @@ class PolicyProgress:
         return torch.stack(self._history, -1) if self._history else None
 
     def progress(self) -> dict:
-        steps, episodes = (self.stats.steps, self.stats.total_episodes) if self.stats is not None else (0, 0)
+        """``env_steps`` (the steps of the runs' episodes: a run that has finished its episode waits unstepped)
+        and ``episodes`` so far, earlier parts included."""
+        steps = int(self.stats.lengths.sum()) if self.stats is not None else 0
+        episodes = self.stats.total_episodes if self.stats is not None else 0
         return {"env_steps": self.env_steps_before + steps * self.env_steps_per_step,
                 "episodes": self.episodes_before + episodes}
 

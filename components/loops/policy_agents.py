@@ -38,7 +38,7 @@ from torchrl.modules import ProbabilisticActor
 
 from components.envs import make_env, task_kind
 from components.envs.wrappers import observation_ranges, with_discrete_actions
-from components.modules import (LinearV, MLPQ, TileCoderGroups, VTable, action_feature_softmax_policy,
+from components.modules import (LinearV, MLPQ, PreferenceFloor, TileCoderGroups, VTable, action_feature_softmax_policy,
                                 mlp_categorical_policy, policy_head, policy_probabilities, softmax_linear_policy,
                                 softmax_table_policy, tile_groups)
 
@@ -117,7 +117,8 @@ class PolicyAgents:
         gamma: the discount.
         n_actions: the number of (discrete) actions.
         probe: inputs whose action probabilities the report shows (the corridor: its one feature row; a table:
-            None, every state), or None where there is nothing to show (networks, tiles).
+            every state), or None where there is nothing to show (networks, tiles).
+        actor_head: the module holding θ (the optimizer's and the checkpoint's).
     """
 
     task: str
@@ -130,21 +131,18 @@ class PolicyAgents:
     gamma: float
     n_actions: int
     probe: object = None
+    actor_head: torch.nn.Module | None = None
 
-    @property
-    def actor_head(self) -> torch.nn.Module:
-        """The module holding θ (the optimizer's and the checkpoint's)."""
-        return policy_head(self.actor)
+    def __post_init__(self):
+        if self.actor_head is None:
+            self.actor_head = policy_head(self.actor)
 
     def probabilities(self) -> torch.Tensor | None:
         """``π(·|s)`` ``[n_runs, A]`` on the corridor, ``[n_runs, S, A]`` on a table; None otherwise."""
-        if self.kind == "corridor":
-            with torch.no_grad():
-                return policy_probabilities(self.actor, self.probe)
-        if self.kind == "finite":
-            with torch.no_grad():
-                return policy_probabilities(self.actor)
-        return None
+        if self.probe is None:
+            return None
+        with torch.no_grad():
+            return policy_probabilities(self.actor, self.probe)
 
     def state_dict(self) -> dict:
         """The parameters, as tensors (a checkpoint that loads with ``torch.load(weights_only=True)``)."""
@@ -155,7 +153,7 @@ class PolicyAgents:
 
 
 def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool = False, gamma: float | None = None,
-                        max_steps: int | None = None, p_init: float | None = None, hidden: Sequence[int] = (64, 64),
+                        max_steps: int | None = None, p_init: float | None = None, floor: float = 0.0, hidden: Sequence[int] = (64, 64),
                         action_bins: int = 3, action_repeat: int = 1, tilings: int = 8, tiles: int = 8,
                         groups: str = "pairs") -> PolicyAgents:
     """The env and modules of ``n_runs`` policy-gradient agents on ``task`` (see the module for what each kind gets).
@@ -169,6 +167,8 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
         max_steps: the env's time limit (default: the task's own).
         p_init: the corridor only: the initial probability of "right" (default 0.5); elsewhere the policy starts
             uniform (tables, linear heads) or at a network's random initialisation.
+        floor: finite MDPs: a :class:`~components.modules.PreferenceFloor` ε under the softmax (two actions: every
+            probability at least ε, the reference code of S&B Figures 13.1-13.2); 0: none.
         hidden: the networks' hidden layers.
         action_bins, action_repeat, tilings, tiles, groups: dm-control: values per action dimension, control steps
             per agent step, and the tile coding (as ``sarsa_lambda``'s).
@@ -185,21 +185,28 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
             init = init - init.mean(-1, keepdim=True)
             features = corridor_action_features()
             head = policy_head(action_feature_softmax_policy(2, 2, [n_runs], init=init))
-            actor = _categorical(TensorDictSequential(features, head), n_actions)
+            modules = [features, head]
             if baseline:
                 critic = TensorDictSequential(features, VTable(1, [n_runs], observation_key="state_feature"))
             probe = TensorDict({"observation": torch.zeros(n_runs, dtype=torch.long)}, batch_size=[n_runs])
         else:
-            actor = softmax_table_policy(env.n_states, n_actions, [n_runs])
+            head = policy_head(softmax_table_policy(env.n_states, n_actions, [n_runs]))
+            modules = [head]
             critic = VTable(env.n_states, [n_runs]) if baseline else None
-            probe = None
-        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions, probe)
+            states = torch.arange(env.n_states).expand(n_runs, env.n_states)
+            probe = TensorDict({"observation": states}, batch_size=[n_runs, env.n_states])
+        if floor:
+            modules.append(PreferenceFloor(floor))
+        actor = _categorical(TensorDictSequential(*modules), n_actions)
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions, probe, head)
 
     repeat = {"action_repeat": action_repeat} if action_repeat != 1 else {}
     env = make_env(task, batch_size=[n_runs], seed=seed, max_steps=max_steps, **repeat)
     env, n_actions = with_discrete_actions(env, action_bins)
     gamma = 0.99 if gamma is None else gamma
     dims = env.observation_spec["observation"].shape[-1]
+    if floor:
+        raise ValueError(f"floor is for the softmax policies of finite MDPs; {task!r} is not one")
     if kind == "network":
         actor = mlp_categorical_policy(dims, n_actions, hidden)
         critic = MLPQ(dims, 1, hidden, activation="tanh", action_value_key="state_value") if baseline else None

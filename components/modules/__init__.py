@@ -17,7 +17,8 @@
 * Policies for policy gradients (:mod:`components.modules.policies`), TorchRL ``ProbabilisticActor`` s writing
   ``action`` and ``action_log_prob``: :func:`softmax_table_policy`, :func:`softmax_linear_policy`,
   :func:`action_feature_softmax_policy`, :func:`mlp_categorical_policy`, :func:`gaussian_policy`; their
-  heads (:func:`policy_head`), :func:`policy_probabilities` and :func:`policy_entropy`.
+  heads (:func:`policy_head`), :func:`policy_probabilities` and :func:`policy_entropy`; :class:`PreferenceFloor`
+  (a floor under a softmax's probabilities, as the reference code of S&B Figures 13.1-13.2).
 * :class:`TargetPolicy` -- a target policy as data: ``π(·|s)`` (greedy, ε-greedy, softmax or a given table) and
   ``log π(a|s)`` of stored actions, for off-policy corrections.
 """
@@ -39,6 +40,7 @@ from components.modules.tables import QTable, VTable
 from components.modules.policies import (GAUSSIAN_STDS, ActionFeatureLogits, GaussianHead, action_feature_softmax_policy,
                                          gaussian_policy, mlp_categorical_policy, policy_entropy, policy_head,
                                          policy_probabilities, softmax_linear_policy, softmax_table_policy)
+from components.modules.preference_floor import PreferenceFloor
 from components.modules.target_policy import TARGET_POLICY_FAMILIES, TargetPolicy
 
 __all__ = [
@@ -77,4 +79,5 @@ __all__ = [
     "policy_head",
     "policy_probabilities",
     "policy_entropy",
+    "PreferenceFloor",
 ]

@@ -1,0 +1,116 @@
+"""The reinforce recipe: smoke runs on every task kind, its outputs and flags, and (slow) the book's Figures 13.1-13.2."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from recipes import run_recipe
+
+REQUIRED = {"recipe", "task", "seed", "env_steps", "episodes", "wall_time_s", "status"}
+
+
+def run(tmp_path, *argv):
+    summary = run_recipe("reinforce", [*argv, "--out", str(tmp_path / "run"), "--no-progress"])
+    folder = tmp_path / "run"
+    with open(folder / "metrics.csv") as file:
+        rows = list(csv.DictReader(file))
+    return summary, json.loads((folder / "summary.json").read_text()), rows, folder
+
+
+def test_short_corridor_smoke(tmp_path):
+    summary, written, rows, folder = run(tmp_path, "--runs", "3", "--episodes", "4")
+    assert REQUIRED <= set(written) and written["status"] == "finished" and written["recipe"] == "reinforce"
+    assert written["task"] == "short-corridor" and written["episodes"] == 3 * 3 * 4 and written["env_steps"] > 0
+    names = ["reinforce_2^-12", "reinforce_2^-13", "reinforce_2^-14"]
+    for name in names:
+        assert f"final_mean_return_{name}" in written and f"final_mean_return_{name}_se" in written
+        assert 0 < written[f"final_p_right_{name}"] < 1
+        assert f"policy_value_{name}" in written
+    assert written["optimal_value"] == pytest.approx(-11.657, abs=1e-3)
+    assert written["optimal_p_right"] == pytest.approx(0.5858, abs=1e-4)
+    assert len(rows) == 4 and {f"return_{n}" for n in names} | {f"p_right_{n}" for n in names} <= set(rows[0])
+    assert {"returns.png", "action_probabilities.png"} <= {p.name for p in folder.glob("*.png")}
+    state = torch.load(folder / "checkpoint.pt", weights_only=True)
+    assert state["actor"]["weight"].shape[0] == 9 and state["p_right"].shape == (9, 4)
+
+
+def test_the_book_start_and_the_batched_step_sizes(tmp_path):
+    """Every run starts at π(right) = 1/(1 + e^2.94) ≈ 0.050, and each block of runs learns with its own α: with
+    one episode, a run's change of θ is its own gradient times its α (the same seed in two batches of one α)."""
+    _, written, _, folder = run(tmp_path, "--runs", "2", "--episodes", "1", "--alpha", "0.001", "0.002")
+    theta = torch.load(folder / "checkpoint.pt", weights_only=True)["actor"]["weight"].squeeze(-1)
+    start = torch.tensor([-1.47, 1.47])
+    step = theta - start
+    assert step.abs().min() > 0
+    # x(s, right) and x(s, left) sum to [1, 1]: Σ_a ∇ ln π = 0 moves both preferences oppositely
+    torch.testing.assert_close(step.sum(-1), torch.zeros(4), atol=1e-6, rtol=0)
+    assert written["settings"][1]["alpha"] == 0.002
+
+
+def test_baseline_smoke_compares_with_plain_reinforce(tmp_path):
+    _, written, rows, folder = run(tmp_path, "--baseline", "--runs", "2", "--episodes", "3")
+    assert "final_mean_return_baseline_2^-9_w_2^-6" in written and "final_mean_return_reinforce_2^-13" in written
+    assert "return_baseline_2^-9_w_2^-6" in rows[0]
+    state = torch.load(folder / "checkpoint.pt", weights_only=True)
+    critic = next(v for k, v in state["critic"].items() if k.endswith("table"))
+    assert critic[:2].abs().sum() > 0 and critic[2:].abs().sum() == 0  # the plain runs' v̂ stays 0: no baseline
+
+
+def test_gridworld_smoke(tmp_path):
+    _, written, rows, folder = run(tmp_path, "--task", "gridworld-4x3", "--baseline", "--runs", "2", "--episodes", "3")
+    assert written["optimal_value"] == pytest.approx(0.705, abs=1e-3)
+    assert "policy_value_baseline_0.4_w_0.1" in written and len(rows) == 3
+    assert (folder / "action_probabilities.png").exists() and (folder / "action_probabilities.txt").exists()
+
+
+def test_cartpole_smoke(tmp_path):
+    _, written, rows, folder = run(tmp_path, "--task", "CartPole-v1", "--runs", "2", "--episodes", "2",
+                                   "--alpha", "0.01", "0.02", "--baseline", "--hidden", "16")
+    assert written["episodes"] == 8 and "greedy_return_baseline_0.01_w_0.01" in written
+    assert "greedy_return_baseline_0.02_w_0.01" in written
+    assert (folder / "checkpoint.pt").exists()
+
+
+def test_dm_control_smoke_with_video(tmp_path):
+    pytest.importorskip("dm_control")
+    _, written, _, folder = run(tmp_path, "--task", "cartpole-balance", "--runs", "2", "--episodes", "1",
+                                "--max-steps", "20", "--video", "--baseline")
+    assert written["env_steps"] == 2 * 20 * 4  # agent steps x action repeat
+    assert "greedy_return_baseline_0.05_w_0.1" in written and (folder / "greedy_policy.gif").exists()
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--alpha", "0"], "--alpha"), (["--alpha-w", "-1"], "--alpha-w"), (["--compare-alpha", "0.1"], "--compare-alpha"),
+    (["--p-right", "1.5"], "--p-right"), (["--task", "gridworld-4x3", "--p-right", "0.2"], "--p-right"),
+    (["--optimizer", "adam"], "--optimizer"), (["--video"], "--video"), (["--task", "nowhere"], "--task"),
+    (["--runs", "0"], "--runs"), (["--gamma", "2"], "--gamma"), (["--preset", "nope"], "--preset"),
+])
+def test_bad_flags_name_the_flag_and_leave_no_run_folder(tmp_path, capsys, argv, flag):
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe("reinforce", argv + ["--out", str(tmp_path / "x")])
+    assert exit_info.value.code == 2 and flag in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------- reproductions (slow)
+@pytest.mark.slow
+def test_figure_13_1_reinforce_approaches_v_star(tmp_path):
+    """REINFORCE at α = 2^-13 from the book's start approaches v* = −11.66 with π(right) near p* = 0.586."""
+    _, written, _, _ = run(tmp_path, "--runs", "20", "--episodes", "1000", "--alpha", str(2**-13), "--seed", "1")
+    final, se = written["final_mean_return_reinforce_2^-13"], written["final_mean_return_reinforce_2^-13_se"]
+    assert final > -13.0 and final - 5 * se < -11.657
+    assert abs(written["final_p_right_reinforce_2^-13"] - 0.586) < 0.12
+
+
+@pytest.mark.slow
+def test_figure_13_2_the_baseline_learns_faster(tmp_path):
+    """With a baseline (α^θ = 2^-9, α^w = 2^-6) the mean return over all episodes (the area under the curve) is
+    higher than REINFORCE's at 2^-13."""
+    _, written, _, _ = run(tmp_path, "--baseline", "--runs", "20", "--episodes", "300", "--seed", "1")
+    based, plain = written["mean_return_baseline_2^-9_w_2^-6"], written["mean_return_reinforce_2^-13"]
+    se = (written["mean_return_baseline_2^-9_w_2^-6_se"] ** 2 + written["mean_return_reinforce_2^-13_se"] ** 2) ** 0.5
+    assert based - plain > 3 * se
