@@ -10,12 +10,21 @@ After every episode S_0, A_0, R_1, ..., S_T of every run (Sutton & Barto's boxes
 
 (one SGD step on PolicyGradientLoss, every step's term computed with the θ of the episode's start).
 The default is the short corridor of Example 13.1 at the book's step sizes 2^-12, 2^-13, 2^-14 (Figure 13.1),
-all in one batch of runs (each run's step size is a weight on its loss, SGD at lr = 1). The book's
-parameterisation: x(s, right) = [1, 0], x(s, left) = [0, 1] in every state (the agent cannot tell them
-apart); it starts at θ = (−1.47, 1.47), π(right) = 1/(1 + e^2.94) ≈ 0.05, the start of the reference
-implementation of the book's figures, where the first episodes return about −82::
+all in one batch of runs (each run's step size is a weight on its loss, SGD at lr = 1), with the book's
+parameterisation x(s, right) = [1, 0], x(s, left) = [0, 1] in every state (the agent cannot tell them apart).
 
-    python -m recipes reinforce                      # Figure 13.1, 30 runs x 300 episodes (~40 s)
+What reproduces the book's figures, as the widely used reference code of them (S. Zhang and S. Bondariev's
+chapter 13 scripts) does: θ starts at (−1.47, 1.47), i.e. π(right) = 1/(1 + e^2.94) ≈ 0.0502 (the first
+episodes return about −82, where the figures start), and the smaller probability is floored at 0.05
+(--floor, components.modules.PreferenceFloor). The floor hardly matters for Figure 13.1 (without it, 30 runs x
+1000 episodes gave −11.8, −12.1, −15.3 over the last 100 episodes); Figure 13.2 needs it: at α^θ = 2^-9 a few
+unfloored first episodes (v̂ = 0, G ≈ −80 at every step) throw runs to π(right) = 0 or 1, which never leave the
+corridor (4 of 30 runs within 8 episodes, cut at 10 000 steps). The reference also updates θ step by step
+within an episode; here the episode's update is one step (they differ by O(α²)). Measured (100 runs x 1000
+episodes, last 100 episodes): α = 2^-12: −11.89 ± 0.08, 2^-13: −12.33 ± 0.10, 2^-14: −15.00 ± 0.15; with the
+baseline −11.83 ± 0.10 (mean over all 1000 episodes −12.77 against REINFORCE's −19.57); v* = −11.66::
+
+    python -m recipes reinforce                      # Figure 13.1, 20 runs x 200 episodes (~45 s)
     python -m recipes reinforce --preset book        # Figure 13.1 at full size, 100 runs x 1000 episodes
     python -m recipes reinforce --baseline           # Figure 13.2: α^θ = 2^-9, α^w = 2^-6 against 2^-13
     python -m recipes reinforce --preset book-baseline
@@ -266,6 +275,7 @@ def main(argv: list[str] | None = None) -> dict:
         results = report(config, run, settings, agents, stats, history, greedy)
         return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, baseline=config.baseline, gamma=agents.gamma,
+                                 runs_independent=agents.per_run,  # a network: one per setting, the runs its episodes
                                  **results)
 
 

@@ -99,11 +99,18 @@ def test_bad_flags_name_the_flag_and_leave_no_run_folder(tmp_path, capsys, argv,
 # ----------------------------------------------------------------------------- reproductions (slow)
 @pytest.mark.slow
 def test_figure_13_1_reinforce_approaches_v_star(tmp_path):
-    """REINFORCE at α = 2^-13 from the book's start approaches v* = −11.66 with π(right) near p* = 0.586."""
-    _, written, _, _ = run(tmp_path, "--runs", "20", "--episodes", "1000", "--alpha", str(2**-13), "--seed", "1")
-    final, se = written["final_mean_return_reinforce_2^-13"], written["final_mean_return_reinforce_2^-13_se"]
-    assert final > -13.0 and final - 5 * se < -11.657
-    assert abs(written["final_p_right_reinforce_2^-13"] - 0.586) < 0.12
+    """REINFORCE at α = 2^-12 from the book's start approaches v* = −11.66 with π(right) near p* = 0.586 (~60 s).
+
+    Measured with `python -m recipes reinforce --runs 20 --episodes 1000 --alpha 0.000244140625 --seed S`:
+    last-100 mean return −12.11 ± 0.18, −12.02 ± 0.20, −11.76 ± 0.22 (S = 1, 2, 3); final π(right) 0.564, 0.566,
+    0.551 (± 0.01); exact J(θ) −11.754, −11.786, −11.793 (± 0.04). 100 runs give −11.89 ± 0.08 (--preset book).
+    The bounds are about 4 seed-to-seed spreads (~0.2 in return, 0.01 in p, 0.04 in J) around those.
+    """
+    _, written, _, _ = run(tmp_path, "--runs", "20", "--episodes", "1000", "--alpha", str(2**-12), "--seed", "1")
+    name = "reinforce_2^-12"
+    assert -12.9 < written[f"final_mean_return_{name}"] < -11.0
+    assert abs(written[f"final_p_right_{name}"] - 0.586) < 0.07
+    assert -12.0 < written[f"policy_value_{name}"] <= -11.6568  # v* is the best any p can do
 
 
 @pytest.mark.slow
