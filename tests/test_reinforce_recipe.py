@@ -38,9 +38,32 @@ def test_short_corridor_smoke(tmp_path):
     assert state["actor"]["weight"].shape[0] == 9 and state["p_right"].shape == (9, 4)
 
 
-def test_the_book_start_and_the_batched_step_sizes(tmp_path):
-    """Every run starts at π(right) = 1/(1 + e^2.94) ≈ 0.050, and each block of runs learns with its own α: with
-    one episode, a run's change of θ is its own gradient times its α (the same seed in two batches of one α)."""
+def test_per_run_step_sizes_make_each_run_step_with_its_own_alpha():
+    """The hook multiplies run i's gradient by α_i: one SGD step at lr = 1 moves run i by α_i times its own gradient,
+    whatever the other runs did (the loss sums over runs, so run i's gradient is its own REINFORCE estimate)."""
+    from components.loops import play_episodes
+    from components.loops.policy_agents import build_policy_agents, per_run_step_sizes
+    from components.objectives import PolicyGradientLoss
+
+    torch.manual_seed(0)
+    agents = build_policy_agents("short-corridor", 4, seed=3, p_init=0.3)
+    weight = agents.actor_head.weight
+    trajectory, _ = play_episodes(agents.env, agents.actor, max_steps=1000)
+    loss = PolicyGradientLoss(agents.actor, gamma=1.0)
+    (own,) = torch.autograd.grad(loss(trajectory.clone())["loss_actor"], weight)
+    alphas = torch.tensor([0.5, 0.25, 0.125, 0.0])
+    per_run_step_sizes(agents.actor_head, alphas)
+    before = weight.detach().clone()
+    optimizer = torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)
+    loss(trajectory.clone())["loss_actor"].backward()
+    optimizer.step()
+    torch.testing.assert_close(weight.detach() - before, -alphas.view(4, 1, 1) * own)
+    assert own[:3].abs().sum() > 0 and torch.equal(weight.detach()[3], before[3])
+
+
+def test_the_book_start(tmp_path):
+    """Every run starts at θ = (−1.47, 1.47), π(right) = 1/(1 + e^2.94) ≈ 0.050; an update moves θ_right and θ_left
+    oppositely (x(s, right) + x(s, left) = [1, 1], so Σ_a ∇ ln π(a) = 0)."""
     _, written, _, folder = run(tmp_path, "--runs", "2", "--episodes", "1", "--alpha", "0.001", "0.002")
     theta = torch.load(folder / "checkpoint.pt", weights_only=True)["actor"]["weight"].squeeze(-1)
     start = torch.tensor([-1.47, 1.47])
@@ -116,8 +139,14 @@ def test_figure_13_1_reinforce_approaches_v_star(tmp_path):
 @pytest.mark.slow
 def test_figure_13_2_the_baseline_learns_faster(tmp_path):
     """With a baseline (α^θ = 2^-9, α^w = 2^-6) the mean return over all episodes (the area under the curve) is
-    higher than REINFORCE's at 2^-13."""
+    far above REINFORCE's at 2^-13, and the last episodes are near v* (~40 s).
+
+    Measured with `python -m recipes reinforce --baseline --runs 20 --episodes 300 --seed S`, S = 1, 2, 3: mean over
+    the 300 episodes −15.71 ± 0.84, −15.20 ± 0.59, −14.67 ± 0.41 with the baseline against −30.98 ± 0.65,
+    −31.79 ± 0.62, −32.11 ± 0.84 without; the baseline's last 100: −11.81 ± 0.16, −12.41 ± 0.21, −12.17 ± 0.24.
+    """
     _, written, _, _ = run(tmp_path, "--baseline", "--runs", "20", "--episodes", "300", "--seed", "1")
     based, plain = written["mean_return_baseline_2^-9_w_2^-6"], written["mean_return_reinforce_2^-13"]
     se = (written["mean_return_baseline_2^-9_w_2^-6_se"] ** 2 + written["mean_return_reinforce_2^-13_se"] ** 2) ** 0.5
-    assert based - plain > 3 * se
+    assert based - plain > max(10.0, 5 * se)
+    assert -13.2 < written["final_mean_return_baseline_2^-9_w_2^-6"] < -11.0

@@ -29,6 +29,9 @@ Modules:
 * :mod:`.video` -- :func:`record_episode` (``--video``).
 * :mod:`.reporting` -- what the tabular recipes print and draw about a learned solution, and the tabular
   control recipes' report (:func:`~.reporting.report_control`, :func:`~.reporting.compare_bootstraps`).
+* :mod:`.policy_gradient` -- the policy-gradient recipes' report (:func:`~.policy_gradient.report_policy_gradient`:
+  return curves per step size against v*, action probabilities, headline numbers) and
+  :class:`~.policy_gradient.PolicyProgress` (progress and checkpoints while they train).
 * :mod:`.td_control` -- the steps (build -> train -> report) of the sarsa, expected_sarsa, nstep_sarsa and
   q_learning recipes, written once: :func:`~.td_control.run_td_control`.
 * :mod:`.checkpoint` -- :func:`save_training` / :func:`load_training` (``--resume``).

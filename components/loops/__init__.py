@@ -14,6 +14,9 @@ measured; none writes files: progress and metrics go to the objects the caller p
 * :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
 * :mod:`.episodic` -- :func:`run_episodic_policy_gradient`: REINFORCE, one whole episode per run and one
   update per batch of episodes (:func:`play_episodes`).
+* :mod:`.policy_agents` -- :func:`~.policy_agents.build_policy_agents`: env, policy and critic of a
+  policy-gradient agent for a task (the short corridor's book features, softmax tables, MLPs, tile coding),
+  and :func:`~.policy_agents.per_run_step_sizes` (several step sizes in one batch of runs).
 * :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
 * :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`.
 """
