@@ -24,7 +24,7 @@ within an episode; here the episode's update is one step (they differ by O(α²)
 episodes, last 100 episodes): α = 2^-12: −11.89 ± 0.08, 2^-13: −12.33 ± 0.10, 2^-14: −15.00 ± 0.15; with the
 baseline −11.83 ± 0.10 (mean over all 1000 episodes −12.77 against REINFORCE's −19.57); v* = −11.66::
 
-    python -m recipes reinforce                      # Figure 13.1, 20 runs x 200 episodes (~45 s)
+    python -m recipes reinforce                      # Figure 13.1, 20 runs x 200 episodes (~46 s)
     python -m recipes reinforce --preset book        # Figure 13.1 at full size, 100 runs x 1000 episodes
     python -m recipes reinforce --baseline           # Figure 13.2: α^θ = 2^-9, α^w = 2^-6 against 2^-13
     python -m recipes reinforce --preset book-baseline
@@ -164,6 +164,8 @@ class Config(BaseConfig):
                               ("max_steps", None), ("optimizer", None), ("action_repeat", 1), ("floor", 0.0)):
             if getattr(self, name) is None:
                 setattr(self, name, settings.get(name, default))
+        if not self.baseline:
+            self.compare_alpha = ()  # only the baseline's runs are compared with plain REINFORCE
         if not self.alpha:
             raise ValueError("--alpha needs at least one step size")
         for value in (*self.alpha, *(self.compare_alpha if self.baseline else ())):

@@ -147,3 +147,24 @@ def test_corridor_features_are_the_books():
     assert td["action_features"][1].tolist() == [[0.0, 1.0], [1.0, 0.0]]  # x(s, left), x(s, right)
     assert td["state_feature"].tolist() == [0, 0, 0]
     assert isinstance(build_policy_agents("short-corridor", 2, baseline=True).critic, TensorDictSequential)
+
+
+def test_the_preference_floor_bounds_the_probabilities_and_passes_the_softmax_gradient_through():
+    """PreferenceFloor(ε): with two actions min π ≥ ε (the reference code's floor), preferences inside the floor
+    unchanged, and ∇ ln π(a) = x(a) − π_floored (the softmax's score function at the floored probabilities)."""
+    from tensordict import TensorDict
+
+    from components.modules import PreferenceFloor
+
+    floor = PreferenceFloor(0.05)
+    logits = torch.tensor([[0.0, 5.0], [0.3, -0.2], [-4.0, 4.0]], requires_grad=True)
+    out = floor(TensorDict({"logits": logits}, batch_size=[3]))["logits"]
+    probabilities = torch.softmax(out, -1)
+    torch.testing.assert_close(probabilities[0], torch.tensor([0.05, 0.95]))
+    torch.testing.assert_close(out[1], logits[1])  # inside the floor: untouched
+    torch.testing.assert_close(probabilities[2], torch.tensor([0.05, 0.95]))
+    action = torch.tensor([0, 1, 0])
+    log_pi = torch.log_softmax(out, -1).gather(-1, action.unsqueeze(-1)).sum()
+    (grad,) = torch.autograd.grad(log_pi, logits)
+    expected = torch.nn.functional.one_hot(action, 2).float() - probabilities.detach()
+    torch.testing.assert_close(grad, expected)

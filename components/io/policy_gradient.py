@@ -154,7 +154,9 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
         settings: the settings, one per block.
         title: the figures' title.
         history: ``[n_runs, episodes]`` π(right) after every episode (the corridor), or None.
-        greedy_returns: ``[n_runs]`` the greedy policy's returns (tasks without a model), or None.
+        greedy_returns: ``[n_runs]`` the greedy policy's returns (tasks without a model), or None. The corridor
+            has none to give: each of its deterministic policies never reaches the goal (Example 13.1's point),
+            so its headline is the exact value ``J(θ)`` of the stochastic policy learned.
         video_policy: film one episode of this policy on ``agents.env`` (dm-control; ``--video``), or None.
 
     Returns:
@@ -178,6 +180,7 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
         fig = plot_curves(x, {s.label: p for s, p in p_by_setting.items()}, "episode", "π(right) after the episode",
                           title)
         fig.axes[0].axhline(p_star, color="black", linestyle="--", linewidth=1, label=f"p* = 2 − √2 ≈ {p_star:.3f}")
+        fig.axes[0].set_ylim(0, 1)
         fig.axes[0].legend(loc="lower right")
         run.save_figure(fig, "action_probabilities.png")
     elif agents.kind == "finite":
