@@ -57,7 +57,7 @@ TASK_SETTINGS = {
                      runs=20, episodes=200, max_steps=10_000, optimizer="sgd", floor=0.05),
     "finite": dict(alpha=(0.1, 0.4), baseline_alpha=(0.4,), alpha_w=0.1, compare_alpha=(0.4,), runs=10,
                    episodes=500, max_steps=1000, optimizer="sgd"),
-    "network": dict(alpha=(0.01,), baseline_alpha=(0.01,), alpha_w=0.01, compare_alpha=(), runs=8, episodes=100,
+    "network": dict(alpha=(0.001,), baseline_alpha=(0.001,), alpha_w=0.003, compare_alpha=(), runs=5, episodes=100,
                     max_steps=None, optimizer="adam"),
     "tiles": dict(alpha=(0.05,), baseline_alpha=(0.05,), alpha_w=0.1, compare_alpha=(), runs=4, episodes=10,
                   max_steps=None, optimizer="sgd", action_repeat=4),
@@ -85,20 +85,20 @@ class Config(BaseConfig):
     number per run (the states look alike); a table's is a V-table; CartPole's an MLP."""
 
     alpha: tuple[float, ...] | None = None
-    """Actor step sizes α^θ, one block of --runs runs each, all in one batch (a network: one after the other).
+    """Actor step sizes α^θ, one block of --runs runs each, all in one batch (with Adam: one after the other).
     Default: the book's 2^-12 2^-13 2^-14 on the corridor (2^-9 with --baseline); 0.1 0.4 on other finite MDPs;
-    0.01 (Adam's learning rate) on CartPole; 0.05 on dm-control."""
+    0.001 (Adam's learning rate) on CartPole; 0.05 on dm-control."""
 
     alpha_w: float | None = None
-    """--baseline: the critic's step size α^w. Default: 2^-6 on the corridor (the book's), 0.1 on a table."""
+    """--baseline: the critic's step size α^w. Default: 2^-6 on the corridor (the book's), 0.1 on a table, 0.003 on CartPole."""
 
     compare_alpha: tuple[float, ...] | None = None
     """--baseline: also run REINFORCE without a baseline at these step sizes, in the same batch and figure.
     Default: 2^-13 on the corridor (Figure 13.2), 0.4 on other finite MDPs, none elsewhere."""
 
     runs: int | None = None
-    """Independent runs per step size (--preset book: 100). Default: 20 on the corridor, 10 on finite MDPs; a network's
-    episodes per update (the env's batch) 8; 4 on dm-control."""
+    """Independent runs per step size (--preset book: 100), each with parameters of its own (one network per run on
+    CartPole). Default: 20 on the corridor, 10 on finite MDPs, 5 on CartPole, 4 on dm-control."""
 
     episodes: int | None = None
     """Budget: episodes per run (= updates). Default: 200 on the corridor (--preset book: 1000), 500 on finite MDPs,
@@ -210,7 +210,7 @@ def build(config: Config, settings: list[Setting]):
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
                               reduction="sum" if agents.per_run else "mean")
-    if agents.per_run:
+    if config.optimizer != "adam":  # SGD: the step sizes are per-run weights on the gradient, lr = 1
         alphas = torch.tensor([s.alpha for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
         per_run_step_sizes(agents.actor_head, alphas)
         optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
@@ -218,12 +218,11 @@ def build(config: Config, settings: list[Setting]):
             alphas_w = torch.tensor([s.alpha_w for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
             per_run_step_sizes(agents.critic, alphas_w)
             optimizers.append(torch.optim.SGD(agents.critic.parameters(), lr=1.0))
-    else:
+    else:  # Adam rescales every gradient: one step size per batch, its learning rate
         (setting,) = settings
-        make = torch.optim.Adam if config.optimizer == "adam" else torch.optim.SGD
-        optimizers = [make(agents.actor.parameters(), lr=setting.alpha)]
+        optimizers = [torch.optim.Adam(agents.actor.parameters(), lr=setting.alpha)]
         if agents.critic is not None:
-            optimizers.append(make(agents.critic.parameters(), lr=setting.alpha_w))
+            optimizers.append(torch.optim.Adam(agents.critic.parameters(), lr=setting.alpha_w))
     return agents, loss, optimizers
 
 
@@ -231,7 +230,7 @@ def train(config: Config, run: RunDir, settings: list[Setting]):
     """Train every setting's runs for ``config.episodes`` episodes (one batch; a network: one batch per setting).
     Returns the last agents, the episode statistics of all runs (blocks in ``settings`` order) and the π(right)
     history (the corridor), the greedy returns (tasks without a model) and the env steps."""
-    batches = [settings] if policy_kind(config.task) != "network" else [[s] for s in settings]
+    batches = [settings] if config.optimizer != "adam" else [[s] for s in settings]
     parts, histories, greedy, env_steps, agents = [], [], [], 0, None
     for batch in batches:
         agents, loss, optimizers = build(config, batch)
@@ -277,7 +276,7 @@ def main(argv: list[str] | None = None) -> dict:
         results = report(config, run, settings, agents, stats, history, greedy)
         return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, baseline=config.baseline, gamma=agents.gamma,
-                                 runs_independent=agents.per_run,  # a network: one per setting, the runs its episodes
+                                 runs_independent=agents.per_run,
                                  **results)
 
 

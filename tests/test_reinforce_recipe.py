@@ -93,8 +93,9 @@ def test_gridworld_smoke(tmp_path):
 def test_cartpole_smoke(tmp_path):
     _, written, rows, folder = run(tmp_path, "--task", "CartPole-v1", "--runs", "2", "--episodes", "2",
                                    "--alpha", "0.01", "0.02", "--baseline", "--hidden", "16")
-    assert written["episodes"] == 8 and "greedy_return_baseline_0.01_w_0.01" in written
-    assert "greedy_return_baseline_0.02_w_0.01" in written
+    assert written["episodes"] == 8 and "greedy_return_baseline_0.01_w_0.003" in written
+    assert "greedy_return_baseline_0.02_w_0.003" in written
+    assert written["runs_independent"]  # one network per run (RunMLP)
     assert (folder / "checkpoint.pt").exists()
 
 

@@ -9,8 +9,8 @@ depends on its kind (:func:`policy_kind`):
   (:func:`corridor_action_features`), ``h(s, a, θ) = θᵀ x(s, a)`` (:func:`~components.modules.action_feature_softmax_policy`),
   so ``π(right) = softmax(θ)_0``; the critic ``v̂(s, w) = w`` is one number per run (a constant feature).
 * ``"finite"`` -- the other finite MDPs: a softmax table ``θ[s, a]`` per run, the critic a ``VTable``.
-* ``"network"`` -- gymnasium tasks (CartPole-v1): an MLP categorical policy and an MLP critic (TorchRL's
-  ``MLP`` through :class:`~components.modules.MLPQ`); one network for all runs, the runs being the env's batch.
+* ``"network"`` -- gymnasium tasks (CartPole-v1): an MLP categorical policy and an MLP critic, one of each per
+  run (:class:`~components.modules.RunMLP`, TorchRL's ``MultiAgentMLP``), so the runs are independent seeds.
 * ``"tiles"`` -- dm-control tasks: a linear softmax over tile-coded observations and the discretized actions
   (:func:`~components.envs.wrappers.with_discrete_actions`), a tile-coded linear critic; one parameter set per run.
   A linear softmax rather than a Gaussian: its parameters are per run, so several step sizes share one batch
@@ -38,7 +38,7 @@ from torchrl.modules import ProbabilisticActor
 
 from components.envs import make_env, task_kind
 from components.envs.wrappers import observation_ranges, with_discrete_actions
-from components.modules import (LinearV, MLPQ, PreferenceFloor, TileCoderGroups, VTable, action_feature_softmax_policy,
+from components.modules import (LinearV, PreferenceFloor, RunMLP, TileCoderGroups, VTable, action_feature_softmax_policy,
                                 mlp_categorical_policy, policy_head, policy_probabilities, softmax_linear_policy,
                                 softmax_table_policy, tile_groups)
 
@@ -113,7 +113,8 @@ class PolicyAgents:
             ``action_log_prob`` (features computed inside).
         critic: a module reading ``observation`` and writing ``state_value``, or None.
         n_runs: the env's batch (``settings * runs``).
-        per_run: True if the parameters are per run (tables, linear heads): several step sizes in one batch.
+        per_run: True if the parameters are per run (tables, linear heads, one network per run): each run's
+            gradient is its own under a loss summed over runs; with SGD several step sizes share one batch.
         gamma: the discount.
         n_actions: the number of (discrete) actions.
         probe: inputs whose action probabilities the report shows (the corridor: its one feature row; a table:
@@ -207,10 +208,10 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
     dims = env.observation_spec["observation"].shape[-1]
     if floor:
         raise ValueError(f"floor is for the softmax policies of finite MDPs; {task!r} is not one")
-    if kind == "network":
-        actor = mlp_categorical_policy(dims, n_actions, hidden)
-        critic = MLPQ(dims, 1, hidden, activation="tanh", action_value_key="state_value") if baseline else None
-        return PolicyAgents(task, kind, env, actor, critic, n_runs, False, gamma, n_actions)
+    if kind == "network":  # one network per run (RunMLP): the runs are independent seeds, as on the tables
+        actor = mlp_categorical_policy(dims, n_actions, hidden, runs=n_runs)
+        critic = RunMLP(dims, 1, n_runs, hidden, out_key="state_value", squeeze=True) if baseline else None
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions)
     if task in TILE_RANGES:
         low, high = (torch.tensor(r, dtype=torch.float64) for r in TILE_RANGES[task])
     else:
