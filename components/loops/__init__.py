@@ -29,7 +29,7 @@ from components._import_guard import check_import_order
 check_import_order("components.loops")
 
 from .episodes import FINAL_WINDOW, EpisodeCurveLog, EpisodeStats, final_returns
-from .evaluation import evaluate_policy
+from .evaluation import GreedyMilestones, evaluate_policy
 from .episodic import play_episodes, run_episodic_policy_gradient
 from .actor_critic import run_online_actor_critic
 from .fused_control import FusedTabularControl
@@ -44,6 +44,7 @@ __all__ = [
     "FINAL_WINDOW",
     "final_returns",
     "evaluate_policy",
+    "GreedyMilestones",
     "play_episodes",
     "run_episodic_policy_gradient",
     "run_online_actor_critic",

@@ -16,7 +16,7 @@ from components.checks import check_count
 from components.loops.online import reset_finished
 from components.loops.threads import single_thread
 
-__all__ = ["evaluate_policy"]
+__all__ = ["evaluate_policy", "GreedyMilestones"]
 
 
 def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000, with_terminated: bool = False):
@@ -60,3 +60,46 @@ def evaluate_policy(env, policy, *, episodes: int = 1, max_steps: int = 100_000,
                     reset_finished(env, root, done)
                 td = root
     return (returns, terminated) if with_terminated else returns
+
+
+class GreedyMilestones:
+    """An ``on_episode_end(stats)`` callback: every ``every`` episodes (of the slowest run), the greedy return of
+    each run's policy on a separate env, and the first episode count at which it reached ``threshold``.
+
+    This is how a "solved" criterion such as CartPole-v1's 475 is measured on independent runs: each run's
+    policy (its own parameters) plays ``episodes`` greedy episodes in its copy of ``env``, a batched env with one
+    copy per run that training never touches (so an online learner's episodes are not interrupted).
+
+    Args:
+        env: the evaluation env, ``batch_size = [n_runs]``.
+        policy: the runs' policy (acting greedily under ``ExplorationType.DETERMINISTIC``).
+        every: episodes between evaluations.
+        threshold: the greedy return (mean over the ``episodes``) that counts as reached.
+        episodes: greedy episodes per evaluation.
+        max_steps: time limit of a greedy episode.
+
+    Attributes:
+        reached: ``[n_runs]`` the episode count at the first evaluation at or above ``threshold`` (0: not yet).
+        history: ``[(episodes, greedy returns [n_runs])]`` of every evaluation.
+    """
+
+    def __init__(self, env, policy, *, every: int, threshold: float, episodes: int = 1, max_steps: int = 100_000):
+        self.env, self.policy = env, policy
+        self.every = check_count(every, "every")
+        self.episodes, self.max_steps = check_count(episodes, "episodes"), check_count(max_steps, "max_steps")
+        self.threshold = float(threshold)
+        self.reached = torch.zeros(env.batch_size[0], dtype=torch.long)
+        self.history: list[tuple[int, torch.Tensor]] = []
+
+    def __call__(self, stats) -> None:
+        done = int(stats.finished.min())
+        if done < self.every * (len(self.history) + 1):
+            return
+        greedy = evaluate_policy(self.env, self.policy, episodes=self.episodes, max_steps=self.max_steps).mean(1)
+        self.history.append((done, greedy))
+        first = (self.reached == 0) & (greedy >= self.threshold)
+        self.reached[first] = done
+
+    @property
+    def all_reached(self) -> bool:
+        return bool((self.reached > 0).all())
