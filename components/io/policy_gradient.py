@@ -25,7 +25,8 @@ from components.loops.online import CHECKPOINT_EVERY_S
 from components.planning import SHORT_CORRIDOR_OPTIMAL_P, SHORT_CORRIDOR_OPTIMAL_VALUE, policy_objective
 from components.text import format_table
 
-__all__ = ["Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES"]
+__all__ = ["Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES",
+           "ActorCriticSetting", "OnlinePolicyProgress"]
 
 FINAL_EPISODES = 100
 """The headline return is the mean over each run's last this many episodes (all of them in shorter runs)."""
@@ -249,3 +250,48 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
     print(f"(outputs in {run.path})")
     results["settings"] = [dataclasses.asdict(s) | {"name": s.name} for s in settings]
     return results
+
+
+# ----------------------------------------------------------------------------- online (actor-critic) runs
+@dataclasses.dataclass(frozen=True)
+class ActorCriticSetting(Setting):
+    """One block of actor-critic runs: α^θ, α^w and the traces' λ (None: the one-step update of §13.5)."""
+
+    lmbda: float | None = None
+
+    @property
+    def name(self) -> str:
+        """Metric-column name, e.g. ``ac_2^-4_w_2^-3`` or ``ac_lambda_0.9_2^-4_w_2^-3``."""
+        method = "ac" if self.lmbda is None else f"ac_lambda_{self.lmbda:g}"
+        return f"{method}_{step_size_text(self.alpha)}_w_{step_size_text(self.alpha_w)}"
+
+    @property
+    def label(self) -> str:
+        """Legend text, e.g. ``one-step α^θ=0.1, α^w=0.2`` or ``λ=0.9 α^θ=0.1, α^w=0.2``."""
+        method = "one-step" if self.lmbda is None else f"λ={self.lmbda:g}"
+        return f"{method} α^θ={step_size_text(self.alpha)}, α^w={step_size_text(self.alpha_w)}"
+
+
+class OnlinePolicyProgress(PolicyProgress):
+    """:class:`PolicyProgress` for an online loop (``run_online_actor_critic``), whose runs end their episodes
+    at different steps: π(right) (the corridor) is recorded for each run when that run ends an episode, so
+    :meth:`history` is ``[n_runs, episodes]`` as the episodic loop's (NaN where a run has not got there)."""
+
+    def __init__(self, run_dir, agents, *, episodes: int, **kwargs):
+        super().__init__(run_dir, agents, **kwargs)
+        self._p = torch.full((agents.n_runs, int(episodes)), float("nan")) if agents.kind == "corridor" else None
+        self._seen = torch.zeros(agents.n_runs, dtype=torch.long)
+
+    def __call__(self, stats) -> None:
+        self.stats = stats
+        if self._p is not None:
+            finished = stats.finished.clamp(max=self._p.shape[1])
+            ended = (finished > self._seen).nonzero().flatten()
+            if len(ended):
+                self._p[ended, finished[ended] - 1] = self.agents.probabilities()[ended, 1].to(self._p.dtype)
+            self._seen = finished
+        self.run_dir.record_progress(**self.progress())
+
+    def history(self) -> torch.Tensor | None:
+        return self._p
+

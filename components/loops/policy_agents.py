@@ -43,7 +43,7 @@ from components.modules import (LinearV, MLPQ, PreferenceFloor, TileCoderGroups,
                                 softmax_table_policy, tile_groups)
 
 __all__ = ["POLICY_KINDS", "PolicyAgents", "build_policy_agents", "corridor_action_features", "per_run_step_sizes",
-           "policy_kind", "setting_of_runs", "logit_of"]
+           "policy_kind", "setting_of_runs", "logit_of", "step_size_optimizers"]
 
 POLICY_KINDS = ("corridor", "finite", "network", "tiles")
 """What :func:`policy_kind` returns: the short corridor, other finite MDPs, gymnasium tasks, dm-control tasks."""
@@ -155,7 +155,7 @@ class PolicyAgents:
 def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool = False, gamma: float | None = None,
                         max_steps: int | None = None, p_init: float | None = None, floor: float = 0.0, hidden: Sequence[int] = (64, 64),
                         action_bins: int = 3, action_repeat: int = 1, tilings: int = 8, tiles: int = 8,
-                        groups: str = "pairs") -> PolicyAgents:
+                        groups: str = "pairs", state_critic: bool = False) -> PolicyAgents:
     """The env and modules of ``n_runs`` policy-gradient agents on ``task`` (see the module for what each kind gets).
 
     Args:
@@ -186,7 +186,9 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
             features = corridor_action_features()
             head = policy_head(action_feature_softmax_policy(2, 2, [n_runs], init=init))
             modules = [features, head]
-            if baseline:
+            if baseline and state_critic:
+                critic = VTable(env.n_states, [n_runs])
+            elif baseline:
                 critic = TensorDictSequential(features, VTable(1, [n_runs], observation_key="state_feature"))
             probe = TensorDict({"observation": torch.zeros(n_runs, dtype=torch.long)}, batch_size=[n_runs])
         else:
@@ -232,3 +234,30 @@ def _categorical(module, n_actions: int) -> ProbabilisticActor:
     return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"], spec=CategoricalSpec(n_actions),
                               distribution_class=torch.distributions.Categorical, return_log_prob=True,
                               default_interaction_type=InteractionType.RANDOM)
+
+
+def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w: Sequence[float] | None, runs: int,
+                         optimizer: str = "sgd") -> list:
+    """The optimizers of a batch of ``len(alphas) * runs`` agents, block ``k`` of ``runs`` runs at step sizes
+    ``alphas[k]`` (actor) and ``alphas_w[k]`` (critic; None: no critic step).
+
+    Per-run parameters (``agents.per_run``): SGD at lr = 1 with the step sizes as per-run gradient weights
+    (:func:`per_run_step_sizes`). A network (one block only): ``optimizer`` (``"sgd"`` or ``"adam"``) at
+    lr = α on the actor and α^w on the critic.
+    """
+    if agents.per_run:
+        actor_alphas = torch.tensor(list(alphas), dtype=torch.float64).repeat_interleave(runs)
+        per_run_step_sizes(agents.actor_head, actor_alphas)
+        optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
+        if agents.critic is not None and alphas_w is not None:
+            critic_alphas = torch.tensor(list(alphas_w), dtype=torch.float64).repeat_interleave(runs)
+            per_run_step_sizes(agents.critic, critic_alphas)
+            optimizers.append(torch.optim.SGD(agents.critic.parameters(), lr=1.0))
+        return optimizers
+    if len(alphas) != 1:
+        raise ValueError(f"a network shared by all runs takes one step size, got {len(alphas)}")
+    make = {"adam": torch.optim.Adam, "sgd": torch.optim.SGD}[optimizer]
+    optimizers = [make(agents.actor.parameters(), lr=alphas[0])]
+    if agents.critic is not None and alphas_w is not None:
+        optimizers.append(make(agents.critic.parameters(), lr=alphas_w[0]))
+    return optimizers

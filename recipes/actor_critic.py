@@ -1,0 +1,238 @@
+"""Actor-critic: one-step (S&B §13.5), or with eligibility traces (--lmbda, §13.6), online, batched over runs.
+
+After every step S, A, R, S' of every run (Sutton & Barto's boxes, p. 332 and p. 333; I = γ^t)::
+
+    δ ← R + γ v̂(S', w) − v̂(S, w)                  (v̂(S', w) = 0 if S' is terminal; a time limit bootstraps)
+    one-step:  w ← w + α^w δ ∇v̂(S, w);              θ ← θ + α^θ I δ ∇ ln π(A|S, θ)
+    --lmbda λ: z^w ← γλ z^w + ∇v̂(S, w);  w ← w + α^w δ z^w
+               z^θ ← γλ z^θ + I ∇ ln π(A|S, θ);  θ ← θ + α^θ δ z^θ     (z ← 0 at every episode's start)
+
+One-step is an SGD step on ActorCriticLoss (per-run step sizes as loss weights, SGD at lr = 1; Adam on a
+network), the traces are ActorCriticTraces (one λ for both, the book's λ^θ = λ^w; λ = 0 is the one-step update).
+The default task is the 4x3 grid world (a softmax table θ[s, a] and a V-table per run): the book has no
+actor-critic figure to reproduce, and on a grid the critic sees the states the actor acts in, so the bootstrap
+is what the method is about; its learned policies have an exact value J(θ) to compare with v* = 0.705. On the
+short corridor (Example 13.1) the actor cannot tell the states apart and the critic is a V-table of the true
+states (it has to be: a state-blind v̂ = w cannot bootstrap). Measured (seed 0, 10 runs x 300 episodes per
+step size, exact J(θ) of the learned policies, mean ± s.e. over runs): see tests/test_actor_critic_recipe.py::
+
+    python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 0.5, α^w = 0.2 (~40 s)
+    python -m recipes actor_critic --lmbda 0.8                 # with eligibility traces (§13.6)
+    python -m recipes actor_critic --task short-corridor       # Example 13.1, the book's start π(right) = 0.05
+    python -m recipes actor_critic --task CartPole-v1          # MLP actor and critic, Adam (one-step only)
+    python -m recipes actor_critic --task cartpole-balance --video   # tile-coded softmax, dm-control
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import torch
+
+from components.io import BaseConfig, RunDir, check_counts, parse_config
+from components.io.policy_gradient import ActorCriticSetting, OnlinePolicyProgress, report_policy_gradient
+from components.loops import evaluate_policy, run_online_actor_critic, seed_everything
+from components.loops.policy_agents import build_policy_agents, policy_kind, step_size_optimizers
+from components.objectives import ActorCriticLoss, ActorCriticTraces
+
+#: The corridor's initial π(right) (as reinforce's): θ = (−1.47, 1.47), the book's figures' start.
+BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
+
+#: What each kind of task takes for the fields the command line leaves unset (chosen by a few runs each).
+TASK_SETTINGS = {
+    "corridor": dict(alpha=(2**-9, 2**-7), alpha_w=2**-4, runs=20, episodes=200, max_steps=10_000, optimizer="sgd",
+                     floor=0.05),
+    "finite": dict(alpha=(0.2, 0.5), alpha_w=0.2, runs=10, episodes=300, max_steps=1000, optimizer="sgd"),
+    "network": dict(alpha=(0.001,), alpha_w=0.01, runs=8, episodes=60, max_steps=None, optimizer="adam"),
+    "tiles": dict(alpha=(0.01,), alpha_w=0.004, runs=4, episodes=10, max_steps=None, optimizer="sgd", action_repeat=4),
+}
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """One-step actor-critic (§13.5), or with --lmbda actor-critic with eligibility traces (§13.6)."""
+
+    task: str = "gridworld-4x3"
+    """Task: a finite MDP (gridworld-4x3, the default; short-corridor, ...: a softmax table and a V-table), a
+    gymnasium classic-control id (CartPole-v1: MLPs) or a dm-control task (cartpole-balance: tile coding)."""
+
+    lmbda: float | None = None
+    """Eligibility traces' λ in [0, 1] for both the actor and the critic (§13.6; 0: the one-step update, by the
+    traces). Default: none, the one-step actor-critic (an SGD step of ActorCriticLoss). Not on networks."""
+
+    alpha: tuple[float, ...] | None = None
+    """Actor step sizes α^θ, one block of --runs runs each, all in one batch. Default: 0.2 0.5 on finite MDPs,
+    2^-9 2^-7 on the corridor, 0.001 (Adam's learning rate; one value) on CartPole, 0.01 on dm-control (128 active
+    tiles: α^θ x 128 ≈ 1.3 per step)."""
+
+    alpha_w: float | None = None
+    """The critic's step size α^w. Default: 0.2 on finite MDPs, 2^-4 on the corridor, 0.01 on CartPole, 0.004 on
+    dm-control (≈ 0.5 / 128 active tiles; 0.1 diverges within 100 steps)."""
+
+    runs: int | None = None
+    """Independent runs per step size. Default: 10 on finite MDPs, 20 on the corridor; the env's batch of a
+    network (one network for all) 8; 4 on dm-control."""
+
+    episodes: int | None = None
+    """Budget: episodes per run. Default: 300 on finite MDPs, 200 on the corridor, 60 on CartPole, 10 on dm-control."""
+
+    gamma: float | None = None
+    """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 on the 4x3 grid and the corridor), 0.99 elsewhere."""
+
+    p_right: float | None = None
+    """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
+
+    floor: float | None = None
+    """Finite MDPs: the smallest probability a two-action softmax may give (PreferenceFloor). Default: 0.05 on the
+    corridor (as reinforce's), 0 elsewhere."""
+
+    discount_steps: bool = True
+    """Weigh step t's actor term by I = γ^t (the book's boxes); --no-discount-steps drops it."""
+
+    optimizer: Literal["sgd", "adam"] | None = None
+    """sgd (the book's update; per-run step sizes) or adam (networks). Default: sgd, adam on gymnasium tasks."""
+
+    max_steps: int | None = None
+    """Time limit per episode in agent steps (a cut episode bootstraps from v̂). Default: 1000 on finite MDPs,
+    10 000 on the corridor, the task's own elsewhere (CartPole-v1: 500; dm-control: 1000 control steps)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Networks: hidden-layer widths of the policy and the critic."""
+
+    action_repeat: int | None = None
+    """dm-control: control steps per agent step. Default 4."""
+
+    action_bins: int = 3
+    """dm-control: values per action dimension (the bounds included) of the discretized actions."""
+
+    tilings: int = 8
+    """dm-control: tile coding's number of tilings (over the pairs of observation dimensions)."""
+
+    tiles: int = 8
+    """dm-control: tiles per dimension."""
+
+    eval_episodes: int = 1
+    """Gymnasium and dm-control: greedy episodes per run after training, whose mean return the summary reports."""
+
+    video: bool = False
+    """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
+
+    def __post_init__(self):
+        from components.checks import check_discount, check_interval, check_positive
+
+        super().__post_init__()
+        try:
+            kind = policy_kind(self.task)
+        except ValueError as error:
+            raise ValueError(f"--task: {error}") from None
+        settings = TASK_SETTINGS[kind]
+        for name, default in (("alpha", None), ("alpha_w", None), ("runs", None), ("episodes", None),
+                              ("max_steps", None), ("optimizer", None), ("action_repeat", 1), ("floor", 0.0)):
+            if getattr(self, name) is None:
+                setattr(self, name, settings.get(name, default))
+        if not self.alpha:
+            raise ValueError("--alpha needs at least one step size")
+        for value in self.alpha:
+            check_positive(value, "--alpha")
+        check_positive(self.alpha_w, "--alpha-w")
+        check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--max-steps", self.max_steps),
+                     ("--action-repeat", self.action_repeat), ("--tilings", self.tilings), ("--tiles", self.tiles),
+                     ("--eval-episodes", self.eval_episodes), *(("--hidden", h) for h in self.hidden))
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+        if self.lmbda is not None:
+            check_interval(self.lmbda, "--lmbda", 0, 1)
+            if kind == "network":
+                raise ValueError(f"--lmbda: the traces (z ← γλz + ∇, θ ← θ + αδz) need per-run parameters; "
+                                 f"{self.task!r}'s MLPs are shared by the env's batch and trained with Adam: drop "
+                                 f"--lmbda (one-step), or use a table or a dm-control task")
+        if kind == "network" and len(self.alpha) != 1:
+            raise ValueError(f"--alpha: {self.task!r}'s networks are shared by all runs: give one step size")
+        if self.p_right is not None:
+            if kind != "corridor":
+                raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
+            check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
+        if self.floor:
+            if kind not in ("corridor", "finite"):
+                raise ValueError(f"--floor applies to the softmax policies of finite MDPs; {self.task!r} is not one")
+            check_interval(self.floor, "--floor", 0, 0.5)
+        if self.optimizer == "adam" and kind != "network":
+            raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
+                             f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
+        if self.video and kind != "tiles":
+            raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
+        if self.action_repeat != 1 and kind != "tiles":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
+
+    def settings(self) -> list[ActorCriticSetting]:
+        """The blocks of runs, one per actor step size."""
+        return [ActorCriticSetting(a, self.alpha_w, self.lmbda) for a in self.alpha]
+
+
+def build(config: Config, settings: list[ActorCriticSetting]):
+    """The agents of ``settings`` (one batch: runs x settings, a critic for each) and their learner: ActorCriticLoss
+    with its optimizers (one-step), or ActorCriticTraces (--lmbda) with per-run step sizes and no optimizer."""
+    agents = build_policy_agents(config.task, config.runs * len(settings), seed=config.seed, baseline=True,
+                                 state_critic=True, gamma=config.gamma, max_steps=config.max_steps,
+                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right, floor=config.floor,
+                                 hidden=config.hidden, action_bins=config.action_bins,
+                                 action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
+    alphas, alphas_w = [s.alpha for s in settings], [s.alpha_w for s in settings]
+    if config.lmbda is None:
+        loss = ActorCriticLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
+                               reduction="sum" if agents.per_run else "mean")
+        return agents, loss, step_size_optimizers(agents, alphas, alphas_w, config.runs, config.optimizer)
+
+    def per_run(values):
+        return torch.tensor(values, dtype=torch.get_default_dtype()).repeat_interleave(config.runs)
+
+    traces = ActorCriticTraces(agents.actor, agents.critic, gamma=agents.gamma, lmbda_actor=config.lmbda,
+                               lmbda_critic=config.lmbda, alpha_actor=per_run(alphas), alpha_critic=per_run(alphas_w),
+                               discount_steps=config.discount_steps)
+    return agents, traces, None
+
+
+def train(config: Config, run: RunDir, settings: list[ActorCriticSetting]):
+    """Train every setting's runs online for ``config.episodes`` episodes (one batch; a network: its one setting).
+    Returns the agents, the episode statistics, the π(right) history (the corridor), the greedy returns (tasks
+    without a model) and the env steps."""
+    agents, learner, optimizers = build(config, settings)
+    bar = run.progress(total=config.episodes, desc="episodes per run", unit="ep")
+    tracker = OnlinePolicyProgress(run, agents, episodes=config.episodes, env_steps_per_step=config.action_repeat)
+    stats = run_online_actor_critic(agents.env, agents.actor, learner, optimizers, episodes=config.episodes,
+                                    progress=bar, on_episode_end=tracker)
+    bar.close()
+    tracker(stats)
+    tracker.save()
+    greedy = None
+    if agents.kind in ("network", "tiles"):
+        greedy = evaluate_policy(agents.env, agents.actor, episodes=config.eval_episodes,
+                                 max_steps=config.max_steps or 100_000).mean(1)
+    return agents, stats, tracker.history(), greedy, tracker.progress()["env_steps"]
+
+
+def report(config: Config, run: RunDir, settings, agents, stats, history, greedy) -> dict:
+    """Curves, probabilities, metrics and summary numbers (components.io.policy_gradient)."""
+    method = "one-step actor-critic" if config.lmbda is None else f"actor-critic with traces, λ = {config.lmbda:g}"
+    return report_policy_gradient(run, agents, stats, settings, title=f"{method}: {config.task}", history=history,
+                                  greedy_returns=greedy, video_policy=agents.actor if config.video else None,
+                                  video_steps=config.max_steps or 1000)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    settings = config.settings()
+    with RunDir.create("actor_critic", config) as run:
+        agents, stats, history, greedy, env_steps = train(config, run, settings)
+        results = report(config, run, settings, agents, stats, history, greedy)
+        return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
+                                 episodes_per_run=config.episodes, lmbda=config.lmbda, gamma=agents.gamma,
+                                 runs_independent=agents.per_run, **results)
+
+
+if __name__ == "__main__":
+    main()
