@@ -16,7 +16,7 @@ short corridor (Example 13.1) the actor cannot tell the states apart and the cri
 states (it has to be: a state-blind v̂ = w cannot bootstrap). Measured (seed 0, 10 runs x 300 episodes per
 step size, exact J(θ) of the learned policies, mean ± s.e. over runs): see tests/test_actor_critic_recipe.py::
 
-    python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 0.5, α^w = 0.2 (~40 s)
+    python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 and 1, α^w = 0.2 (~15 s)
     python -m recipes actor_critic --lmbda 0.8                 # with eligibility traces (§13.6)
     python -m recipes actor_critic --task short-corridor       # Example 13.1, the book's start π(right) = 0.05
     python -m recipes actor_critic --task CartPole-v1          # MLP actor and critic, Adam (one-step only)
@@ -44,7 +44,7 @@ BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
 TASK_SETTINGS = {
     "corridor": dict(alpha=(2**-9, 2**-7), alpha_w=2**-4, runs=20, episodes=200, max_steps=10_000, optimizer="sgd",
                      floor=0.05),
-    "finite": dict(alpha=(0.2, 0.5), alpha_w=0.2, runs=10, episodes=300, max_steps=1000, optimizer="sgd"),
+    "finite": dict(alpha=(0.2, 1.0), alpha_w=0.2, runs=10, episodes=300, max_steps=1000, optimizer="sgd"),
     "network": dict(alpha=(0.001,), alpha_w=0.01, runs=8, episodes=60, max_steps=None, optimizer="adam"),
     "tiles": dict(alpha=(0.01,), alpha_w=0.004, runs=4, episodes=10, max_steps=None, optimizer="sgd", action_repeat=4),
 }
@@ -63,7 +63,7 @@ class Config(BaseConfig):
     traces). Default: none, the one-step actor-critic (an SGD step of ActorCriticLoss). Not on networks."""
 
     alpha: tuple[float, ...] | None = None
-    """Actor step sizes α^θ, one block of --runs runs each, all in one batch. Default: 0.2 0.5 on finite MDPs,
+    """Actor step sizes α^θ, one block of --runs runs each, all in one batch. Default: 0.2 1 on finite MDPs,
     2^-9 2^-7 on the corridor, 0.001 (Adam's learning rate; one value) on CartPole, 0.01 on dm-control (128 active
     tiles: α^θ x 128 ≈ 1.3 per step)."""
 
@@ -197,7 +197,7 @@ def build(config: Config, settings: list[ActorCriticSetting]):
 def train(config: Config, run: RunDir, settings: list[ActorCriticSetting]):
     """Train every setting's runs online for ``config.episodes`` episodes (one batch; a network: its one setting).
     Returns the agents, the episode statistics, the π(right) history (the corridor), the greedy returns (tasks
-    without a model) and the env steps."""
+    without a model) and the progress: the env steps and episodes of the runs' budgets."""
     agents, learner, optimizers = build(config, settings)
     bar = run.progress(total=config.episodes, desc="episodes per run", unit="ep")
     tracker = OnlinePolicyProgress(run, agents, episodes=config.episodes, env_steps_per_step=config.action_repeat)
@@ -210,7 +210,7 @@ def train(config: Config, run: RunDir, settings: list[ActorCriticSetting]):
     if agents.kind in ("network", "tiles"):
         greedy = evaluate_policy(agents.env, agents.actor, episodes=config.eval_episodes,
                                  max_steps=config.max_steps or 100_000).mean(1)
-    return agents, stats, tracker.history(), greedy, tracker.progress()["env_steps"]
+    return agents, stats, tracker.history(), greedy, tracker.progress()
 
 
 def report(config: Config, run: RunDir, settings, agents, stats, history, greedy) -> dict:
@@ -227,9 +227,9 @@ def main(argv: list[str] | None = None) -> dict:
     seed_everything(config.seed)
     settings = config.settings()
     with RunDir.create("actor_critic", config) as run:
-        agents, stats, history, greedy, env_steps = train(config, run, settings)
+        agents, stats, history, greedy, progress = train(config, run, settings)
         results = report(config, run, settings, agents, stats, history, greedy)
-        return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
+        return run.write_summary(**progress, runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, lmbda=config.lmbda, gamma=agents.gamma,
                                  runs_independent=agents.per_run, **results)
 

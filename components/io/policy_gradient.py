@@ -275,7 +275,8 @@ class ActorCriticSetting(Setting):
 class OnlinePolicyProgress(PolicyProgress):
     """:class:`PolicyProgress` for an online loop (``run_online_actor_critic``), whose runs end their episodes
     at different steps: π(right) (the corridor) is recorded for each run when that run ends an episode, so
-    :meth:`history` is ``[n_runs, episodes]`` as the episodic loop's (NaN where a run has not got there)."""
+    :meth:`history` is ``[n_runs, episodes]`` as the episodic loop's (NaN where a run has not got there), and
+    :meth:`progress` counts each run's episodes up to its budget."""
 
     def __init__(self, run_dir, agents, *, episodes: int, **kwargs):
         super().__init__(run_dir, agents, **kwargs)
@@ -294,4 +295,12 @@ class OnlinePolicyProgress(PolicyProgress):
 
     def history(self) -> torch.Tensor | None:
         return self._p
+
+    def progress(self) -> dict:
+        """As :meth:`PolicyProgress.progress`, without the episodes a run plays past its budget while it waits for
+        the others (they are not learned from, nor recorded)."""
+        progress = super().progress()
+        if self.stats is not None:
+            progress["episodes"] = self.episodes_before + int(self.stats.finished.clamp(max=self.stats.max_episodes).sum())
+        return progress
 
