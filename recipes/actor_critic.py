@@ -13,14 +13,20 @@ The default task is the 4x3 grid world (a softmax table θ[s, a] and a V-table p
 actor-critic figure to reproduce, and on a grid the critic sees the states the actor acts in, so the bootstrap
 is what the method is about; its learned policies have an exact value J(θ) to compare with v* = 0.705. On the
 short corridor (Example 13.1) the actor cannot tell the states apart and the critic is a V-table of the true
-states (it has to be: a state-blind v̂ = w cannot bootstrap). Measured (seed 0, 10 runs x 300 episodes per
-step size, exact J(θ) of the learned policies, mean ± s.e. over runs): see tests/test_actor_critic_recipe.py::
+states (it has to be: a state-blind v̂ = w cannot bootstrap). Measured, exact J(θ) of the learned policies (mean ±
+s.e. over runs; the uniform start has J = −1.587): the default (seed 0, 10 runs x 300 episodes) 0.645 ± 0.002 at
+α^θ = 0.2 and 0.692 ± 0.002 at 1 (--lmbda 0.8: 0.627 ± 0.003, 0.674 ± 0.004); 1000 episodes at α^θ = 1 (seeds 1, 2, 3) 0.701, 0.700, 0.694, with --lmbda 0.8
+0.697, 0.698, 0.698. Accumulating traces with γ = 1 grow in the states a wandering agent revisits: λ = 0.95 at
+α^θ = 1, α^w = 0.2 diverges. The corridor (seed 0, 20 runs x 200 episodes): J = −11.69 ± 0.01 at 2^-9 and
+−11.70 ± 0.02 at 2^-7 (π(right) 0.57, 0.59), v* = −11.66. CartPole (seed 0, one network, 8 envs x 100
+episodes): mean return 89 (seed 1: 113; a uniformly random policy lasts about 22 steps); one-step actor-critic with Adam is touchy there
+(α^θ = 0.003 collapses to 15)::
 
-    python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 and 1, α^w = 0.2 (~15 s)
-    python -m recipes actor_critic --lmbda 0.8                 # with eligibility traces (§13.6)
-    python -m recipes actor_critic --task short-corridor       # Example 13.1, the book's start π(right) = 0.05
-    python -m recipes actor_critic --task CartPole-v1          # MLP actor and critic, Adam (one-step only)
-    python -m recipes actor_critic --task cartpole-balance --video   # tile-coded softmax, dm-control
+    python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 and 1, α^w = 0.2 (15 s)
+    python -m recipes actor_critic --lmbda 0.8                 # with eligibility traces (§13.6) (15 s)
+    python -m recipes actor_critic --task short-corridor       # Example 13.1 from π(right) = 0.05 (17 s)
+    python -m recipes actor_critic --task CartPole-v1          # MLP actor and critic, Adam, one-step (45 s)
+    python -m recipes actor_critic --task cartpole-balance --video   # tile-coded softmax, dm-control (35 s)
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ TASK_SETTINGS = {
     "corridor": dict(alpha=(2**-9, 2**-7), alpha_w=2**-4, runs=20, episodes=200, max_steps=10_000, optimizer="sgd",
                      floor=0.05),
     "finite": dict(alpha=(0.2, 1.0), alpha_w=0.2, runs=10, episodes=300, max_steps=1000, optimizer="sgd"),
-    "network": dict(alpha=(0.001,), alpha_w=0.01, runs=8, episodes=60, max_steps=None, optimizer="adam"),
+    "network": dict(alpha=(0.0005,), alpha_w=0.01, runs=8, episodes=100, max_steps=None, optimizer="adam"),
     "tiles": dict(alpha=(0.01,), alpha_w=0.004, runs=4, episodes=10, max_steps=None, optimizer="sgd", action_repeat=4),
 }
 
@@ -64,7 +70,7 @@ class Config(BaseConfig):
 
     alpha: tuple[float, ...] | None = None
     """Actor step sizes α^θ, one block of --runs runs each, all in one batch. Default: 0.2 1 on finite MDPs,
-    2^-9 2^-7 on the corridor, 0.001 (Adam's learning rate; one value) on CartPole, 0.01 on dm-control (128 active
+    2^-9 2^-7 on the corridor, 0.0005 (Adam's learning rate; one value) on CartPole, 0.01 on dm-control (128 active
     tiles: α^θ x 128 ≈ 1.3 per step)."""
 
     alpha_w: float | None = None
@@ -76,7 +82,7 @@ class Config(BaseConfig):
     network (one network for all) 8; 4 on dm-control."""
 
     episodes: int | None = None
-    """Budget: episodes per run. Default: 300 on finite MDPs, 200 on the corridor, 60 on CartPole, 10 on dm-control."""
+    """Budget: episodes per run. Default: 300 on finite MDPs, 200 on the corridor, 100 on CartPole, 10 on dm-control."""
 
     gamma: float | None = None
     """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 on the 4x3 grid and the corridor), 0.99 elsewhere."""
