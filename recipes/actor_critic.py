@@ -18,9 +18,11 @@ s.e. over runs; the uniform start has J = −1.587): the default (seed 0, 10 run
 α^θ = 0.2 and 0.692 ± 0.002 at 1 (--lmbda 0.8: 0.627 ± 0.003, 0.674 ± 0.004); 1000 episodes at α^θ = 1 (seeds 1, 2, 3) 0.701, 0.700, 0.694, with --lmbda 0.8
 0.697, 0.698, 0.698. Accumulating traces with γ = 1 grow in the states a wandering agent revisits: λ = 0.95 at
 α^θ = 1, α^w = 0.2 diverges. The corridor (seed 0, 20 runs x 200 episodes): J = −11.69 ± 0.01 at 2^-9 and
-−11.70 ± 0.02 at 2^-7 (π(right) 0.57, 0.59), v* = −11.66. CartPole (seed 0, one network, 8 envs x 100
-episodes): mean return 89 (seed 1: 113; a uniformly random policy lasts about 22 steps); one-step actor-critic with Adam is touchy there
-(α^θ = 0.003 collapses to 15)::
+−11.70 ± 0.02 at 2^-7 (π(right) 0.57, 0.59), v* = −11.66. CartPole (seed 0, 8 runs of one network each x 100
+episodes): mean return 28.9 ± 6.5, greedy 27.2 ± 10.6, about what a uniformly random policy lasts (22-28 steps):
+online one-step actor-critic with Adam learns little there in 100 episodes and is touchy (α^θ = 0.003
+collapses); benchmarks/policy_gradient_cartpole.py measures REINFORCE with a baseline and batch actor-critic
+to a greedy 475 (docs/benchmarks.rst)::
 
     python -m recipes actor_critic                             # 4x3 grid, α^θ = 0.2 and 1, α^w = 0.2 (15 s)
     python -m recipes actor_critic --lmbda 0.8                 # with eligibility traces (§13.6) (15 s)
@@ -78,8 +80,8 @@ class Config(BaseConfig):
     dm-control (≈ 0.5 / 128 active tiles; 0.1 diverges within 100 steps)."""
 
     runs: int | None = None
-    """Independent runs per step size. Default: 10 on finite MDPs, 20 on the corridor; the env's batch of a
-    network (one network for all) 8; 4 on dm-control."""
+    """Independent runs per step size, each with parameters of its own (one network per run on CartPole). Default:
+    10 on finite MDPs, 20 on the corridor, 8 on CartPole, 4 on dm-control."""
 
     episodes: int | None = None
     """Budget: episodes per run. Default: 300 on finite MDPs, 200 on the corridor, 100 on CartPole, 10 on dm-control."""
@@ -151,11 +153,12 @@ class Config(BaseConfig):
         if self.lmbda is not None:
             check_interval(self.lmbda, "--lmbda", 0, 1)
             if kind == "network":
-                raise ValueError(f"--lmbda: the traces (z ← γλz + ∇, θ ← θ + αδz) need per-run parameters; "
-                                 f"{self.task!r}'s MLPs are shared by the env's batch and trained with Adam: drop "
-                                 f"--lmbda (one-step), or use a table or a dm-control task")
+                raise ValueError(f"--lmbda: the traces (z ← γλz + ∇, θ ← θ + αδz) are plain SGD steps; "
+                                 f"{self.task!r}'s MLPs train with Adam: drop --lmbda (one-step), or use a table "
+                                 f"or a dm-control task")
         if kind == "network" and len(self.alpha) != 1:
-            raise ValueError(f"--alpha: {self.task!r}'s networks are shared by all runs: give one step size")
+            raise ValueError(f"--alpha: {self.task!r}'s networks train with Adam, which takes one step size per batch: "
+                             f"give one")
         if self.p_right is not None:
             if kind != "corridor":
                 raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")

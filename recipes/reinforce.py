@@ -44,7 +44,7 @@ import torch
 from components.io import BaseConfig, Preset, RunDir, check_counts, parse_config
 from components.io.policy_gradient import PolicyProgress, Setting, report_policy_gradient, step_size_text
 from components.loops import EpisodeStats, evaluate_policy, run_episodic_policy_gradient, seed_everything
-from components.loops.policy_agents import build_policy_agents, per_run_step_sizes, policy_kind
+from components.loops.policy_agents import build_policy_agents, policy_kind, step_size_optimizers
 from components.objectives import PolicyGradientLoss
 
 #: The corridor's initial π(right): θ = (−1.47, 1.47), the reference implementation's "left ε-greedy" start.
@@ -210,19 +210,8 @@ def build(config: Config, settings: list[Setting]):
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
                               reduction="sum" if agents.per_run else "mean")
-    if config.optimizer != "adam":  # SGD: the step sizes are per-run weights on the gradient, lr = 1
-        alphas = torch.tensor([s.alpha for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
-        per_run_step_sizes(agents.actor_head, alphas)
-        optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
-        if agents.critic is not None:
-            alphas_w = torch.tensor([s.alpha_w for s in settings], dtype=torch.float64).repeat_interleave(config.runs)
-            per_run_step_sizes(agents.critic, alphas_w)
-            optimizers.append(torch.optim.SGD(agents.critic.parameters(), lr=1.0))
-    else:  # Adam rescales every gradient: one step size per batch, its learning rate
-        (setting,) = settings
-        optimizers = [torch.optim.Adam(agents.actor.parameters(), lr=setting.alpha)]
-        if agents.critic is not None:
-            optimizers.append(torch.optim.Adam(agents.critic.parameters(), lr=setting.alpha_w))
+    alphas_w = [s.alpha_w for s in settings] if agents.critic is not None else None
+    optimizers = step_size_optimizers(agents, [s.alpha for s in settings], alphas_w, config.runs, config.optimizer)
     return agents, loss, optimizers
 
 

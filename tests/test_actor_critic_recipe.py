@@ -82,7 +82,7 @@ def test_traces_smoke(tmp_path):
 def test_cartpole_smoke(tmp_path):
     _, written, rows, folder = run(tmp_path, "--task", "CartPole-v1", "--runs", "2", "--episodes", "2",
                                    "--hidden", "16")
-    assert written["episodes"] == 4 and "greedy_return_ac_0.0005_w_0.01" in written and not written["runs_independent"]
+    assert written["episodes"] == 4 and "greedy_return_ac_0.0005_w_0.01" in written and written["runs_independent"]
     assert len(rows) == 2 and (folder / "checkpoint.pt").exists()
 
 

@@ -242,11 +242,14 @@ def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w
     """The optimizers of a batch of ``len(alphas) * runs`` agents, block ``k`` of ``runs`` runs at step sizes
     ``alphas[k]`` (actor) and ``alphas_w[k]`` (critic; None: no critic step).
 
-    Per-run parameters (``agents.per_run``): SGD at lr = 1 with the step sizes as per-run gradient weights
-    (:func:`per_run_step_sizes`). A network (one block only): ``optimizer`` (``"sgd"`` or ``"adam"``) at
-    lr = α on the actor and α^w on the critic.
+    ``"sgd"`` with per-run parameters (``agents.per_run``): SGD at lr = 1 with the step sizes as per-run gradient
+    weights (:func:`per_run_step_sizes`), so every block learns at its own step size in one batch. ``"adam"``
+    rescales every gradient, which undoes such weights: one block only, Adam at lr = α on the actor and α^w on
+    the critic (each weight's update is its own, so per-run networks stay independent).
     """
-    if agents.per_run:
+    if optimizer not in ("sgd", "adam"):
+        raise ValueError(f"optimizer must be sgd or adam, got {optimizer!r}")
+    if optimizer == "sgd" and agents.per_run:
         actor_alphas = torch.tensor(list(alphas), dtype=torch.float64).repeat_interleave(runs)
         per_run_step_sizes(agents.actor_head, actor_alphas)
         optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
@@ -256,7 +259,7 @@ def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w
             optimizers.append(torch.optim.SGD(agents.critic.parameters(), lr=1.0))
         return optimizers
     if len(alphas) != 1:
-        raise ValueError(f"a network shared by all runs takes one step size, got {len(alphas)}")
+        raise ValueError(f"{optimizer} takes one step size per batch of runs, got {len(alphas)}")
     make = {"adam": torch.optim.Adam, "sgd": torch.optim.SGD}[optimizer]
     optimizers = [make(agents.actor.parameters(), lr=alphas[0])]
     if agents.critic is not None and alphas_w is not None:
