@@ -79,13 +79,15 @@ def main(argv=None) -> None:
     parser.add_argument("--every", type=int, default=25)
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--alpha", type=float, default=0.001, help="Adam's learning rate of the actor")
+    parser.add_argument("--alpha-w", type=float, default=0.003, help="Adam's learning rate of the critic")
     args = parser.parse_args(argv)
     print(f"random policy: return {random_return(args.seeds, args.seed):.1f} (one episode per copy)")
     print(f"\n| method | episodes to a greedy {THRESHOLD:g} per seed | seeds reached | wall time |\n|---|---|---|---|")
     for method in args.methods:
         start = time.perf_counter()
         milestones = train_until_solved(method, args.seeds, args.budget, seed=args.seed, every=args.every,
-                                        eval_episodes=args.eval_episodes)
+                                        eval_episodes=args.eval_episodes, alpha=args.alpha, alpha_w=args.alpha_w)
         episodes = ", ".join(str(int(k)) if k else f"> {args.budget}" for k in milestones.reached)
         print(f"| {method} | {episodes} | {int((milestones.reached > 0).sum())} of {args.seeds} | "
               f"{time.perf_counter() - start:.0f} s |", flush=True)

@@ -84,7 +84,7 @@ def corridor_action_features() -> TensorDictModule:
 
 
 def setting_of_runs(settings: int, runs: int) -> torch.Tensor:
-    """``[settings * runs]`` int64: the setting (block) of every run, ``0 0 ... 1 1 ...``."""
+    """``[settings * runs]`` int64: the setting (block) of every run, ``0, 0, …, 1, 1, …``."""
     return torch.arange(settings).repeat_interleave(runs)
 
 
@@ -107,7 +107,8 @@ class PolicyAgents:
     """A batch of policy-gradient agents on one task.
 
     Attributes:
-        task, kind: the task's name and :func:`policy_kind`.
+        task: the task's name.
+        kind: its :func:`policy_kind`.
         env: the batched env, ``batch_size = [n_runs]`` (actions discretized on dm-control).
         actor: the policy, a ``ProbabilisticActor`` reading ``observation`` and writing ``action`` and
             ``action_log_prob`` (features computed inside).

@@ -6,7 +6,7 @@ a policy that never becomes deterministic: when the smaller of the two softmax p
 ε = 0.05 it is set to ε ("never become deterministic, guarantees episode finish"), and the update uses the
 softmax's ``∇ ln π = x(s, a) − Σ_b π(b) x(s, b)`` at the floored probabilities. Without the floor, the
 book's α^θ = 2^-9 of Figure 13.2 throws runs to π(right) = 0 or 1 within a few episodes (each of the first
-episodes' ~80 steps moves θ by α |G| ≈ 0.16), where the corridor is never left (``v = −∞``).
+episodes' ~80 steps moves θ by ``α |G| ≈ 0.16``), where the corridor is never left (``v = −∞``).
 
 :class:`PreferenceFloor` is that floor as a module between the preferences and the distribution: every
 preference is raised to at least ``max_b h(s, b) − c`` with ``c = ln((1 − ε) / ε)``, so that with two

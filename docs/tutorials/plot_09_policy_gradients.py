@@ -88,15 +88,21 @@ print(f"J = {J:.3f} (closed form {short_corridor_start_value(P_RIGHT):.3f}); ∇
 # return-to-go :math:`G_t` ("reward-to-go") times the gradient of the log-probability of the action taken.
 # The kit writes it as a loss whose gradient is the box's update, so one SGD step is the book's step:
 #
-# ====================================================================  ====================================================
-# REINFORCE (S&B §13.3, §13.4)                                           the kit
-# ====================================================================  ====================================================
-# generate an episode following :math:`\pi(\cdot \mid \cdot, \theta)`  :func:`~components.loops.play_episodes` (one per run)
-# :math:`G \leftarrow \sum_{k=t+1}^{T} \gamma^{k-t-1} R_k`                 :func:`~components.functional.discounted_returns`
-# :math:`\delta \leftarrow G - \hat v(S_t, \mathbf w)` (with baseline)   ``PolicyGradientLoss(actor, critic)``: ``advantage``
-# :math:`\mathbf w \leftarrow \mathbf w + \alpha^w \delta \nabla \hat v`  ``loss_value`` :math:`= \tfrac12 (G - \hat v)^2`, SGD lr :math:`\alpha^w`
-# :math:`\theta \leftarrow \theta + \alpha^\theta \gamma^t \delta \nabla \ln \pi(A_t \mid S_t, \theta)`  ``loss_actor`` :math:`= -\gamma^t \delta \ln \pi`, SGD lr :math:`\alpha^\theta`
-# ====================================================================  ====================================================
+# .. list-table::
+#    :header-rows: 1
+#
+#    * - REINFORCE (S&B §13.3, §13.4)
+#      - the kit
+#    * - generate an episode following :math:`\pi(\cdot \mid \cdot, \theta)`
+#      - :func:`~components.loops.play_episodes` (one per run)
+#    * - :math:`G \leftarrow \sum_{k=t+1}^{T} \gamma^{k-t-1} R_k`
+#      - :func:`~components.functional.discounted_returns`
+#    * - :math:`\delta \leftarrow G - \hat v(S_t, \mathbf w)` (with a baseline)
+#      - ``PolicyGradientLoss(actor, critic)``: ``advantage``
+#    * - :math:`\mathbf w \leftarrow \mathbf w + \alpha^w \delta \nabla \hat v(S_t, \mathbf w)`
+#      - ``loss_value`` :math:`= \tfrac12 (G - \hat v)^2`, SGD with lr :math:`\alpha^w`
+#    * - :math:`\theta \leftarrow \theta + \alpha^\theta \gamma^t \delta \nabla \ln \pi(A_t \mid S_t, \theta)`
+#      - ``loss_actor`` :math:`= -\gamma^t \delta \ln \pi(A_t \mid S_t, \theta)`, SGD with lr :math:`\alpha^\theta`
 #
 # Because independent runs are a batch dimension and the loss sums over runs, a batch of runs that all
 # share the same :math:`\theta` gives one REINFORCE estimate per run in one backward pass: the gradient of
@@ -245,15 +251,21 @@ for key, value in summary.items():
 # The one-step update credits only the last action with each TD error. With eligibility traces (§13.6)
 # the actor and the critic each keep a trace of their recent gradients and every TD error moves along it:
 #
-# ==========================================================================  ==========================================
-# actor-critic with eligibility traces (S&B §13.6)                             the kit (:class:`~components.objectives.ActorCriticTraces`)
-# ==========================================================================  ==========================================
-# :math:`\delta \leftarrow R + \gamma \hat v(S', \mathbf w) - \hat v(S, \mathbf w)`     ``ActorCriticLoss``'s ``advantage`` (the same δ)
-# :math:`\mathbf z^w \leftarrow \gamma \lambda^w \mathbf z^w + \nabla \hat v(S, \mathbf w)`  ``EligibilityTraceUpdater`` over the critic
-# :math:`\mathbf z^\theta \leftarrow \gamma \lambda^\theta \mathbf z^\theta + I \nabla \ln \pi(A \mid S, \theta)`  ``EligibilityTraceUpdater`` over the actor, estimate :math:`I \ln \pi`
-# :math:`\mathbf w \leftarrow \mathbf w + \alpha^w \delta \mathbf z^w`, :math:`\theta \leftarrow \theta + \alpha^\theta \delta \mathbf z^\theta`  their ``apply(δ)``
-# :math:`I \leftarrow \gamma I`                                                  ``step_count`` of the online loop: :math:`I = \gamma^t`
-# ==========================================================================  ==========================================
+# .. list-table::
+#    :header-rows: 1
+#
+#    * - actor-critic with eligibility traces (S&B §13.6)
+#      - the kit (:class:`~components.objectives.ActorCriticTraces`)
+#    * - :math:`\delta \leftarrow R + \gamma \hat v(S', \mathbf w) - \hat v(S, \mathbf w)`
+#      - ``ActorCriticLoss``'s ``advantage`` (the same δ)
+#    * - :math:`\mathbf z^w \leftarrow \gamma \lambda^w \mathbf z^w + \nabla \hat v(S, \mathbf w)`
+#      - an ``EligibilityTraceUpdater`` over the critic
+#    * - :math:`\mathbf z^\theta \leftarrow \gamma \lambda^\theta \mathbf z^\theta + I \nabla \ln \pi(A \mid S, \theta)`
+#      - an ``EligibilityTraceUpdater`` over the actor, its estimate :math:`I \ln \pi(A \mid S, \theta)`
+#    * - :math:`\mathbf w \leftarrow \mathbf w + \alpha^w \delta \mathbf z^w`, :math:`\theta \leftarrow \theta + \alpha^\theta \delta \mathbf z^\theta`
+#      - their ``apply(δ)``
+#    * - :math:`I \leftarrow \gamma I`
+#      - ``step_count`` of the online loop: :math:`I = \gamma^t`
 #
 # These are the same trace updaters that SARSA(λ) uses, one per parameter set, and with
 # :math:`\lambda^w = \lambda^\theta = 0` they give the one-step numbers (tested). On the 4x3 grid world of
