@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from fakes import RecordingBar
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import ProbabilisticActor
@@ -347,16 +348,6 @@ def test_actor_loss_equals_torchrl_a2c_with_td0(gamma):
 
 # ----------------------------------------------------------------------------- the loop
 def test_loop_records_episodes_reports_and_stops_learning_when_done():
-    class Bar:
-        def __init__(self):
-            self.n, self.postfix = 0, None
-
-        def update(self, n):
-            self.n += n
-
-        def set_postfix(self, values, refresh=True):
-            self.postfix = values
-
     torch.manual_seed(9)
     env = make_env("short-corridor", batch_size=[3], seed=9)
     actor, critic = tabular(3)
@@ -370,7 +361,7 @@ def test_loop_records_episodes_reports_and_stops_learning_when_done():
             seen.append(td.clone())
             return loss(td)
 
-    ends, bar = [], Bar()
+    ends, bar = [], RecordingBar()
     stats = run_online_actor_critic(env, actor, Spy(), torch.optim.SGD(critic.parameters(), lr=0.1), episodes=4,
                                     progress=bar, on_episode_end=ends.append)
     assert isinstance(stats, EpisodeStats) and stats.finished.min() >= 4 and bar.n == 4 and ends

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from fakes import RecordingBar
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import ProbabilisticActor
@@ -347,19 +348,9 @@ def test_bad_settings_are_refused():
 
 
 def test_loop_advances_the_progress_bar_once_per_batch_of_episodes():
-    class Bar:
-        def __init__(self):
-            self.n, self.postfix = 0, None
-
-        def update(self, n):
-            self.n += n
-
-        def set_postfix(self, values, refresh=True):
-            self.postfix = values
-
     env = make_env("short-corridor", batch_size=[3], seed=8)
     actor, table = constant_feature_actor(3, p_right=0.5)
-    bar = Bar()
+    bar = RecordingBar()
     optimizer = torch.optim.SGD(table.parameters(), lr=0.0)
     stats = run_episodic_policy_gradient(env, actor, PolicyGradientLoss(actor), optimizer, episodes=3, max_steps=100,
                                          progress=bar)
