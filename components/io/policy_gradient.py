@@ -1,4 +1,4 @@
-"""What the policy-gradient recipes (``reinforce``, and an ``actor_critic`` to come) write about their runs.
+"""What the policy-gradient recipes (``reinforce`` and ``actor_critic``) write about their runs.
 
 The runs of one batch are split into consecutive blocks of equal size, one per *setting* (a step size, or a
 pair of actor and critic step sizes); :class:`Setting` names them. The report

@@ -1,6 +1,6 @@
 """The parts of a policy-gradient agent for a task: env, policy (actor), optional critic, per-run step sizes.
 
-Used by the ``reinforce`` recipe (episodic, §13.3-13.4) and meant for an ``actor_critic`` recipe (online,
+Used by the ``reinforce`` recipe (episodic, §13.3-13.4) and the ``actor_critic`` recipe (online,
 §13.5): :func:`build_policy_agents` returns the env and modules, whatever loop trains them. What a task gets
 depends on its kind (:func:`policy_kind`):
 
