@@ -7,7 +7,9 @@ one whole episode per update (:func:`~components.loops.run_episodic_policy_gradi
 
 * ``reinforce_baseline`` -- :class:`~components.objectives.PolicyGradientLoss` with the critic as baseline (§13.4);
 * ``actor_critic`` -- :class:`~components.objectives.ActorCriticLoss`, the one-step TD error as the advantage
-  (§13.5), on the same whole episodes ("batch actor-critic", lecture 004).
+  (§13.5), on the same whole episodes ("batch actor-critic", lecture 004);
+* ``actor_critic_lambda`` -- the same with the λ-return as the target (``lmbda=0.95``): GAE(0.95) advantages,
+  the forward view of actor-critic with eligibility traces (§13.6).
 
 Every ``--every`` episodes each run's policy plays ``--eval-episodes`` greedy episodes on an env of its own
 (:class:`~components.loops.GreedyMilestones`); a run has *reached* 475 at the first evaluation whose mean is
@@ -30,7 +32,10 @@ from components.loops import GreedyMilestones, run_episodic_policy_gradient, see
 from components.loops.policy_agents import build_policy_agents
 from components.objectives import ActorCriticLoss, PolicyGradientLoss
 
-METHODS = {"reinforce_baseline": PolicyGradientLoss, "actor_critic": ActorCriticLoss}
+METHODS = {"reinforce_baseline": (PolicyGradientLoss, {}), "actor_critic": (ActorCriticLoss, {}),
+           "actor_critic_lambda": (ActorCriticLoss, {"lmbda": 0.95})}
+"""Each method's loss and its options: REINFORCE with a baseline, one-step actor-critic, and actor-critic with
+the λ-return (λ = 0.95) as the target, i.e. GAE(0.95) advantages."""
 THRESHOLD = 475.0
 
 
@@ -43,7 +48,8 @@ def train_until_solved(method: str, seeds: int, budget: int, *, seed: int = 0, e
     """Train ``seeds`` runs of ``method`` on CartPole-v1 for at most ``budget`` episodes; the milestones."""
     seed_everything(seed)
     agents = build_policy_agents("CartPole-v1", seeds, seed=seed, baseline=True)
-    loss = METHODS[method](agents.actor, agents.critic, gamma=agents.gamma, discount_steps=False, reduction="sum")
+    loss_class, options = METHODS[method]
+    loss = loss_class(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=False, reduction="sum", **options)
     optimizers = [torch.optim.Adam(agents.actor.parameters(), lr=alpha),
                   torch.optim.Adam(agents.critic.parameters(), lr=alpha_w)]
     milestones = GreedyMilestones(make_env("CartPole-v1", batch_size=[seeds], seed=seed + 1_000_003), agents.actor,
@@ -64,6 +70,7 @@ def train_until_solved(method: str, seeds: int, budget: int, *, seed: int = 0, e
 
 def random_return(seeds: int, seed: int) -> float:
     """The mean return of a uniformly random policy, one episode per copy (the baseline of this benchmark)."""
+    seed_everything(seed)  # the random actions come from torch's global generator
     env = make_env("CartPole-v1", batch_size=[seeds], seed=seed + 2_000_003)
     rollout = env.rollout(500, break_when_any_done=False, break_when_all_done=True)
     done = rollout["next", "done"].squeeze(-1).long()

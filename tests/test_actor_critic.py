@@ -17,7 +17,7 @@ from torchrl.objectives import A2CLoss, ValueEstimators
 from components.envs import make_env, random_walk_model, short_corridor_model
 from components.loops import EpisodeStats, play_episodes, run_online_actor_critic
 from components.modules import QTable, VTable, policy_head, softmax_table_policy
-from components.objectives import ActorCriticLoss, ActorCriticTraces
+from components.objectives import ActorCriticLoss, ActorCriticTraces, PolicyGradientLoss
 from components.planning import policy_state_values, short_corridor_start_value
 
 S, A = 4, 2
@@ -447,3 +447,66 @@ def test_wrong_shapes_and_missing_keys_are_refused():
     two = hand_batch()[:2]
     with pytest.raises(ValueError, match=r"'observation' must have shape"):  # two transitions for three runs
         traces.step(two)
+
+
+# ----------------------------------------------------------------------------- λ-return targets (forward view)
+def _corridor_batch(seed=3, runs=8, max_steps=10):
+    """Episodes of a random tabular softmax policy on the short corridor, some cut by the time limit, and a random
+    V-table critic."""
+    from components.loops import play_episodes
+    from components.modules import softmax_table_policy
+
+    torch.manual_seed(seed)
+    env = make_env("short-corridor", batch_size=[runs], seed=seed, max_steps=max_steps)
+    actor = softmax_table_policy(4, 2, [runs], init=torch.randn(runs, 4, 2))
+    critic = VTable(4, batch_shape=[runs], init=torch.randn(runs, 4))
+    trajectory, mask = play_episodes(env, actor, max_steps=max_steps)
+    return actor, critic, trajectory, mask
+
+
+def test_lambda_zero_is_the_one_step_loss_and_lambda_one_is_reinforce_with_a_baseline():
+    actor, critic, trajectory, mask = _corridor_batch()
+    one_step = ActorCriticLoss(actor, critic, gamma=0.9)(trajectory.clone())
+    lambda_zero = ActorCriticLoss(actor, critic, gamma=0.9, lmbda=0.0)(trajectory.clone())
+    for key in ("loss_actor", "loss_value"):
+        torch.testing.assert_close(lambda_zero[key], one_step[key])
+    terminated = trajectory["next", "terminated"].squeeze(-1)
+    complete = (mask & terminated).any(-1)  # runs whose episode ended in the goal (no time-limit bootstrap)
+    assert complete.any() and (~complete).any()
+    reinforce = PolicyGradientLoss(actor, critic, gamma=0.9)
+    lambda_one = ActorCriticLoss(actor, critic, gamma=0.9, lmbda=1.0)
+    first, second = trajectory.clone(), trajectory.clone()
+    reinforce(first), lambda_one(second)
+    for key in ("value_target", "advantage"):  # equal on whole episodes; a cut one bootstraps only with λ-returns
+        torch.testing.assert_close(second[key][complete], first[key][complete])
+        assert not torch.allclose(second[key][~complete], first[key][~complete])
+
+
+def test_lambda_return_advantages_are_gae():
+    from components.functional import generalized_advantage_estimates
+
+    actor, critic, trajectory, mask = _corridor_batch(seed=5)
+    lam, gamma = 0.7, 0.95
+    loss = ActorCriticLoss(actor, critic, gamma=gamma, lmbda=lam)
+    out = trajectory.clone()
+    loss(out)
+    with torch.no_grad():
+        values = critic(trajectory.select("observation").clone())["state_value"].reshape(mask.shape)
+        next_values = critic(trajectory["next"].select("observation").clone())["state_value"].reshape(mask.shape)
+    rewards = trajectory["next", "reward"].squeeze(-1)
+    terminated = trajectory["next", "terminated"].squeeze(-1)
+    done = trajectory["next", "done"].squeeze(-1) | ~mask
+    gae = generalized_advantage_estimates(torch.where(mask, rewards, 0.0), values, next_values, terminated, done,
+                                          gamma, lam)
+    torch.testing.assert_close(out["advantage"], torch.where(mask, gae, 0.0))
+    assert out["advantage"][mask].abs().sum() > 0
+
+
+def test_lambda_needs_trajectories_and_a_lambda_in_the_unit_interval():
+    actor, critic, trajectory, _ = _corridor_batch()
+    with pytest.raises(ValueError, match="lmbda"):
+        ActorCriticLoss(actor, critic, gamma=0.9, lmbda=1.5)
+    step = trajectory[:, 0].clone()
+    step["step_count"] = torch.zeros(step.batch_size, dtype=torch.long)
+    with pytest.raises(ValueError, match="trajectories"):
+        ActorCriticLoss(actor, critic, gamma=0.9, lmbda=0.5)(step)

@@ -1,4 +1,5 @@
-"""CartPole-v1 with MLP policies: REINFORCE with a baseline reaches a greedy return of 475 on 5 independent seeds.
+"""CartPole-v1 with MLP policies: REINFORCE with a baseline and actor-critic with λ-returns reach a greedy return of
+475 on 5 independent seeds.
 
 The training is benchmarks/policy_gradient_cartpole.py's (loaded from there, so the test and the benchmark measure
 one thing): 5 runs in one batch, one MLP policy and one MLP critic per run (RunMLP), Adam (0.001 actor, 0.003
@@ -31,6 +32,21 @@ def test_reinforce_with_a_baseline_balances_cartpole_on_five_seeds():
     assert milestones.all_reached, f"episodes to 475 per seed (0: not within {BUDGET}): {milestones.reached.tolist()}"
     greedy = milestones.history[-1][1]
     assert (greedy >= 475).sum() >= 4, greedy.tolist()  # the policies stay good, not one lucky evaluation
+
+
+LAMBDA_BUDGET = 450
+"""Measured (`python benchmarks/policy_gradient_cartpole.py --methods actor_critic_lambda`, seed 0): the five seeds
+reached 475 after 150, 200, 100, 225 and 150 episodes (190 s); the budget is twice the slowest. (The one-step
+actor-critic reached it on 1 of 5 seeds within 600: docs/benchmarks.rst.)"""
+
+
+@pytest.mark.slow
+def test_actor_critic_with_lambda_returns_balances_cartpole_on_five_seeds():
+    milestones = cartpole.train_until_solved("actor_critic_lambda", seeds=5, budget=LAMBDA_BUDGET, seed=0)
+    assert milestones.all_reached, (f"episodes to 475 per seed (0: not within {LAMBDA_BUDGET}): "
+                                    f"{milestones.reached.tolist()}")
+    greedy = milestones.history[-1][1]
+    assert (greedy >= 475).sum() >= 4, greedy.tolist()
 
 
 def test_milestones_record_the_first_evaluation_at_the_threshold():

@@ -17,6 +17,12 @@ one-step target ``R_{t+1} + γ (1 − terminated) v̂(S_{t+1}, w)``, held fixed 
 
 A time-limit truncation is not a termination: a truncated step bootstraps from ``v̂(S')``.
 
+``lmbda=λ`` replaces the one-step target by the λ-return of whole episodes (§12.1, eq. 12.3: the forward view of
+the traces of §13.6), ``G^λ_t = R_{t+1} + γ (1 − terminated) [(1 − λ) v̂(S_{t+1}) + λ G^λ_{t+1}]``, so the
+advantage ``G^λ_t − v̂(S_t)`` is the generalized advantage estimate (GAE, Schulman et al. 2016); λ = 0 is the
+one-step update, λ = 1 REINFORCE with a baseline. This is the actor-critic a network trained with Adam can use
+(the backward-view traces are SGD steps).
+
 :class:`ActorCriticTraces` is the box of §13.6: two :class:`~components.objectives.EligibilityTraceUpdater` s,
 one over the critic's parameters (``z^w ← γλ^w z^w + ∇v̂(S, w)``, ``w ← w + α^w δ z^w``) and one over
 the actor's (``z^θ ← γλ^θ z^θ + I ∇ ln π(A|S, θ)``, ``θ ← θ + α^θ δ z^θ``), fed with the per-run
@@ -38,7 +44,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from components.functional import td_targets
+from components.checks import check_unit_interval
+from components.functional import lambda_returns, td_targets
 from components.objectives.policy_gradient import PolicyGradientLoss
 from components.objectives.traces import EligibilityTraceUpdater
 
@@ -72,6 +79,8 @@ class ActorCriticLoss(PolicyGradientLoss):
         gamma: discount γ in [0, 1] of the target and of ``I = γ^t``.
         discount_steps: multiply the actor's term by ``I = γ^t`` (the book's box); False leaves it out.
         reduction: ``"sum"`` (each run's own update) or ``"mean"`` over the valid steps.
+        lmbda: None (the one-step target), or λ in [0, 1]: the λ-return of whole episodes as the target (the
+            advantage is then GAE(λ)); needs trajectories ``[*B, T]``.
 
     Output: ``loss_actor`` and ``loss_value`` (scalars). Written into the input: ``value_target``
     (``R + γ (1 − terminated) v̂(S')``) and ``advantage`` (``δ``), detached, 0 outside the mask.
@@ -99,14 +108,17 @@ class ActorCriticLoss(PolicyGradientLoss):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, actor, critic, *, gamma: float, discount_steps: bool = True, reduction: str = "sum"):
+    def __init__(self, actor, critic, *, gamma: float, discount_steps: bool = True, reduction: str = "sum",
+                 lmbda: float | None = None):
         if critic is None:
             raise ValueError("ActorCriticLoss needs a critic writing 'state_value' (e.g. a VTable): the one-step "
                              "target R + γ v̂(S') bootstraps from it")
         super().__init__(actor, critic, gamma=gamma, discount_steps=discount_steps, reduction=reduction)
+        self.lmbda = None if lmbda is None else check_unit_interval(lmbda, "lmbda")
 
     def targets(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
-        """``R_{t+1} + γ (1 − terminated) v̂(S_{t+1}, w)`` ``[*B, T]``, no gradient, 0 outside the mask."""
+        """``R_{t+1} + γ (1 − terminated) v̂(S_{t+1}, w)`` ``[*B, T]`` (with ``lmbda``: the λ-return ``G^λ_t``), no
+        gradient, 0 outside the mask."""
         rewards = self.rewards(tensordict, mask)
         terminated = self._per_step(tensordict, ("next", self.tensor_keys.terminated)).bool()
         next_td = tensordict.get("next", None)
@@ -114,8 +126,23 @@ class ActorCriticLoss(PolicyGradientLoss):
             raise KeyError(f"{type(self).__name__} needs 'next' in the input (the critic reads S' there)")
         with torch.no_grad():
             next_values = self.state_values(next_td, mask & ~terminated)
-        targets = td_targets(rewards.to(next_values.dtype), next_values, terminated, self.gamma)
+        if self.lmbda is None:
+            targets = td_targets(rewards.to(next_values.dtype), next_values, terminated, self.gamma)
+        else:
+            targets = self._lambda_returns(tensordict, rewards.to(next_values.dtype), next_values, terminated, mask)
         return torch.where(mask, targets, torch.zeros_like(targets))
+
+    def _lambda_returns(self, tensordict, rewards, next_values, terminated, mask) -> torch.Tensor:
+        """``G^λ_t = R_{t+1} + γ (1 − terminated) [(1 − λ) v̂(S_{t+1}) + λ G^λ_{t+1}]`` within each episode
+        (:func:`~components.functional.lambda_returns`; the last valid step before padding ends its episode)."""
+        if tensordict.batch_dims < 2:
+            raise ValueError(f"{type(self).__name__}(lmbda={self.lmbda}): λ-returns need trajectories [*B, T] "
+                             f"(whole episodes, time last), got a batch {list(tensordict.batch_size)} of transitions")
+        done = self._per_step(tensordict, ("next", self.tensor_keys.done)).bool()
+        ends = done | terminated
+        ends[..., :-1] |= mask[..., :-1] & ~mask[..., 1:]
+        next_values = torch.where(mask & ~terminated, next_values, torch.zeros_like(next_values))
+        return lambda_returns(rewards, next_values, terminated, ends, self.gamma, self.lmbda)
 
     def step_discounts(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor | float:
         """``I = γ^t`` ``[*B, T]`` (float64), ``t`` from ``step_count`` if present, else counted along the
