@@ -1,5 +1,6 @@
-"""SARSA(λ) and Watkins's Q(λ): TD control with backward-view eligibility traces, over a table or features
-(lecture 000 "Backward view Sarsa(λ)"; Sutton & Barto §12.7, §12.10; §10.1 and Figure 12.10 with tile coding).
+"""SARSA(λ) and Watkins's Q(λ): TD control with eligibility traces over a table or features (S&B §12.7, §12.10).
+
+Lecture 000 "Backward view Sarsa(λ)"; with tile coding Sutton & Barto §10.1 and Figure 12.10.
 
 Every step credits all recently active parameters at once, in proportion to their trace::
 
