@@ -39,6 +39,7 @@ from torchrl.modules import ProbabilisticActor
 from components.envs import make_env, task_kind
 from components.envs.wrappers import observation_ranges, with_discrete_actions
 from components.modules import (LinearV, PreferenceFloor, RunMLP, TileCoderGroups, VTable, action_feature_softmax_policy,
+                                categorical_actor,
                                 mlp_categorical_policy, policy_head, policy_probabilities, softmax_linear_policy,
                                 softmax_table_policy, tile_groups)
 
@@ -201,7 +202,7 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
             probe = TensorDict({"observation": states}, batch_size=[n_runs, env.n_states])
         if floor:
             modules.append(PreferenceFloor(floor))
-        actor = _categorical(TensorDictSequential(*modules), n_actions)
+        actor = categorical_actor(TensorDictSequential(*modules), n_actions)
         return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions, probe, head)
 
     repeat = {"action_repeat": action_repeat} if action_repeat != 1 else {}
@@ -226,16 +227,6 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
         critic = TensorDictSequential(coder, LinearV(coder.n_features, [n_runs], sparse=True,
                                                      feature_key=coder.out_keys[0]))
     return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions)
-
-
-def _categorical(module, n_actions: int) -> ProbabilisticActor:
-    """``module`` (writing ``logits``) followed by a sampling categorical distribution, as the kit's policies."""
-    from tensordict.nn import InteractionType
-    from torchrl.data import Categorical as CategoricalSpec
-
-    return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"], spec=CategoricalSpec(n_actions),
-                              distribution_class=torch.distributions.Categorical, return_log_prob=True,
-                              default_interaction_type=InteractionType.RANDOM)
 
 
 def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w: Sequence[float] | None, runs: int,

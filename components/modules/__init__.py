@@ -40,6 +40,7 @@ from components.modules.q_networks import DecoupledQ, MLPQ, joint_action_value
 from components.modules.run_mlp import RunMLP
 from components.modules.tables import QTable, VTable
 from components.modules.policies import (GAUSSIAN_STDS, ActionFeatureLogits, GaussianHead, action_feature_softmax_policy,
+                                         categorical_actor,
                                          gaussian_policy, mlp_categorical_policy, policy_entropy, policy_head,
                                          policy_probabilities, softmax_linear_policy, softmax_table_policy)
 from components.modules.preference_floor import PreferenceFloor
@@ -71,6 +72,7 @@ __all__ = [
     "StateVisitSchedule",
     "TargetPolicy",
     "TARGET_POLICY_FAMILIES",
+    "categorical_actor",
     "softmax_table_policy",
     "softmax_linear_policy",
     "action_feature_softmax_policy",

@@ -54,6 +54,7 @@ from components.modules.run_mlp import RunMLP
 from components.modules.tables import QTable
 
 __all__ = [
+    "categorical_actor",
     "softmax_table_policy",
     "softmax_linear_policy",
     "action_feature_softmax_policy",
@@ -71,8 +72,8 @@ GAUSSIAN_STDS = ("parameter", "state")
 """The values of :func:`gaussian_policy`'s ``std=``: a learned state-independent log-std, or ``σ(s)`` from the state."""
 
 
-def _categorical_actor(head: TensorDictModuleBase, n_actions: int, action_key: NestedKey,
-                       logits_key: NestedKey) -> ProbabilisticActor:
+def categorical_actor(head: TensorDictModuleBase, n_actions: int, action_key: NestedKey = "action",
+                      logits_key: NestedKey = "logits") -> ProbabilisticActor:
     """``head`` (writing ``logits_key``) followed by a categorical distribution over ``n_actions`` indices.
 
     The distribution is ``torch.distributions.Categorical`` (integer actions, the kit's convention for
@@ -128,7 +129,7 @@ def softmax_table_policy(n_states: int, n_actions: int, batch_shape: Sequence[in
     """
     head = QTable(n_states, n_actions, batch_shape, init, observation_key=observation_key, out_key=logits_key,
                   dtype=dtype)
-    return _categorical_actor(head, head.n_actions, action_key, logits_key)
+    return categorical_actor(head, head.n_actions, action_key, logits_key)
 
 
 def softmax_linear_policy(n_features: int, n_actions: int, batch_shape: Sequence[int] | torch.Size = (),
@@ -166,7 +167,7 @@ def softmax_linear_policy(n_features: int, n_actions: int, batch_shape: Sequence
     head = LinearQ(n_features, n_actions, batch_shape, init, sparse=sparse, feature_key=feature_key,
                    out_key=logits_key, dtype=dtype)
     module = head if features is None else TensorDictSequential(features, head)
-    return _categorical_actor(module, head.n_actions, action_key, logits_key)
+    return categorical_actor(module, head.n_actions, action_key, logits_key)
 
 
 class ActionFeatureLogits(LinearHead):
@@ -236,7 +237,7 @@ def action_feature_softmax_policy(n_features: int, n_actions: int, batch_shape: 
     """
     head = ActionFeatureLogits(n_features, n_actions, batch_shape, init, sparse=sparse, feature_key=feature_key,
                                out_key=logits_key, dtype=dtype)
-    return _categorical_actor(head, head.n_actions, action_key, logits_key)
+    return categorical_actor(head, head.n_actions, action_key, logits_key)
 
 
 def mlp_categorical_policy(observation_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64), *,
@@ -269,10 +270,10 @@ def mlp_categorical_policy(observation_dim: int, n_actions: int, hidden: Sequenc
     if runs is not None:
         head = RunMLP(observation_dim, n_actions, runs, hidden, activation=activation, in_key=observation_key,
                       out_key=logits_key)
-        return _categorical_actor(head, head.out_features, action_key, logits_key)
+        return categorical_actor(head, head.out_features, action_key, logits_key)
     head = MLPQ(observation_dim, n_actions, hidden, activation=activation, observation_key=observation_key,
                 action_value_key=logits_key)
-    return _categorical_actor(head, head.n_actions, action_key, logits_key)
+    return categorical_actor(head, head.n_actions, action_key, logits_key)
 
 
 # =========================================================================== Gaussian policy (continuous actions)
