@@ -191,7 +191,7 @@ def build(config: Config, settings: list[ActorCriticSetting]):
     alphas, alphas_w = [s.alpha for s in settings], [s.alpha_w for s in settings]
     if config.lmbda is None:
         loss = ActorCriticLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
-                               reduction="sum" if agents.per_run else "mean")
+                               reduction="sum")  # each run's own update
         return agents, loss, step_size_optimizers(agents, alphas, alphas_w, config.runs, config.optimizer)
 
     def per_run(values):
@@ -240,7 +240,8 @@ def main(argv: list[str] | None = None) -> dict:
         results = report(config, run, settings, agents, stats, history, greedy)
         return run.write_summary(**progress, runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, lmbda=config.lmbda, gamma=agents.gamma,
-                                 runs_independent=agents.per_run, **results)
+                                 runs_independent=True,  # every run has parameters of its own (tables, per-run networks)
+                                 **results)
 
 
 if __name__ == "__main__":

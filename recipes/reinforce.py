@@ -209,7 +209,7 @@ def build(config: Config, settings: list[Setting]):
                                  hidden=config.hidden, action_bins=config.action_bins,
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
-                              reduction="sum" if agents.per_run else "mean")
+                              reduction="sum")  # each run's own update
     alphas_w = [s.alpha_w for s in settings] if agents.critic is not None else None
     optimizers = step_size_optimizers(agents, [s.alpha for s in settings], alphas_w, config.runs, config.optimizer)
     return agents, loss, optimizers
@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> dict:
         results = report(config, run, settings, agents, stats, history, greedy)
         return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, baseline=config.baseline, gamma=agents.gamma,
-                                 runs_independent=agents.per_run,
+                                 runs_independent=True,  # every run has parameters of its own (tables, per-run networks)
                                  **results)
 
 

@@ -115,8 +115,6 @@ class PolicyAgents:
             ``action_log_prob`` (features computed inside).
         critic: a module reading ``observation`` and writing ``state_value``, or None.
         n_runs: the env's batch (``settings * runs``).
-        per_run: True if the parameters are per run (tables, linear heads, one network per run): each run's
-            gradient is its own under a loss summed over runs; with SGD several step sizes share one batch.
         gamma: the discount.
         n_actions: the number of (discrete) actions.
         probe: inputs whose action probabilities the report shows (the corridor: its one feature row; a table:
@@ -130,7 +128,6 @@ class PolicyAgents:
     actor: ProbabilisticActor
     critic: object | None
     n_runs: int
-    per_run: bool
     gamma: float
     n_actions: int
     probe: object = None
@@ -203,7 +200,7 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
         if floor:
             modules.append(PreferenceFloor(floor))
         actor = categorical_actor(TensorDictSequential(*modules), n_actions)
-        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions, probe, head)
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, gamma, n_actions, probe, head)
 
     repeat = {"action_repeat": action_repeat} if action_repeat != 1 else {}
     env = make_env(task, batch_size=[n_runs], seed=seed, max_steps=max_steps, **repeat)
@@ -215,7 +212,7 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
     if kind == "network":  # one network per run (RunMLP): the runs are independent seeds, as on the tables
         actor = mlp_categorical_policy(dims, n_actions, hidden, runs=n_runs)
         critic = RunMLP(dims, 1, n_runs, hidden, out_key="state_value", squeeze=True) if baseline else None
-        return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions)
+        return PolicyAgents(task, kind, env, actor, critic, n_runs, gamma, n_actions)
     if task in TILE_RANGES:
         low, high = (torch.tensor(r, dtype=torch.float64) for r in TILE_RANGES[task])
     else:
@@ -226,7 +223,7 @@ def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool
     if baseline:
         critic = TensorDictSequential(coder, LinearV(coder.n_features, [n_runs], sparse=True,
                                                      feature_key=coder.out_keys[0]))
-    return PolicyAgents(task, kind, env, actor, critic, n_runs, True, gamma, n_actions)
+    return PolicyAgents(task, kind, env, actor, critic, n_runs, gamma, n_actions)
 
 
 def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w: Sequence[float] | None, runs: int,
@@ -234,14 +231,14 @@ def step_size_optimizers(agents: PolicyAgents, alphas: Sequence[float], alphas_w
     """The optimizers of a batch of ``len(alphas) * runs`` agents, block ``k`` of ``runs`` runs at step sizes
     ``alphas[k]`` (actor) and ``alphas_w[k]`` (critic; None: no critic step).
 
-    ``"sgd"`` with per-run parameters (``agents.per_run``): SGD at lr = 1 with the step sizes as per-run gradient
+    ``"sgd"`` (every agent has parameters of its own, one set per run): SGD at lr = 1 with the step sizes as per-run gradient
     weights (:func:`per_run_step_sizes`), so every block learns at its own step size in one batch. ``"adam"``
     rescales every gradient, which undoes such weights: one block only, Adam at lr = α on the actor and α^w on
     the critic (each weight's update is its own, so per-run networks stay independent).
     """
     if optimizer not in ("sgd", "adam"):
         raise ValueError(f"optimizer must be sgd or adam, got {optimizer!r}")
-    if optimizer == "sgd" and agents.per_run:
+    if optimizer == "sgd":
         actor_alphas = torch.tensor(list(alphas), dtype=torch.float64).repeat_interleave(runs)
         per_run_step_sizes(agents.actor_head, actor_alphas)
         optimizers = [torch.optim.SGD(agents.actor_head.parameters(), lr=1.0)]
