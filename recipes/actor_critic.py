@@ -34,19 +34,16 @@ to a greedy 475 (docs/benchmarks.rst)::
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Literal
+from typing import ClassVar
 
 import torch
 
-from components.io import BaseConfig, RunDir, check_counts, parse_config
-from components.io.policy_gradient import ActorCriticSetting, OnlinePolicyProgress, report_policy_gradient
+from components.io import RunDir, parse_config
+from components.io.policy_gradient import PolicyGradientConfig, ActorCriticSetting, OnlinePolicyProgress, report_policy_gradient
 from components.loops import evaluate_policy, run_online_actor_critic, seed_everything
-from components.loops.policy_agents import build_policy_agents, policy_kind, step_size_optimizers
+from components.loops.policy_agents import build_policy_agents, step_size_optimizers
 from components.objectives import ActorCriticLoss, ActorCriticTraces
 
-#: The corridor's initial π(right) (as reinforce's): θ = (−1.47, 1.47), the book's figures' start.
-BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
 
 #: What each kind of task takes for the fields the command line leaves unset (chosen by a few runs each).
 TASK_SETTINGS = {
@@ -59,8 +56,10 @@ TASK_SETTINGS = {
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(PolicyGradientConfig):
     """One-step actor-critic (§13.5), or with --lmbda actor-critic with eligibility traces (§13.6)."""
+
+    TASK_SETTINGS: ClassVar[dict[str, dict]] = TASK_SETTINGS
 
     task: str = "gridworld-4x3"
     """Task: a finite MDP (gridworld-4x3, the default; short-corridor, ...: a softmax table and a V-table), a
@@ -86,70 +85,23 @@ class Config(BaseConfig):
     episodes: int | None = None
     """Budget: episodes per run. Default: 300 on finite MDPs, 200 on the corridor, 100 on CartPole, 10 on dm-control."""
 
-    gamma: float | None = None
-    """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 on the 4x3 grid and the corridor), 0.99 elsewhere."""
-
-    p_right: float | None = None
-    """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
-
-    floor: float | None = None
-    """Finite MDPs: the smallest probability a two-action softmax may give (PreferenceFloor). Default: 0.05 on the
-    corridor (as reinforce's), 0 elsewhere."""
-
-    discount_steps: bool = True
-    """Weigh step t's actor term by I = γ^t (the book's boxes); --no-discount-steps drops it."""
-
-    optimizer: Literal["sgd", "adam"] | None = None
-    """sgd (the book's update; per-run step sizes) or adam (networks). Default: sgd, adam on gymnasium tasks."""
-
     max_steps: int | None = None
     """Time limit per episode in agent steps (a cut episode bootstraps from v̂). Default: 1000 on finite MDPs,
     10 000 on the corridor, the task's own elsewhere (CartPole-v1: 500; dm-control: 1000 control steps)."""
 
-    hidden: tuple[int, ...] = (64, 64)
-    """Networks: hidden-layer widths of the policy and the critic."""
-
-    action_repeat: int | None = None
-    """dm-control: control steps per agent step. Default 4."""
-
-    action_bins: int = 3
-    """dm-control: values per action dimension (the bounds included) of the discretized actions."""
-
-    tilings: int = 8
-    """dm-control: tile coding's number of tilings (over the pairs of observation dimensions)."""
-
-    tiles: int = 8
-    """dm-control: tiles per dimension."""
-
-    eval_episodes: int = 1
-    """Gymnasium and dm-control: greedy episodes per run after training, whose mean return the summary reports."""
-
-    video: bool = False
-    """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
-
     def __post_init__(self):
-        from components.checks import check_discount, check_interval, check_positive
+        from components.checks import check_interval, check_positive
 
-        super().__post_init__()
-        try:
-            kind = policy_kind(self.task)
-        except ValueError as error:
-            raise ValueError(f"--task: {error}") from None
-        settings = TASK_SETTINGS[kind]
-        for name, default in (("alpha", None), ("alpha_w", None), ("runs", None), ("episodes", None),
-                              ("max_steps", None), ("optimizer", None), ("action_repeat", 1), ("floor", 0.0)):
+        super().__post_init__()  # the shared fields: filled from TASK_SETTINGS and checked
+        kind, settings = self.task_kind(), self.task_settings()
+        for name in ("alpha", "alpha_w"):
             if getattr(self, name) is None:
-                setattr(self, name, settings.get(name, default))
+                setattr(self, name, settings.get(name))
         if not self.alpha:
             raise ValueError("--alpha needs at least one step size")
         for value in self.alpha:
             check_positive(value, "--alpha")
         check_positive(self.alpha_w, "--alpha-w")
-        check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--max-steps", self.max_steps),
-                     ("--action-repeat", self.action_repeat), ("--tilings", self.tilings), ("--tiles", self.tiles),
-                     ("--eval-episodes", self.eval_episodes), *(("--hidden", h) for h in self.hidden))
-        if self.gamma is not None:
-            check_discount(self.gamma, "--gamma")
         if self.lmbda is not None:
             check_interval(self.lmbda, "--lmbda", 0, 1)
             if kind == "network":
@@ -159,21 +111,6 @@ class Config(BaseConfig):
         if kind == "network" and len(self.alpha) != 1:
             raise ValueError(f"--alpha: {self.task!r}'s networks train with Adam, which takes one step size per batch: "
                              f"give one")
-        if self.p_right is not None:
-            if kind != "corridor":
-                raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
-            check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
-        if self.floor:
-            if kind not in ("corridor", "finite"):
-                raise ValueError(f"--floor applies to the softmax policies of finite MDPs; {self.task!r} is not one")
-            check_interval(self.floor, "--floor", 0, 0.5)
-        if self.optimizer == "adam" and kind != "network":
-            raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
-                             f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
-        if self.video and kind != "tiles":
-            raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
-        if self.action_repeat != 1 and kind != "tiles":
-            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
 
     def settings(self) -> list[ActorCriticSetting]:
         """The blocks of runs, one per actor step size."""
@@ -185,7 +122,7 @@ def build(config: Config, settings: list[ActorCriticSetting]):
     with its optimizers (one-step), or ActorCriticTraces (--lmbda) with per-run step sizes and no optimizer."""
     agents = build_policy_agents(config.task, config.runs * len(settings), seed=config.seed, baseline=True,
                                  state_critic=True, gamma=config.gamma, max_steps=config.max_steps,
-                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right, floor=config.floor,
+                                 p_init=config.initial_p_right, floor=config.floor,
                                  hidden=config.hidden, action_bins=config.action_bins,
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     alphas, alphas_w = [s.alpha for s in settings], [s.alpha_w for s in settings]

@@ -36,19 +36,16 @@ baseline −11.83 ± 0.10 (mean over all 1000 episodes −12.77 against REINFORC
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 import torch
 
-from components.io import BaseConfig, Preset, RunDir, check_counts, parse_config
-from components.io.policy_gradient import PolicyProgress, Setting, report_policy_gradient, step_size_text
+from components.io import Preset, RunDir, parse_config
+from components.io.policy_gradient import PolicyGradientConfig, PolicyProgress, Setting, report_policy_gradient, step_size_text
 from components.loops import EpisodeStats, evaluate_policy, run_episodic_policy_gradient, seed_everything
-from components.loops.policy_agents import build_policy_agents, policy_kind, step_size_optimizers
+from components.loops.policy_agents import build_policy_agents, step_size_optimizers
 from components.objectives import PolicyGradientLoss
 
-#: The corridor's initial π(right): θ = (−1.47, 1.47), the reference implementation's "left ε-greedy" start.
-BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
 
 #: What each kind of task takes for the fields the command line leaves unset. The corridor's are the book's;
 #: the others were chosen by a few runs (the table: the 4x3 grid's returns lie in [−1, 1]; CartPole: Adam).
@@ -65,9 +62,10 @@ TASK_SETTINGS = {
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(PolicyGradientConfig):
     """REINFORCE (§13.3), or with --baseline REINFORCE with a learned state-value baseline (§13.4)."""
 
+    TASK_SETTINGS: ClassVar[dict[str, dict]] = TASK_SETTINGS
     PRESETS: ClassVar[dict[str, Preset]] = {
         "book": Preset(("--task", "short-corridor", "--runs", "100", "--episodes", "1000"),
                        "S&B Figure 13.1: REINFORCE on the short corridor, α = 2^-12, 2^-13, 2^-14, 100 runs x 1000 episodes"),
@@ -104,66 +102,22 @@ class Config(BaseConfig):
     """Budget: episodes per run (= updates). Default: 200 on the corridor (--preset book: 1000), 500 on finite MDPs,
     100 on CartPole, 10 on dm-control."""
 
-    gamma: float | None = None
-    """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 for the corridor), 0.99 elsewhere."""
-
-    p_right: float | None = None
-    """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
-
-    floor: float | None = None
-    """Finite MDPs: the smallest probability ε a two-action softmax may give (PreferenceFloor: preferences raised,
-    gradient straight through), as the reference code of the book's Figures 13.1-13.2. Default: 0.05 on the
-    corridor (without it α^θ = 2^-9 throws runs to π(right) = 0 or 1, which never leave the corridor), 0 elsewhere."""
-
-    discount_steps: bool = True
-    """Weigh step t's actor term by γ^t (the book's box; the gradient of J = v_π(s_0)); --no-discount-steps drops it."""
-
-    optimizer: Literal["sgd", "adam"] | None = None
-    """sgd (the book's update; per-run step sizes) or adam (networks; one step size per network). Default: sgd,
-    adam on gymnasium tasks."""
-
     max_steps: int | None = None
     """Time limit per episode in agent steps (the episode is cut, nothing bootstrapped). Default: 10 000 on the
     corridor, 1000 on other finite MDPs, the task's own elsewhere (CartPole-v1: 500; dm-control: 1000 control steps)."""
 
-    hidden: tuple[int, ...] = (64, 64)
-    """Networks: hidden-layer widths of the policy (and the critic)."""
-
-    action_repeat: int | None = None
-    """dm-control: control steps per agent step. Default 4."""
-
-    action_bins: int = 3
-    """dm-control: values per action dimension (the bounds included) of the discretized actions."""
-
-    tilings: int = 8
-    """dm-control: tile coding's number of tilings (over the pairs of observation dimensions)."""
-
-    tiles: int = 8
-    """dm-control: tiles per dimension."""
-
-    eval_episodes: int = 1
-    """Gymnasium and dm-control: greedy episodes per run after training, whose mean return the summary reports."""
-
-    video: bool = False
-    """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
-
     def __post_init__(self):
-        from components.checks import check_discount, check_interval, check_positive
+        from components.checks import check_positive
 
-        super().__post_init__()
-        try:
-            kind = policy_kind(self.task)
-        except ValueError as error:
-            raise ValueError(f"--task: {error}") from None
-        settings = TASK_SETTINGS[kind]
+        super().__post_init__()  # the shared fields: filled from TASK_SETTINGS and checked
+        settings = self.task_settings()
         if self.compare_alpha is not None and not self.baseline:
             raise ValueError("--compare-alpha adds REINFORCE runs next to the baseline's: it needs --baseline")
         if self.alpha is None:
             self.alpha = settings["baseline_alpha" if self.baseline else "alpha"]
-        for name, default in (("alpha_w", None), ("compare_alpha", None), ("runs", None), ("episodes", None),
-                              ("max_steps", None), ("optimizer", None), ("action_repeat", 1), ("floor", 0.0)):
+        for name in ("alpha_w", "compare_alpha"):
             if getattr(self, name) is None:
-                setattr(self, name, settings.get(name, default))
+                setattr(self, name, settings.get(name))
         if not self.baseline:
             self.compare_alpha = ()  # only the baseline's runs are compared with plain REINFORCE
         if not self.alpha:
@@ -171,26 +125,6 @@ class Config(BaseConfig):
         for value in (*self.alpha, *(self.compare_alpha if self.baseline else ())):
             check_positive(value, "--alpha" if value in self.alpha else "--compare-alpha")
         check_positive(self.alpha_w, "--alpha-w")
-        check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--max-steps", self.max_steps),
-                     ("--action-repeat", self.action_repeat), ("--tilings", self.tilings), ("--tiles", self.tiles),
-                     ("--eval-episodes", self.eval_episodes), *(("--hidden", h) for h in self.hidden))
-        if self.gamma is not None:
-            check_discount(self.gamma, "--gamma")
-        if self.p_right is not None:
-            if kind != "corridor":
-                raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
-            check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
-        if self.floor:
-            if kind not in ("corridor", "finite"):
-                raise ValueError(f"--floor applies to the softmax policies of finite MDPs; {self.task!r} is not one")
-            check_interval(self.floor, "--floor", 0, 0.5)
-        if self.optimizer == "adam" and kind != "network":
-            raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
-                             f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
-        if self.video and kind != "tiles":
-            raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
-        if self.action_repeat != 1 and kind != "tiles":
-            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
 
     def settings(self) -> list[Setting]:
         """The blocks of runs: the baseline's step sizes (or plain REINFORCE's), then the comparison's."""
@@ -205,7 +139,7 @@ def build(config: Config, settings: list[Setting]):
     per_setting = len(settings)
     agents = build_policy_agents(config.task, config.runs * per_setting, seed=config.seed,
                                  baseline=config.baseline, gamma=config.gamma, max_steps=config.max_steps,
-                                 p_init=BOOK_P_RIGHT if config.p_right is None else config.p_right, floor=config.floor,
+                                 p_init=config.initial_p_right, floor=config.floor,
                                  hidden=config.hidden, action_bins=config.action_bins,
                                  action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,

@@ -16,20 +16,141 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar, Literal
 
 import torch
 
 from components.functional import standard_error
+from components.io.config import BaseConfig, check_counts
 from components.io.plots import plot_curves
 from components.loops.online import CHECKPOINT_EVERY_S
+from components.loops.policy_agents import policy_kind
 from components.planning import SHORT_CORRIDOR_OPTIMAL_P, SHORT_CORRIDOR_OPTIMAL_VALUE, policy_objective
 from components.text import format_table
 
-__all__ = ["Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES",
+__all__ = ["PolicyGradientConfig", "BOOK_P_RIGHT", "Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES",
            "ActorCriticSetting", "OnlinePolicyProgress"]
 
 FINAL_EPISODES = 100
 """The headline return is the mean over each run's last this many episodes (all of them in shorter runs)."""
+
+
+#: The short corridor's initial π(right) in the book's figures: θ = (−1.47, 1.47), the reference code's start.
+BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
+
+
+@dataclasses.dataclass
+class PolicyGradientConfig(BaseConfig):
+    """The fields and checks the policy-gradient recipes (``reinforce``, ``actor_critic``) share.
+
+    Each recipe subclasses it with its own fields (step sizes, ``--baseline``, ``--lmbda``) and its own
+    ``TASK_SETTINGS``: per kind of task (:func:`~components.loops.policy_agents.policy_kind`), the values the
+    fields left unset take. :meth:`task_kind` is that kind; ``__post_init__`` fills the shared fields and checks
+    them, naming the flag.
+    """
+
+    TASK_SETTINGS: ClassVar[dict[str, dict]] = {}
+
+    task: str = "short-corridor"
+    """Task: a finite MDP (short-corridor, gridworld-4x3, ...: a softmax table, the corridor's book features), a
+    gymnasium classic-control id (CartPole-v1: MLPs) or a dm-control task (cartpole-balance: tile coding)."""
+
+    runs: int | None = None
+    """Independent runs per step size, each with parameters of its own (one network per run on CartPole).
+    Default: the task's (TASK_SETTINGS)."""
+
+    episodes: int | None = None
+    """Budget: episodes per run. Default: the task's (TASK_SETTINGS)."""
+
+    gamma: float | None = None
+    """Discount γ in [0, 1]. Default: the task's own on finite MDPs (1 on the corridor and the 4x3 grid), 0.99 elsewhere."""
+
+    p_right: float | None = None
+    """Short corridor: the initial π(right) in (0, 1). Default 1/(1 + e^2.94) ≈ 0.050, θ = (−1.47, 1.47)."""
+
+    floor: float | None = None
+    """Finite MDPs: the smallest probability ε a two-action softmax may give (PreferenceFloor: preferences raised,
+    gradient straight through), as the reference code of the book's Figures 13.1-13.2. Default: 0.05 on the
+    corridor (without it α^θ = 2^-9 throws runs to π(right) = 0 or 1, which never leave the corridor), 0 elsewhere."""
+
+    discount_steps: bool = True
+    """Weigh step t's actor term by I = γ^t (the book's boxes; the gradient of J = v_π(s_0)); --no-discount-steps
+    drops it."""
+
+    optimizer: Literal["sgd", "adam"] | None = None
+    """sgd (the book's update; per-run step sizes in one batch) or adam (networks; one step size per batch).
+    Default: sgd, adam on gymnasium tasks."""
+
+    max_steps: int | None = None
+    """Time limit per episode in agent steps. Default: 10 000 on the corridor, 1000 on other finite MDPs, the
+    task's own elsewhere (CartPole-v1: 500; dm-control: 1000 control steps)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Networks: hidden-layer widths of the policy and the critic."""
+
+    action_repeat: int | None = None
+    """dm-control: control steps per agent step. Default 4."""
+
+    action_bins: int = 3
+    """dm-control: values per action dimension (the bounds included) of the discretized actions."""
+
+    tilings: int = 8
+    """dm-control: tile coding's number of tilings (over the pairs of observation dimensions)."""
+
+    tiles: int = 8
+    """dm-control: tiles per dimension."""
+
+    eval_episodes: int = 1
+    """Gymnasium and dm-control: greedy episodes per run after training, whose mean return the summary reports."""
+
+    video: bool = False
+    """dm-control tasks: after training, film one episode of run 0's greedy policy as greedy_policy.gif."""
+
+    def task_kind(self) -> str:
+        """:func:`~components.loops.policy_agents.policy_kind` of the task (``--task: ...`` for an unknown one)."""
+        try:
+            return policy_kind(self.task)
+        except ValueError as error:
+            raise ValueError(f"--task: {error}") from None
+
+    def task_settings(self) -> dict:
+        """This recipe's ``TASK_SETTINGS`` for the task's kind."""
+        return type(self).TASK_SETTINGS[self.task_kind()]
+
+    def __post_init__(self):
+        from components.checks import check_discount, check_interval
+
+        super().__post_init__()
+        kind, settings = self.task_kind(), self.task_settings()
+        for name, default in (("runs", None), ("episodes", None), ("max_steps", None), ("optimizer", None),
+                              ("action_repeat", 1), ("floor", 0.0)):
+            if getattr(self, name) is None:
+                setattr(self, name, settings.get(name, default))
+        check_counts(("--runs", self.runs), ("--episodes", self.episodes), ("--max-steps", self.max_steps),
+                     ("--action-repeat", self.action_repeat), ("--tilings", self.tilings), ("--tiles", self.tiles),
+                     ("--eval-episodes", self.eval_episodes), *(("--hidden", h) for h in self.hidden))
+        if self.gamma is not None:
+            check_discount(self.gamma, "--gamma")
+        if self.p_right is not None:
+            if kind != "corridor":
+                raise ValueError(f"--p-right sets the short corridor's initial policy; {self.task!r} starts uniform")
+            check_interval(self.p_right, "--p-right", 0, 1, open_low=True, open_high=True)
+        if self.floor:
+            if kind not in ("corridor", "finite"):
+                raise ValueError(f"--floor applies to the softmax policies of finite MDPs; {self.task!r} is not one")
+            check_interval(self.floor, "--floor", 0, 0.5)
+        if self.optimizer == "adam" and kind != "network":
+            raise ValueError(f"--optimizer adam is for networks (one step size per network); {self.task!r} has per-run "
+                             f"parameters whose step sizes are weights on the loss with SGD at lr = 1: use sgd")
+        if self.video and kind != "tiles":
+            raise ValueError(f"--video needs a dm-control task (they render headless); {self.task!r} does not render")
+        if self.action_repeat != 1 and kind != "tiles":
+            raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
+
+    @property
+    def initial_p_right(self) -> float:
+        """The corridor's initial π(right): ``--p-right``, else the book's :data:`BOOK_P_RIGHT`."""
+        return BOOK_P_RIGHT if self.p_right is None else self.p_right
 
 
 def step_size_text(alpha: float) -> str:
