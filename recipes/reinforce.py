@@ -41,8 +41,9 @@ from typing import ClassVar
 import torch
 
 from components.io import Preset, RunDir, parse_config
-from components.io.policy_gradient import PolicyGradientConfig, PolicyProgress, Setting, report_policy_gradient, step_size_text
-from components.loops import EpisodeStats, evaluate_policy, run_episodic_policy_gradient, seed_everything
+from components.io.policy_gradient import (EpisodicTraining, GreedyProbe, PolicyGradientConfig, Setting,
+                                           report_policy_gradient, step_size_text, train_episodic)
+from components.loops import EpisodeStats, seed_everything
 from components.loops.policy_agents import build_policy_agents, step_size_optimizers
 from components.objectives import PolicyGradientLoss
 
@@ -151,41 +152,38 @@ def build(config: Config, settings: list[Setting]):
 
 def train(config: Config, run: RunDir, settings: list[Setting]):
     """Train every setting's runs for ``config.episodes`` episodes (one batch; a network: one batch per setting).
-    Returns the last agents, the episode statistics of all runs (blocks in ``settings`` order) and the π(right)
-    history (the corridor), the greedy returns (tasks without a model) and the env steps."""
+    Returns the last agents and one :class:`~components.io.policy_gradient.EpisodicTraining` of all runs (blocks
+    in ``settings`` order): the episode statistics, the π(right) history (the corridor), the greedy returns and
+    learned probabilities (tasks without a model) and the env steps."""
     batches = [settings] if config.optimizer != "adam" else [[s] for s in settings]
-    parts, histories, greedy, env_steps, agents = [], [], [], 0, None
+    parts, agents = [], None
     for batch in batches:
         agents, loss, optimizers = build(config, batch)
-        bar = run.progress(total=config.episodes, desc="episodes per run" if len(batches) == 1 else
-                           f"α = {step_size_text(batch[0].alpha)}", unit="ep")
-        tracker = PolicyProgress(run, agents, env_steps_per_step=config.action_repeat,
-                                 env_steps_before=env_steps, episodes_before=sum(p.total_episodes for p in parts))
-        stats = run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=config.episodes,
-                                             max_steps=config.max_steps or 100_000, progress=bar,
-                                             on_episode_end=tracker)
-        bar.close()
-        tracker.save()
-        env_steps = tracker.progress()["env_steps"]
-        parts.append(stats)
-        histories.append(tracker.history())
-        if agents.kind in ("network", "tiles"):  # the greedy policy's return, before the next setting's agents
-            greedy.append(evaluate_policy(agents.env, agents.actor, episodes=config.eval_episodes,
-                                          max_steps=config.max_steps or 100_000).mean(1))
-    stats = EpisodeStats(sum(p.n_runs for p in parts), config.episodes)
-    stats.returns = torch.cat([p.returns for p in parts])
-    stats.lengths = torch.cat([p.lengths for p in parts])
-    stats.finished = torch.cat([p.finished for p in parts])
-    stats.steps = sum(p.steps for p in parts)
-    history = torch.cat(histories) if histories[0] is not None else None
-    return agents, stats, history, torch.cat(greedy) if greedy else None, env_steps
+        before = parts[-1].progress if parts else {"env_steps": 0, "episodes": 0}
+        parts.append(train_episodic(run, agents, loss, optimizers, episodes=config.episodes,
+                                    max_steps=config.max_steps or 100_000, env_steps_per_step=config.action_repeat,
+                                    eval_episodes=config.eval_episodes,
+                                    desc="episodes per run" if len(batches) == 1 else f"α = {step_size_text(batch[0].alpha)}",
+                                    env_steps_before=before["env_steps"], episodes_before=before["episodes"]))
+    if len(parts) == 1:
+        return agents, parts[0]
+    stats = EpisodeStats(sum(p.stats.n_runs for p in parts), config.episodes)
+    stats.returns = torch.cat([p.stats.returns for p in parts])
+    stats.lengths = torch.cat([p.stats.lengths for p in parts])
+    stats.finished = torch.cat([p.stats.finished for p in parts])
+    stats.steps = sum(p.stats.steps for p in parts)
+    history = torch.cat([p.history for p in parts]) if parts[0].history is not None else None
+    greedy = torch.cat([p.greedy for p in parts]) if parts[0].greedy is not None else None
+    probe = GreedyProbe.cat([p.probe for p in parts]) if parts[0].probe is not None else None
+    return agents, EpisodicTraining(stats, history, greedy, probe, parts[-1].progress)
 
 
-def report(config: Config, run: RunDir, settings: list[Setting], agents, stats, history, greedy) -> dict:
+def report(config: Config, run: RunDir, settings: list[Setting], agents, training: EpisodicTraining) -> dict:
     """Curves, probabilities, metrics and summary numbers (components.io.policy_gradient)."""
     method = "REINFORCE with baseline" if config.baseline else "REINFORCE"
-    return report_policy_gradient(run, agents, stats, settings, title=f"{method}: {config.task}", history=history,
-                                  greedy_returns=greedy, video_policy=agents.actor if config.video else None,
+    return report_policy_gradient(run, agents, training.stats, settings, title=f"{method}: {config.task}",
+                                  history=training.history, greedy_returns=training.greedy, probe=training.probe,
+                                  video_policy=agents.actor if config.video else None,
                                   video_steps=config.max_steps or 1000)
 
 
@@ -195,9 +193,10 @@ def main(argv: list[str] | None = None) -> dict:
     seed_everything(config.seed)
     settings = config.settings()
     with RunDir.create("reinforce", config) as run:
-        agents, stats, history, greedy, env_steps = train(config, run, settings)
-        results = report(config, run, settings, agents, stats, history, greedy)
-        return run.write_summary(env_steps=env_steps, episodes=stats.total_episodes, runs_per_setting=config.runs,
+        agents, training = train(config, run, settings)
+        results = report(config, run, settings, agents, training)
+        return run.write_summary(env_steps=training.progress["env_steps"], episodes=training.stats.total_episodes,
+                                 runs_per_setting=config.runs,
                                  episodes_per_run=config.episodes, baseline=config.baseline, gamma=agents.gamma,
                                  runs_independent=True,  # every run has parameters of its own (tables, per-run networks)
                                  **results)

@@ -86,6 +86,38 @@ def test_cartpole_smoke(tmp_path):
     assert len(rows) == 2 and (folder / "checkpoint.pt").exists()
 
 
+def test_cartpole_lambda_one_is_reinforce_with_a_baseline(tmp_path):
+    """On a network --lmbda trains from whole episodes with the λ-return as the target (ActorCriticLoss(lmbda=),
+    Adam). At λ = 1 the λ-return of an episode that terminates is its return, so the run is the reinforce
+    recipe's --baseline run at the same step sizes and seed: the same episodes and the same parameters (to float32
+    rounding of the two return recursions). Untrained CartPole episodes last 9-40 steps: none is cut at 500."""
+    flags = ["--task", "CartPole-v1", "--runs", "2", "--episodes", "3", "--hidden", "16", "--alpha", "0.01",
+             "--alpha-w", "0.02", "--seed", "3"]
+    _, written, rows, folder = run(tmp_path, *flags, "--lmbda", "1")
+    assert written["lmbda"] == 1 and len(rows) == 3 and written["episodes"] == 6
+    assert "greedy_return_ac_lambda_1_0.01_w_0.02" in written
+    run_recipe("reinforce", [*flags, "--baseline", "--out", str(tmp_path / "reinforce"), "--no-progress"])
+    reinforce = json.loads((tmp_path / "reinforce" / "summary.json").read_text())
+    assert reinforce["env_steps"] == written["env_steps"]
+    ours, theirs = (torch.load(f / "checkpoint.pt", weights_only=True) for f in (folder, tmp_path / "reinforce"))
+    assert torch.equal(ours["episode_stats"]["returns"], theirs["episode_stats"]["returns"])
+    torch.testing.assert_close(ours["actor"], theirs["actor"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(ours["critic"], theirs["critic"], rtol=0, atol=1e-5)
+
+
+def test_cartpole_lambda_differs_from_one_step_and_from_lambda_one(tmp_path):
+    """The same first episodes (same seed) give different critics after the update at λ = 0, 0.9 and 1: λ reaches
+    the target."""
+    flags = ["--task", "CartPole-v1", "--runs", "2", "--episodes", "3", "--hidden", "16", "--seed", "3"]
+    states = {}
+    for lmbda in ("0", "0.9", "1"):
+        _, written, _, folder = run(tmp_path, *flags, "--lmbda", lmbda, name=f"l{lmbda}")
+        states[lmbda] = torch.load(folder / "checkpoint.pt", weights_only=True)["critic"]
+    first = next(iter(states["0"]))
+    assert not torch.allclose(states["0"][first], states["0.9"][first])
+    assert not torch.allclose(states["0.9"][first], states["1"][first])
+
+
 def test_dm_control_smoke_with_video_and_traces(tmp_path):
     pytest.importorskip("dm_control")
     _, written, _, folder = run(tmp_path, "--task", "cartpole-balance", "--runs", "2", "--episodes", "1",
@@ -96,8 +128,8 @@ def test_dm_control_smoke_with_video_and_traces(tmp_path):
 
 @pytest.mark.parametrize("argv, flag", [
     (["--alpha", "0"], "--alpha"), (["--alpha-w", "-1"], "--alpha-w"), (["--lmbda", "1.5"], "--lmbda"),
-    (["--task", "CartPole-v1", "--lmbda", "0.5"], "--lmbda"), (["--task", "CartPole-v1", "--alpha", "0.1", "0.2"],
-                                                               "--alpha"),
+    (["--task", "CartPole-v1", "--lmbda", "-0.5"], "--lmbda"), (["--task", "CartPole-v1", "--alpha", "0.1", "0.2"],
+                                                                "--alpha"),
     (["--p-right", "0.2"], "--p-right"), (["--task", "short-corridor", "--p-right", "1"], "--p-right"),
     (["--optimizer", "adam"], "--optimizer"), (["--video"], "--video"), (["--task", "nowhere"], "--task"),
     (["--runs", "0"], "--runs"), (["--gamma", "2"], "--gamma"), (["--floor", "0.7"], "--floor"),

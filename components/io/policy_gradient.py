@@ -5,11 +5,13 @@ pair of actor and critic step sizes); :class:`Setting` names them. The report
 (:func:`report_policy_gradient`) draws the return of every episode, mean ± standard error over a setting's
 runs, against the optimum ``v*`` where it is known (the short corridor's ``−(6 + 4√2)``, a finite MDP's value
 iteration), the learned action probabilities (the corridor: ``π(right)`` per episode against
-``p* = 2 − √2``; a table: run 0's most probable action in every state, drawn on the grid), one metrics row per
+``p* = 2 − √2``; a table: run 0's most probable action in every state, drawn on the grid; a network or a
+tile-coded policy: ``π(·|s)`` at the states of every run's greedy episode, :class:`GreedyProbe`), one metrics row per
 episode, the headline numbers (the mean return of the last episodes per setting, with its standard error; the
 exact value ``J(θ)`` of the learned stochastic policies on finite MDPs; greedy returns) and the final
 checkpoint. :class:`PolicyProgress` follows the training (``on_episode_end``): progress, the probability
-history, and checkpoints every minute and when the run is stopped.
+history, and checkpoints every minute and when the run is stopped; :func:`train_episodic` is the training of
+whole episodes both recipes run (REINFORCE; actor-critic with λ-returns on a network).
 """
 
 from __future__ import annotations
@@ -23,13 +25,18 @@ import torch
 from components.functional import standard_error
 from components.io.config import BaseConfig, check_counts
 from components.io.plots import plot_curves
+from components.loops.episodes import EpisodeStats
+from components.loops.episodic import play_episodes, run_episodic_policy_gradient
+from components.loops.evaluation import evaluate_policy
 from components.loops.online import CHECKPOINT_EVERY_S
 from components.loops.policy_agents import policy_kind
+from components.modules.policies import policy_probabilities
 from components.planning import SHORT_CORRIDOR_OPTIMAL_P, SHORT_CORRIDOR_OPTIMAL_VALUE, policy_objective
 from components.text import format_table
 
 __all__ = ["PolicyGradientConfig", "BOOK_P_RIGHT", "Setting", "PolicyProgress", "report_policy_gradient", "step_size_text", "FINAL_EPISODES",
-           "ActorCriticSetting", "OnlinePolicyProgress"]
+           "ActorCriticSetting", "OnlinePolicyProgress", "GreedyProbe", "evaluate_learned_policy", "EpisodicTraining",
+           "train_episodic"]
 
 FINAL_EPISODES = 100
 """The headline return is the mean over each run's last this many episodes (all of them in shorter runs)."""
@@ -234,6 +241,132 @@ class PolicyProgress:
         return self.progress()
 
 
+# ----------------------------------------------------------------------------- the learned action probabilities
+@dataclasses.dataclass
+class GreedyProbe:
+    """The learned action probabilities ``π(·|s)`` at the states of one greedy episode of every run.
+
+    A finite MDP's policy is a table to print; a network's or a tile-coded policy's is not. The states its own
+    greedy episode visits are where its probabilities matter (the states it will see), so they are the probe
+    set: every run plays one episode with its most probable action (:func:`play_episodes` with ``greedy=True``),
+    and ``π(·|S_t)`` of its stochastic policy is read at every step. A run that learned prefers one action
+    clearly in most of those states; one that did not stays near uniform.
+
+    Attributes:
+        observations: ``[n_runs, T, D]`` the states of the greedy episodes (``T`` the longest).
+        probabilities: ``[n_runs, T, A]`` ``π(·|S_t)`` at them.
+        mask: ``[n_runs, T]`` True at each run's steps (False after its episode ended).
+    """
+
+    observations: torch.Tensor
+    probabilities: torch.Tensor
+    mask: torch.Tensor
+
+    @classmethod
+    def record(cls, agents, max_steps: int) -> "GreedyProbe":
+        """One greedy episode of every run of ``agents`` (at most ``max_steps`` agent steps) and ``π(·|S_t)`` at its states."""
+        trajectory, mask = play_episodes(agents.env, agents.actor, max_steps, greedy=True)
+        with torch.no_grad():
+            probabilities = policy_probabilities(agents.actor, trajectory)
+        observations = trajectory.get("observation")
+        observations = observations.reshape(*mask.shape, -1).float()
+        return cls(observations, probabilities.float(), mask)
+
+    @classmethod
+    def cat(cls, probes: list["GreedyProbe"]) -> "GreedyProbe":
+        """The probes of consecutive blocks of runs as one (episodes padded to the longest, masked)."""
+        steps = max(p.mask.shape[1] for p in probes)
+
+        def pad(x: torch.Tensor, value) -> torch.Tensor:
+            extra = steps - x.shape[1]
+            if not extra:
+                return x
+            return torch.cat([x, x.new_full((x.shape[0], extra, *x.shape[2:]), value)], 1)
+
+        return cls(torch.cat([pad(p.observations, 0.0) for p in probes]),
+                   torch.cat([pad(p.probabilities, 0.0) for p in probes]),
+                   torch.cat([pad(p.mask, False) for p in probes]))
+
+    def _per_run_mean(self, values: torch.Tensor) -> torch.Tensor:
+        mask = self.mask.to(values.dtype)
+        return (values * mask).sum(-1) / mask.sum(-1).clamp(min=1)
+
+    def greedy_probability(self) -> torch.Tensor:
+        """``[n_runs]`` the mean over each run's probe states of ``max_a π(a|s)``: 1 for a deterministic policy, ``1/A`` for a uniform one."""
+        return self._per_run_mean(self.probabilities.max(-1).values)
+
+    def entropy(self) -> torch.Tensor:
+        """``[n_runs]`` the mean over each run's probe states of ``H(π(·|s)) = −Σ_a π log π`` (nats; ``ln A`` uniform)."""
+        return self._per_run_mean(-torch.special.xlogy(self.probabilities, self.probabilities).sum(-1))
+
+    def csv_text(self, run_labels: list[str], action_labels: list[str]) -> str:
+        """One row per run and step of its greedy episode: the run's setting, the step, the observation and ``π(·|s)``."""
+        import csv
+        import io
+
+        buffer = io.StringIO()
+        writer = csv.writer(buffer)
+        writer.writerow(["run", "setting", "step", *(f"observation_{d}" for d in range(self.observations.shape[-1])),
+                         *(f"p_{a}" for a in action_labels)])
+        for run, label in enumerate(run_labels):
+            for step in self.mask[run].nonzero().flatten().tolist():
+                writer.writerow([run, label, step, *(f"{x:.5g}" for x in self.observations[run, step].tolist()),
+                                 *(f"{p:.5f}" for p in self.probabilities[run, step].tolist())])
+        return buffer.getvalue()
+
+
+def evaluate_learned_policy(agents, *, episodes: int, max_steps: int) -> tuple[torch.Tensor, GreedyProbe]:
+    """``(greedy returns [n_runs], probe)``: the mean return of ``episodes`` greedy episodes of every run
+    (:func:`~components.loops.evaluate_policy`) and the :class:`GreedyProbe` of its learned probabilities."""
+    returns = evaluate_policy(agents.env, agents.actor, episodes=episodes, max_steps=max_steps).mean(1)
+    return returns, GreedyProbe.record(agents, max_steps)
+
+
+@dataclasses.dataclass
+class EpisodicTraining:
+    """What :func:`train_episodic` returns: the episode statistics, the π(right) history (the corridor; else
+    None), the greedy returns and :class:`GreedyProbe` (tasks without a model; else None) and the progress
+    (``env_steps``, ``episodes``, earlier blocks included)."""
+
+    stats: EpisodeStats
+    history: torch.Tensor | None
+    greedy: torch.Tensor | None
+    probe: GreedyProbe | None
+    progress: dict
+
+
+def train_episodic(run, agents, loss, optimizers, *, episodes: int, max_steps: int, env_steps_per_step: int = 1,
+                   eval_episodes: int = 1, desc: str = "episodes per run", env_steps_before: int = 0,
+                   episodes_before: int = 0) -> EpisodicTraining:
+    """Train a batch of policy-gradient agents on whole episodes, as the recipes do: a progress bar,
+    :func:`~components.loops.run_episodic_policy_gradient` with a :class:`PolicyProgress` (checkpoints, the
+    probability history), the final checkpoint, then the greedy evaluation where the task has no model.
+
+    Args:
+        run: the :class:`~components.io.RunDir`.
+        agents: the :class:`~components.loops.policy_agents.PolicyAgents`.
+        loss, optimizers: the loss module over whole episodes (``PolicyGradientLoss``, ``ActorCriticLoss(lmbda=)``)
+            and its optimizers.
+        episodes: episodes per run.
+        max_steps: the longest episode (training and evaluation).
+        env_steps_per_step: env steps per agent step (dm-control's action repeat).
+        eval_episodes: greedy episodes per run after training.
+        desc: the progress bar's label.
+        env_steps_before, episodes_before: the progress of earlier blocks of runs trained in the same run folder.
+    """
+    bar = run.progress(total=episodes, desc=desc, unit="ep")
+    tracker = PolicyProgress(run, agents, env_steps_per_step=env_steps_per_step, env_steps_before=env_steps_before,
+                             episodes_before=episodes_before)
+    stats = run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=episodes,
+                                         max_steps=max_steps, progress=bar, on_episode_end=tracker)
+    bar.close()
+    tracker.save()
+    greedy = probe = None
+    if agents.kind in ("network", "tiles"):
+        greedy, probe = evaluate_learned_policy(agents, episodes=eval_episodes, max_steps=max_steps)
+    return EpisodicTraining(stats, tracker.history(), greedy, probe, tracker.progress())
+
+
 def optimum(agents) -> tuple[float | None, float | None]:
     """``(v*, p*)``: the optimal value of the start where it is known, and the corridor's best π(right)."""
     if agents.kind == "corridor":
@@ -264,8 +397,61 @@ def exact_values(agents) -> torch.Tensor | None:
         return None
 
 
+#: The action names of the gymnasium tasks the recipes run (gymnasium's documentation); others are numbered.
+GYM_ACTION_NAMES = {"CartPole-v1": ("push left", "push right"), "Acrobot-v1": ("torque −1", "torque 0", "torque +1"),
+                    "MountainCar-v0": ("push left", "no push", "push right")}
+
+
+def action_labels(agents) -> list[str]:
+    """The names of ``agents``' discrete actions: gymnasium's, a discretized dm-control action's value
+    (``u=-1``, ``u=(0, 1)``), else ``action k``."""
+    from torchrl.envs import TransformedEnv
+
+    from components.envs.discretize import JointActionDiscretizer
+
+    if agents.task in GYM_ACTION_NAMES and len(GYM_ACTION_NAMES[agents.task]) == agents.n_actions:
+        return list(GYM_ACTION_NAMES[agents.task])
+    if isinstance(agents.env, TransformedEnv):
+        transforms = getattr(agents.env.transform, "transforms", [agents.env.transform])
+        for transform in transforms:
+            if isinstance(transform, JointActionDiscretizer):
+                rows = transform.table.tolist()
+                return [f"u={row[0]:g}" if len(row) == 1 else "u=(" + ", ".join(f"{v:g}" for v in row) + ")"
+                        for row in rows]
+    return [f"action {a}" for a in range(agents.n_actions)]
+
+
+def plot_greedy_probe(probe: GreedyProbe, settings: list[Setting], actions: list[str], title: str,
+                      first_steps: int = 100):
+    """Left: ``π(·|S_t)`` along the first ``first_steps`` steps of the greedy episode of the first run of the first
+    setting, stacked; right: the histogram of ``max_a π(a|s)`` over every run's probe states, one per setting (how
+    sure the policies are)."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    steps = min(int(probe.mask[0].sum()), first_steps)
+    left.stackplot(np.arange(steps), probe.probabilities[0, :steps].T.numpy(), labels=actions, alpha=0.8, step="post")
+    left.set(xlabel=f"step t of the greedy episode (its first {steps} of {int(probe.mask[0].sum())})",
+             ylabel="π(a | S_t)", ylim=(0, 1), xlim=(0, max(steps - 1, 1)), title=f"run 0 of {settings[0].label}")
+    left.legend(loc="upper right", fontsize="small")
+    runs = probe.mask.shape[0] // len(settings)
+    bins = np.linspace(1.0 / len(actions), 1.0, 21)
+    for k, setting in enumerate(settings):
+        block = slice(k * runs, (k + 1) * runs)
+        sure = probe.probabilities[block].max(-1).values[probe.mask[block]]
+        right.hist(sure.numpy(), bins=bins, histtype="step", linewidth=1.5, density=True, label=setting.label)
+    right.set(xlabel="max_a π(a | s) at the greedy episodes' states", ylabel="density",
+              title=f"all {probe.mask.shape[0]} runs")
+    right.legend(loc="upper left", fontsize="small")
+    fig.suptitle(f"{title}: learned action probabilities")
+    fig.tight_layout()
+    return fig
+
+
 def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title: str, history=None,
-                           greedy_returns: torch.Tensor | None = None, video_policy=None, video_steps: int = 1000) -> dict:
+                           greedy_returns: torch.Tensor | None = None, probe: GreedyProbe | None = None,
+                           video_policy=None, video_steps: int = 1000) -> dict:
     """The figures, metrics rows, printed table, checkpoint and headline numbers of a policy-gradient run.
 
     Args:
@@ -279,6 +465,9 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
         greedy_returns: ``[n_runs]`` the greedy policy's returns (tasks without a model), or None. The corridor
             has none to give: each of its deterministic policies never reaches the goal (Example 13.1's point),
             so its headline is the exact value ``J(θ)`` of the stochastic policy learned.
+        probe: the :class:`GreedyProbe` of all runs (tasks without a model), or None: drawn as
+            ``action_probabilities.png`` (:func:`plot_greedy_probe`), written as ``action_probabilities.csv``, and
+            summarised per setting as the mean ``max_a π(a|s)`` and entropy at the probe states.
         video_policy: film one episode of this policy on ``agents.env`` (dm-control; ``--video``), or None.
 
     Returns:
@@ -323,6 +512,12 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
             [[single.model.state_names[s] if single.model.state_names else s,
               *[f"{p:.3f}" for p in probabilities[0, s].tolist()]] for s in range(probabilities.shape[1])],
             ["state", *(single.model.action_names or [str(a) for a in range(probabilities.shape[-1])])]))
+    elif probe is not None:
+        actions = action_labels(agents)
+        run.save_figure(plot_greedy_probe(probe, settings, actions, title), "action_probabilities.png")
+        runs = probe.mask.shape[0] // len(settings)
+        run.save_text("action_probabilities.csv",
+                      probe.csv_text([s.name for s in settings for _ in range(runs)], actions))
 
     for k in range(episodes):
         row = {"episode": k + 1}
@@ -336,6 +531,8 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
     values = exact_values(agents)
     values_by_setting = _blocks(values, settings) if values is not None else {}
     greedy_by_setting = _blocks(greedy_returns, settings) if greedy_returns is not None else {}
+    sure_by_setting = _blocks(probe.greedy_probability(), settings) if probe is not None else {}
+    entropy_by_setting = _blocks(probe.entropy(), settings) if probe is not None else {}
     window = min(FINAL_EPISODES, episodes)
     results, rows = {}, []
     for s, r in by_setting.items():
@@ -356,10 +553,16 @@ def report_policy_gradient(run, agents, stats, settings: list[Setting], *, title
             g = greedy_by_setting[s].double()
             results[f"greedy_return_{s.name}"], results[f"greedy_return_{s.name}_se"] = g.mean().item(), standard_error(g)
             row.append(f"{g.mean():.1f} ± {standard_error(g):.1f}")
+        if s in sure_by_setting:
+            sure, entropy = sure_by_setting[s].double(), entropy_by_setting[s].double()
+            results[f"greedy_action_probability_{s.name}"] = sure.mean().item()
+            results[f"greedy_action_probability_{s.name}_se"] = standard_error(sure)
+            results[f"policy_entropy_{s.name}"], results[f"policy_entropy_{s.name}_se"] = entropy.mean().item(), standard_error(entropy)
+            row.append(f"{sure.mean():.3f} ± {standard_error(sure):.3f}")
         rows.append(row)
     headers = ["setting", f"return, last {window} episodes", f"return, all {episodes} episodes"]
     headers += ["final π(right)"] * bool(p_by_setting) + ["J(θ) exact"] * bool(values_by_setting)
-    headers += ["greedy return"] * bool(greedy_by_setting)
+    headers += ["greedy return"] * bool(greedy_by_setting) + ["max_a π(a|s), greedy states"] * bool(sure_by_setting)
     print(f"\n{title}: mean ± s.e. over runs")
     print(format_table(rows, headers))
     if v_star is not None:

@@ -43,15 +43,17 @@ MASK_KEY = ("collector", "mask")
 """Where :func:`play_episodes` writes the valid steps (TorchRL's key, which the Monte-Carlo losses read)."""
 
 
-def play_episodes(env, policy, max_steps: int) -> tuple[TensorDictBase, torch.Tensor]:
+def play_episodes(env, policy, max_steps: int, *, greedy: bool = False) -> tuple[TensorDictBase, torch.Tensor]:
     """One whole episode of every run, sampled from ``policy``: ``(trajectory [*batch, T], mask [*batch, T])``.
 
     ``T`` is the longest episode (at most ``max_steps``); ``mask`` is True at the steps of each run's
     episode and False after it ended (also stored in the trajectory under :data:`MASK_KEY`). An episode
-    cut by ``max_steps`` has its last step marked truncated and done.
+    cut by ``max_steps`` has its last step marked truncated and done. ``greedy=True`` acts with the policy's
+    deterministic action (``ExplorationType.DETERMINISTIC``: the mode of a categorical) instead of a sample.
     """
     max_steps = check_count(max_steps, "max_steps")
-    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+    exploration = ExplorationType.DETERMINISTIC if greedy else ExplorationType.RANDOM
+    with torch.no_grad(), set_exploration_type(exploration):
         trajectory = collect_episodes(env, policy, max_steps)
     mask = trajectory.get(MASK_KEY)
     done = trajectory.get(("next", "done"))

@@ -321,3 +321,11 @@ fig.tight_layout()
 # :math:`1/(1 - \gamma\lambda)` gradients), so λ and the step sizes have to be chosen together, as they
 # did for SARSA(λ). The recipe ``python -m recipes actor_critic --lmbda 0.9`` runs the same learner on
 # other tasks.
+#
+# A network trained with Adam cannot take the traces' SGD steps. It uses their forward view instead: after
+# each whole episode, the λ-return :math:`G^\lambda_t` is the critic's target and
+# :math:`G^\lambda_t - \hat v(S_t)` (the generalized advantage estimate) weighs the actor's
+# :math:`\nabla \ln \pi`. That is ``ActorCriticLoss(actor, critic, gamma=..., lmbda=λ)`` with
+# :func:`~components.loops.run_episodic_policy_gradient`; λ = 1 is REINFORCE with a baseline again.
+# ``python -m recipes actor_critic --task CartPole-v1 --lmbda 0.95`` trains it on CartPole and draws the
+# learned action probabilities at the states of each run's greedy episode (a network has no table to print).
