@@ -495,13 +495,20 @@ def progress(config: Config, state: dict) -> dict:
                 action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"])
 
 
+def head_used(parts: Parts) -> str:
+    """``"decoupled"`` if the Q-network has one head per action dimension, else ``"joint"``: --head decoupled
+    on a task with discrete actions (CartPole-v1) trains a joint head, as there is nothing to decouple."""
+    return "decoupled" if any(isinstance(m, DecoupledQ) for m in parts.policy.modules()) else "joint"
+
+
 def report(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     """The greedy evaluations and the training episodes' returns against env steps, the video (--video), and
     the summary numbers of the training ``state`` (returned, not yet written)."""
+    head = head_used(parts)
     if state["evals"]:
         x = torch.tensor([e[0] for e in state["evals"]])
         fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
-                          "return", f"{config.head} DQN: {config.task}")
+                          "return", f"{head} DQN: {config.task}")
         if state["history"]:
             steps, returns = torch.tensor(state["history"]).T
             fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
@@ -512,7 +519,7 @@ def report(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     final = state["evals"][-1][1] if state["evals"] else float("nan")
     print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
           f"({state['updates']} updates; outputs in {run.path})")
-    return dict(greedy_return=final, evaluations=[list(e) for e in state["evals"]],
+    return dict(greedy_return=final, head=head, evaluations=[list(e) for e in state["evals"]],
                 evaluation_wall_s=state["eval_wall_s"],
                 final_train_return=state["history"][-1][1] if state["history"] else float("nan"))
 

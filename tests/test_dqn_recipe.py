@@ -38,6 +38,17 @@ def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
                  "checkpoint/state.pt", *(f"checkpoint/replay/{part}" for part in REPLAY_FILES)):
         assert (tmp_path / "run" / name).is_file(), name
     assert not (tmp_path / "run" / "checkpoint.tmp").exists() and not (tmp_path / "run" / "checkpoint.old").exists()
+    assert summary["head"] == ("joint" if "joint" in flags else "decoupled")
+
+
+def test_a_gymnasium_task_trains_with_the_default_flags_and_a_joint_head(tmp_path):
+    """CartPole-v1 with nothing but --task (and a small budget): the action repeat defaults to 1 for gymnasium,
+    and --head decoupled (the default) has nothing to decouple in a discrete action space: the summary, like the
+    figure's title, names the joint head that trained."""
+    summary = dqn.main(["--task", "CartPole-v1", "--frames", "300", "--learning-starts", "100", "--eval-every",
+                        "300", "--eval-episodes", "1", "--no-progress", "--out", str(tmp_path / "cp")])
+    assert summary["status"] == "finished" and summary["action_repeat"] == 1 and summary["env_steps"] == 300
+    assert summary["head"] == "joint" and summary["greedy_return"] >= 8
 
 
 def test_video_of_the_greedy_policy(tmp_path, capsys):
