@@ -24,6 +24,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   learned state-value baseline (:class:`PolicyGradientLoss`).
 * :mod:`~components.objectives.actor_critic` -- one-step actor-critic (:class:`ActorCriticLoss`) and
   actor-critic with eligibility traces (:class:`ActorCriticTraces`, two trace updaters).
+* :mod:`~components.objectives.trust_region` -- TRPO's policy update (:class:`TrustRegionUpdate`): the natural
+  gradient by conjugate gradient on Fisher-vector products, scaled to a KL radius, with a line search.
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
@@ -35,6 +37,7 @@ from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOn
 from components.objectives.sparse_traces import SparseTraceUpdater
 from components.objectives.policy_gradient import PolicyGradientLoss, baseline_advantages, episode_step_index
 from components.objectives.actor_critic import ActorCriticLoss, ActorCriticTraces
+from components.objectives.trust_region import TrustRegionStep, TrustRegionUpdate, conjugate_gradient, fisher_vector_product, policy_kl
 
 __all__ = [
     "MCPredictionLoss",
@@ -58,5 +61,10 @@ __all__ = [
     "baseline_advantages",
     "episode_step_index",
     "ActorCriticLoss",
+    "TrustRegionUpdate",
+    "TrustRegionStep",
+    "conjugate_gradient",
+    "fisher_vector_product",
+    "policy_kl",
     "ActorCriticTraces",
 ]
