@@ -24,6 +24,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   learned state-value baseline (:class:`PolicyGradientLoss`).
 * :mod:`~components.objectives.actor_critic` -- one-step actor-critic (:class:`ActorCriticLoss`) and
   actor-critic with eligibility traces (:class:`ActorCriticTraces`, two trace updaters).
+* :mod:`~components.objectives.ppo` -- PPO and A2C on rollouts: GAE written into the rollout (truncation
+  bootstraps), TorchRL's ``ClipPPOLoss`` and ``A2CLoss`` with CleanRL's defaults, and the epochs of mini-batches.
 * :mod:`~components.objectives.trust_region` -- TRPO's policy update (:class:`TrustRegionUpdate`): the natural
   gradient by conjugate gradient on Fisher-vector products, scaled to a KL radius, with a line search.
 """
@@ -37,6 +39,7 @@ from components.objectives.traces import TRACES, EligibilityTraceUpdater, TrueOn
 from components.objectives.sparse_traces import SparseTraceUpdater
 from components.objectives.policy_gradient import PolicyGradientLoss, baseline_advantages, episode_step_index
 from components.objectives.actor_critic import ActorCriticLoss, ActorCriticTraces
+from components.objectives.ppo import EpochStats, GeneralizedAdvantages, a2c_loss, optimize_epochs, ppo_loss
 from components.objectives.trust_region import TrustRegionStep, TrustRegionUpdate, conjugate_gradient, fisher_vector_product, policy_kl
 
 __all__ = [
@@ -61,6 +64,11 @@ __all__ = [
     "baseline_advantages",
     "episode_step_index",
     "ActorCriticLoss",
+    "GeneralizedAdvantages",
+    "ppo_loss",
+    "a2c_loss",
+    "optimize_epochs",
+    "EpochStats",
     "TrustRegionUpdate",
     "TrustRegionStep",
     "conjugate_gradient",
