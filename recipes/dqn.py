@@ -40,11 +40,9 @@ repeated k times counts k)::
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 from typing import ClassVar
 import functools
-import itertools
 import pathlib
 
 import torch
@@ -66,8 +64,8 @@ from components.loops.collection import COLLECTORS, flat_batch, make_collector, 
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import ProgressSignal
 from components.io.checkpoint import (
-    CheckpointError,
     check_same_experiment,
+    copy_saved_metrics,
     load_training,
     open_checkpoint,
     save_training,
@@ -363,29 +361,8 @@ def resume(checkpoint, parts: Parts, run: RunDir) -> dict:
     state = load_training(checkpoint, loss=parts.loss, actor=parts.actor, optimizer=parts.optimizer,
                           buffer=parts.buffer, collector=parts.collector)
     state["wall_s_before"] = state["wall_s"]
-    try:
-        with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
-            rows = list(itertools.islice(csv.DictReader(file), state["metrics_rows"]))
-    except OSError as error:
-        raise CheckpointError(f"--resume {checkpoint.path.parent}: cannot read its metrics.csv ({error.strerror}); "
-                              f"the resumed run would lack the history") from None
-    if len(rows) < state["metrics_rows"]:
-        raise CheckpointError(f"--resume {checkpoint.path.parent}: metrics.csv has {len(rows)} rows, the checkpoint "
-                              f"was saved after {state['metrics_rows']}; the run's history is incomplete")
-    for row in rows:  # the new folder holds the whole run, in the order it was logged
-        run.log(**{key: _number(text) for key, text in row.items() if text != ""})
+    copy_saved_metrics(checkpoint, run, state["metrics_rows"])
     return state
-
-
-def _number(text: str):
-    """A metrics.csv cell as the number it was logged as (the csv module wrote ``str(value)``, which this
-    reads back exactly), so that a copied row is written as it was and reaches --logger as a number."""
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
 
 
 def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:

@@ -1,4 +1,4 @@
-"""Checkpoints of an off-policy training run: written as one unit, loaded as data, resumed only into the same experiment.
+"""Checkpoints of a deep training run (off-policy with its replay, or on-policy): written as one unit, loaded as data, resumed only into the same experiment.
 
 A run's state is more than its weights: the optimizer's moments, the target network, the exploration
 schedule and the actor's generator, the replay buffer with its sampler, the collector's counters, the
@@ -41,7 +41,9 @@ processes) start a fresh episode on resume.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import itertools
 import json
 import os
 import pathlib
@@ -60,7 +62,7 @@ from components.io.rundir import json_text, to_jsonable
 from components.loops.seeding import global_random_states, restore_global_random_states
 
 __all__ = ["save_training", "open_checkpoint", "Checkpoint", "load_training", "check_same_experiment", "experiment_differences",
-           "saved_config", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
+           "saved_config", "copy_saved_metrics", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
            "ExperimentMismatchError", "CHECKPOINT_DIR", "FORMAT_VERSION", "RUNTIME_FLAGS"]
 
 CHECKPOINT_DIR = "checkpoint"
@@ -152,7 +154,8 @@ def _siblings(run_path: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path, pathl
     return final, final.with_name(final.name + ".tmp"), final.with_name(final.name + ".old")
 
 
-def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector, reason: str) -> pathlib.Path:
+def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector, reason: str,
+                  extra: dict | None = None) -> pathlib.Path:
     """Write the run's whole training state into ``run.path / "checkpoint"`` as one unit (see the module).
 
     Args:
@@ -161,8 +164,10 @@ def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector
             Its ``agent_steps`` and ``metrics_rows`` (if present) go into the manifest too.
         loss: the loss module (online and target parameters).
         actor: the exploring actor (its schedule and generator are in its ``state_dict``).
-        optimizer, buffer, collector: as built by the recipe.
+        optimizer, buffer, collector: as built by the recipe; ``buffer`` None for an on-policy run (no replay).
         reason: why (``"periodic"``, ``"finished"``, ``"interrupted"``), stored with it.
+        extra: more state of the recipe's own (plain data and tensors, e.g. observation-normalisation
+            statistics), returned by :func:`load_training` as ``checkpoint.payload["extra"]``.
 
     Returns:
         the checkpoint folder.
@@ -170,14 +175,15 @@ def save_training(run, *, state: dict, loss, actor, optimizer, buffer, collector
     final, tmp, old = _siblings(run.path)
     shutil.rmtree(tmp, ignore_errors=True)  # a save that crashed earlier
     tmp.mkdir()
-    save_replay(buffer, tmp / "replay")
+    if buffer is not None:
+        save_replay(buffer, tmp / "replay")
     payload = {"state": state, "loss": loss.state_dict(), "actor": actor.state_dict(),
                "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
                "env_reset_states": _reset_states(collector), "random": random_states_to_tensors(global_random_states()),
-               "reason": reason}
+               "reason": reason, "extra": extra or {}}
     torch.save(payload, tmp / STATE_FILE)
     manifest = {"format": "rl-lecture-kit checkpoint", "version": FORMAT_VERSION, "reason": reason,
-                "agent_steps": state.get("agent_steps"), "transitions": len(buffer),
+                "agent_steps": state.get("agent_steps"), "transitions": len(buffer) if buffer is not None else None,
                 "metrics_rows": state.get("metrics_rows"), "files": _file_sizes(tmp)}
     for name in manifest["files"]:
         _fsync(tmp / name)
@@ -250,7 +256,10 @@ def _verify(path: pathlib.Path) -> Checkpoint:
             raise CheckpointError(f"{path / name} has {present[name]} bytes, {MANIFEST} says {files[name]} "
                                   f"(truncated or overwritten)")
     payload = _read(path / STATE_FILE, lambda file: torch.load(file, weights_only=True))
-    replay = _read(path / "replay" / "replay.json", lambda file: read_replay_meta(file.parent))
+    if manifest.get("transitions") is None:  # an on-policy run: no replay was saved
+        replay = {"stored": None}
+    else:
+        replay = _read(path / "replay" / "replay.json", lambda file: read_replay_meta(file.parent))
     if not isinstance(replay, dict):
         raise CheckpointError(f"{path / 'replay' / 'replay.json'} does not describe a replay buffer")
     for name in files:  # the replay's tensor files: readable as data (memory-mapped, so not read twice)
@@ -311,13 +320,18 @@ def open_checkpoint(folder, flag: str = "--resume") -> Checkpoint:
 
 
 def load_training(checkpoint: Checkpoint, *, loss, actor, optimizer, buffer, collector) -> dict:
-    """Load a checkpoint from :func:`open_checkpoint` into the parts (built as for a new run, the buffer empty);
-    returns the saved loop ``state``."""
+    """Load a checkpoint from :func:`open_checkpoint` into the parts (built as for a new run, the buffer empty;
+    None for an on-policy run); returns the saved loop ``state`` (the recipe's ``extra`` state is
+    ``checkpoint.payload["extra"]``)."""
     payload = checkpoint.payload
+    if (buffer is None) != (checkpoint.manifest.get("transitions") is None):
+        raise CheckpointError(f"{checkpoint.path}: the checkpoint {'has no' if buffer is not None else 'has a'} replay "
+                              f"buffer, the run to resume {'has one' if buffer is not None else 'has none'}")
     loss.load_state_dict(payload["loss"])
     actor.load_state_dict(payload["actor"])
     optimizer.load_state_dict(payload["optimizer"])
-    load_replay(buffer, checkpoint.path / "replay")
+    if buffer is not None:
+        load_replay(buffer, checkpoint.path / "replay")
     collector.load_state_dict(payload["collector"])
     if payload["env_reset_states"] is not None:  # the next episode starts as it did after the checkpoint
         _base(collector.env).set_reset_random_states([_tensors_to_numpy_state(s) for s in payload["env_reset_states"]])
@@ -325,6 +339,37 @@ def load_training(checkpoint: Checkpoint, *, loss, actor, optimizer, buffer, col
     sync_weights(collector)
     restore_global_random_states(tensors_to_random_states(payload["random"]))
     return payload["state"]
+
+
+def copy_saved_metrics(checkpoint: Checkpoint, run, rows: int) -> None:
+    """Copy the first ``rows`` rows of the checkpointed run's ``metrics.csv`` into ``run`` (a resumed run's folder
+    holds the whole run, in the order it was logged), each cell as the number it was logged as.
+
+    Raises:
+        CheckpointError: the saved run's metrics.csv cannot be read or has fewer rows than the checkpoint names.
+    """
+    try:
+        with open(checkpoint.path.parent / "metrics.csv", newline="", encoding="utf-8") as file:
+            saved = list(itertools.islice(csv.DictReader(file), rows))
+    except OSError as error:
+        raise CheckpointError(f"--resume {checkpoint.path.parent}: cannot read its metrics.csv ({error.strerror}); "
+                              f"the resumed run would lack the history") from None
+    if len(saved) < rows:
+        raise CheckpointError(f"--resume {checkpoint.path.parent}: metrics.csv has {len(saved)} rows, the checkpoint "
+                              f"was saved after {rows}; the run's history is incomplete")
+    for row in saved:
+        run.log(**{key: _number(text) for key, text in row.items() if text != ""})
+
+
+def _number(text: str):
+    """A metrics.csv cell as the number it was logged as (the csv module wrote ``str(value)``, which this
+    reads back exactly), so that a copied row is written as it was and reaches --logger as a number."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 # --- the same experiment ----------------------------------------------------------------------------
