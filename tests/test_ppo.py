@@ -54,6 +54,14 @@ def test_a_truncated_episode_bootstraps_and_a_terminated_one_does_not(lmbda):
     advantage = data.get("advantage").squeeze(-1)[0]
     torch.testing.assert_close(advantage, torch.tensor([0.5 + gamma * 10.0 - 1.0, 1.0 - 2.0]))
     torch.testing.assert_close(data.get("value_target").squeeze(-1)[0], advantage + torch.tensor([1.0, 2.0]))
+    torch.testing.assert_close(data.get("state_value").squeeze(-1)[0], torch.tensor([1.0, 2.0]))  # for value clipping
+
+
+def test_without_truncation_bootstrap_a_time_limit_is_a_termination():
+    data = rollout([0, 2], [1, 3], [0.5, 1.0], terminated=[False, True], truncated=[True, False])
+    GeneralizedAdvantages(ConstantCritic([1.0, 10.0, 2.0, 100.0]), gamma=0.9, lmbda=0.9,
+                          bootstrap_truncation=False)(data)
+    torch.testing.assert_close(data.get("advantage").squeeze(-1)[0], torch.tensor([0.5 - 1.0, 1.0 - 2.0]))
 
 
 def test_within_an_episode_the_advantage_is_the_lambda_sum_of_td_errors():

@@ -57,17 +57,20 @@ class GeneralizedAdvantages:
         gamma: discount γ in [0, 1].
         lmbda: λ in [0, 1] (0.95 in PPO's and CleanRL's defaults).
         value_key: the critic's output key.
+        bootstrap_truncation: True (the default): a step cut by a time limit bootstraps from ``v̂`` of its last
+            observation; False treats it as a termination (CleanRL's choice; for the ablation).
 
     Raises:
         ValueError: γ or λ outside [0, 1]; (when called) a rollout without a time dimension, non-finite
             rewards or values (naming the key).
     """
 
-    def __init__(self, critic, *, gamma: float, lmbda: float, value_key="state_value"):
+    def __init__(self, critic, *, gamma: float, lmbda: float, value_key="state_value", bootstrap_truncation: bool = True):
         self.critic = critic
         self.gamma = check_discount(gamma, "gamma")
         self.lmbda = check_unit_interval(lmbda, "lmbda")
         self.value_key = value_key
+        self.bootstrap_truncation = bool(bootstrap_truncation)
 
     def values(self, tensordict: TensorDictBase, shape: torch.Size) -> torch.Tensor:
         """``v̂`` of the observations in ``tensordict`` (the critic run on a copy), reshaped to ``shape``."""
@@ -82,7 +85,12 @@ class GeneralizedAdvantages:
         rewards = rollout.get(("next", "reward")).reshape(shape)
         terminated = rollout.get(("next", "terminated")).reshape(shape)
         done = rollout.get(("next", "done")).reshape(shape)
-        values = self.values(rollout, shape)
+        if not self.bootstrap_truncation:
+            terminated = done
+        with torch.no_grad():
+            stored = self.critic(rollout.copy()).get(self.value_key)  # v̂ at collection (PPO's value clipping)
+        rollout.set(self.value_key, stored)
+        values = stored.reshape(shape)
         next_values = self.values(rollout.get("next"), shape)
         advantages = generalized_advantage_estimates(rewards, values, next_values, terminated, done, self.gamma,
                                                      self.lmbda)
