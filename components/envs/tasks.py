@@ -25,6 +25,7 @@ from torchrl.envs import EnvBase
 
 from components.envs.blackjack import Blackjack
 from components.envs.dm_control import list_dm_control_tasks
+from components.envs.drift_corridor import drift_corridor_model
 from components.envs.finite_mdp import FiniteMDP
 from components.envs.grid_world import GridWorld
 from components.envs.gym_classic import GYM_CLASSIC_TASKS
@@ -175,6 +176,8 @@ _ALL_TASKS = [
              _tensors(short_corridor_model)),
     TaskInfo("double-bandit", "note 003's double bandit: blue $1 or red $2 w.p. 0.75, 100 steps, no discount",
              _tensors(double_bandit_model), max_steps=100),
+    TaskInfo("drift-corridor", "imitation learning's covariate shift: 16 steps along a road whose verge drifts out "
+             "into a ditch, +1 per step on the road", _tensors(drift_corridor_model)),
     TaskInfo("blackjack", "Sutton & Barto Example 5.1, infinite deck, exact model (player sum, dealer card, usable ace)",
              Blackjack),
 ]
