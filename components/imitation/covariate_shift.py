@@ -1,0 +1,150 @@
+"""The covariate-shift experiment: behaviour cloning's gap grows with T², DAgger's with T, at equal label budgets.
+
+Lecture note 004: behaviour cloning "usually doesn't work due to drift: small mistakes add up, and take the
+system far from trained states"; Ross & Bagnell (2010, Theorem 2.1): a learner with per-step error ε on the
+expert's state distribution can lose ``J(π*) − J(π̂) ≤ T² ε`` (and, on examples like this one, does lose
+order ``ε T²``), because after a mistake at step ``t`` it is in states it was never trained on for the
+remaining ``T − t`` steps; DAgger (Ross, Gordon & Bagnell, 2011, Theorem 3.2) trains on the learner's own
+states and loses order ``ε T``.
+
+:func:`covariate_shift_experiment` measures both on the drift corridor
+(:mod:`components.envs.drift_corridor`): for each horizon ``T``, the expert is the optimal policy (value
+iteration), the learners are softmax tables over the offset (what a driver sees) with the per-step error ε
+of :class:`~components.imitation.learners.UniformActionMixture`, one per independent run; behaviour cloning
+gets ``rounds × episodes_per_round × T`` labels from the expert's own episodes, DAgger the same number from
+``rounds`` rounds (``β = "first"``). Every value is exact (one linear solve per policy), so the only
+randomness is which states the learners visit, fixed by ``seed``; :func:`loglog_slope` fits the growth exponent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import torch
+
+from components.checks import check_count, check_seed, check_unit_interval
+from components.envs.drift_corridor import drift_corridor_model, drift_corridor_offsets
+from components.envs.finite_mdp import FiniteMDP
+from components.functional.sampling import spawn_seeds
+from components.imitation.behaviour_cloning import fit_behaviour_cloning
+from components.imitation.dagger import dagger
+from components.imitation.demonstrations import collect_demonstrations
+from components.imitation.experts import TabularExpert
+from components.imitation.learners import exact_policy_value, softmax_table_learner
+from components.planning.dp import value_iteration
+from components.planning.policy_gradient import policy_objective
+
+__all__ = ["CovariateShiftResult", "covariate_shift_experiment", "loglog_slope"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CovariateShiftResult:
+    """What :func:`covariate_shift_experiment` returns, one entry per horizon.
+
+    Attributes:
+        horizons: the horizons ``T``.
+        labels: expert labels per run, the same for both methods (``rounds × episodes_per_round × T``).
+        expert_value: ``J(π*)`` (``T``: the expert never leaves the road).
+        bc_value / dagger_value: the learners' exact ``J``, ``[n_runs]`` per horizon.
+        bc_gap / dagger_gap: ``J(π*) − J``, averaged over runs.
+        dagger_gap_by_round: DAgger's mean gap after each round, per horizon.
+    """
+
+    horizons: list[int]
+    labels: list[int]
+    expert_value: list[float]
+    bc_value: list[torch.Tensor]
+    dagger_value: list[torch.Tensor]
+    bc_gap: list[float]
+    dagger_gap: list[float]
+    dagger_gap_by_round: list[list[float]]
+
+    def table(self) -> list[dict]:
+        """One row per horizon: ``horizon``, ``labels``, ``expert``, ``bc_gap``, ``dagger_gap`` (floats)."""
+        return [dict(horizon=T, labels=n, expert=j, bc_gap=b, dagger_gap=d)
+                for T, n, j, b, d in zip(self.horizons, self.labels, self.expert_value, self.bc_gap, self.dagger_gap)]
+
+
+def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, error: float = 0.03, depth: int = 3,
+                               rounds: int = 4, episodes_per_round: int = 10, n_runs: int = 10, fit_steps: int = 300,
+                               lr: float = 0.1, seed: int = 0) -> CovariateShiftResult:
+    """Behaviour cloning and DAgger on the drift corridor at each horizon, equal label budgets, exact values.
+
+    Args:
+        horizons: the horizons ``T`` (integers >= 1).
+        error: the learners' per-step error ε in [0, 1] (a uniformly random action with probability ε).
+        depth: the corridor's ditch offset (>= 2).
+        rounds: DAgger's rounds ``N``; behaviour cloning gets the same labels in one go.
+        episodes_per_round: episodes (of ``T`` steps) per DAgger round and run.
+        n_runs: independent runs (a batch: one env copy and one table per run).
+        fit_steps, lr: each fit's Adam steps and step size.
+        seed: the env's seed and DAgger's sampling stream (a named stream per horizon).
+
+    Returns:
+        a :class:`CovariateShiftResult`.
+
+    Raises:
+        ValueError: naming the parameter, for a horizon, count, ε or seed out of range.
+    """
+    horizons = [check_count(T, "horizons") for T in horizons]
+    if not horizons:
+        raise ValueError("horizons must hold at least one horizon T >= 1")
+    error = check_unit_interval(error, "error")
+    rounds = check_count(rounds, "rounds")
+    episodes_per_round = check_count(episodes_per_round, "episodes_per_round")
+    n_runs = check_count(n_runs, "n_runs")
+    seed = check_seed(seed)
+    env_seeds = spawn_seeds(seed, len(horizons), stream="covariate_shift")
+    out = {key: [] for key in ("labels", "expert_value", "bc_value", "dagger_value", "bc_gap", "dagger_gap",
+                               "dagger_gap_by_round")}
+    for T, env_seed in zip(horizons, env_seeds):
+        model = drift_corridor_model(T, depth)
+        offsets = drift_corridor_offsets(T, depth)
+        plan = value_iteration(model)
+        expert = TabularExpert(plan.policy, model.n_actions, name="value-iteration expert")
+        expert_value = float(policy_objective(model, torch.nn.functional.one_hot(plan.policy, model.n_actions)
+                                              .to(model.P.dtype)))
+        steps = episodes_per_round * T
+        budget = rounds * steps
+
+        def learner():
+            return softmax_table_learner(depth + 1, model.n_actions, [n_runs], error=error, observation_map=offsets)
+
+        def evaluate(actor):
+            return exact_policy_value(model, actor, [n_runs])
+
+        env = FiniteMDP(model, [n_runs], seed=env_seed, name="drift-corridor")
+        bc = learner()
+        fit_behaviour_cloning(bc, collect_demonstrations(env, expert, budget), steps=fit_steps, lr=lr)
+        bc_value = evaluate(bc)
+
+        env = FiniteMDP(model, [n_runs], seed=env_seed, name="drift-corridor")
+        records, _ = dagger(env, expert, learner(), rounds=rounds, steps_per_round=steps, beta="first",
+                               fit_steps=fit_steps, lr=lr, seed=env_seed, evaluate=evaluate)
+        dagger_value = records[-1].value
+        out["labels"].append(budget)
+        out["expert_value"].append(expert_value)
+        out["bc_value"].append(bc_value)
+        out["dagger_value"].append(dagger_value)
+        out["bc_gap"].append(float((expert_value - bc_value).mean()))
+        out["dagger_gap"].append(float((expert_value - dagger_value).mean()))
+        out["dagger_gap_by_round"].append([float((expert_value - r.value).mean()) for r in records])
+    return CovariateShiftResult(horizons=horizons, **out)
+
+
+def loglog_slope(horizons: Sequence[float], gaps: Sequence[float]) -> float:
+    """The least-squares slope of ``log gap`` against ``log T``: the exponent ``k`` of ``gap ∝ T^k`` (2: quadratic).
+
+    Raises:
+        ValueError: fewer than two horizons, lengths that differ, or a horizon or gap that is not > 0.
+    """
+    if len(horizons) != len(gaps) or len(horizons) < 2:
+        raise ValueError(f"horizons and gaps must have the same length >= 2, got {len(horizons)} and {len(gaps)}")
+    if not all(h > 0 for h in horizons) or not all(g > 0 for g in gaps):
+        raise ValueError("horizons and gaps must be > 0 to take their logarithms")
+    x = [math.log(h) for h in horizons]
+    y = [math.log(g) for g in gaps]
+    mx, my = sum(x) / len(x), sum(y) / len(y)
+    return sum((a - mx) * (b - my) for a, b in zip(x, y)) / sum((a - mx) ** 2 for a in x)
