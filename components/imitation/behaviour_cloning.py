@@ -82,7 +82,7 @@ class BehaviourCloningLoss(LossModule):
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.numel() == 0:
+        if tensordict.batch_size.numel() == 0:
             raise ValueError("BehaviourCloningLoss: the batch is empty; there is no expert label to learn from")
         labels = tensordict.get(self.tensor_keys.action)
         log_prob = self.actor_network.get_dist(tensordict.copy()).log_prob(labels)
@@ -140,7 +140,10 @@ def fit_behaviour_cloning(learner, demonstrations: Demonstrations | TensorDictBa
         demonstrations.require_labels("demonstrations")
         data = demonstrations.data
     elif isinstance(demonstrations, TensorDictBase):
-        if demonstrations.numel() == 0:
+        if demonstrations.batch_dims == 0:
+            raise ValueError("demonstrations as a TensorDict must have batch shape [*runs, N], samples last; got a "
+                             "TensorDict without batch dimensions")
+        if demonstrations.batch_size.numel() == 0:
             raise ValueError("demonstrations is empty: there is no expert label to learn from; collect "
                              "demonstrations first (collect_demonstrations, or a DAgger round)")
         data = demonstrations
