@@ -13,7 +13,7 @@ from components.imitation import (BehaviourCloningLoss, CallableExpert, Demonstr
                                   collect_demonstrations, covariate_shift_experiment, dagger, exact_policy_value,
                                   fit_behaviour_cloning, learner_table, loglog_slope, softmax_table_learner,
                                   state_probabilities)
-from components.modules import policy_head, softmax_table_policy
+from components.modules import mlp_categorical_policy, policy_head, policy_probabilities, softmax_table_policy
 from components.planning import value_iteration
 
 
@@ -141,6 +141,17 @@ def test_a_batched_learners_runs_are_independent():
         assert torch.allclose(policy_head(alone).table[0], policy_head(batch).table[run], atol=1e-6)
 
 
+def test_behaviour_cloning_fits_an_mlp_categorical_policy():
+    torch.manual_seed(0)
+    observation = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]]).repeat(4, 1)
+    action = (observation[:, 0] != observation[:, 1]).long() + observation[:, 0].long()  # 0, 1, 2, 1: not linear
+    learner = mlp_categorical_policy(2, 3, hidden=(32,))
+    fit = fit_behaviour_cloning(learner, TensorDict(observation=observation, action=action, batch_size=[16]),
+                                steps=400, lr=0.02)
+    assert fit.loss < 0.05
+    assert torch.equal(policy_probabilities(learner, observation).argmax(-1), action)
+
+
 # --------------------------------------------------------------------------- DAgger
 def test_beta_schedules():
     assert beta_schedule("first", 4) == [1.0, 0.0, 0.0, 0.0]
@@ -172,6 +183,17 @@ def test_daggers_dataset_holds_the_states_each_round_visited_labelled_by_the_exp
     assert (x[:, :steps] == 0).all()  # round 1: the expert drove and never left the road
     assert (x[:, steps:] > 0).any()  # later rounds: the learner left it, and the expert said how to come back
     assert (d["action"][x == 0] == STRAIGHT).all() and (d["action"][(x > 0) & (x < depth)] == STEER_BACK).all()
+
+
+def test_daggers_records_follow_the_geometric_schedule_and_keep_each_rounds_learner():
+    env = make_env("drift-corridor", [2], seed=1)
+    learner = softmax_table_policy(env.n_states, env.n_actions, [2])
+    records, _ = dagger(env, optimal_expert(env.model), learner, rounds=3, steps_per_round=8, beta="geometric",
+                        decay=0.5, fit_steps=20)
+    assert [r.beta for r in records] == [1.0, 0.5, 0.25]
+    assert torch.equal(records[-1].learner_state["module.0.table"], policy_head(learner).table.detach())
+    assert not torch.equal(records[0].learner_state["module.0.table"],
+                           records[-1].learner_state["module.0.table"])
 
 
 def test_dagger_with_beta_one_in_every_round_collects_behaviour_clonings_data():
@@ -221,6 +243,13 @@ def test_daggers_value_beats_behaviour_clonings_and_its_gap_grows_slower_with_th
     assert bc_growth > 2 * dagger_growth
     assert loglog_slope(result.horizons, result.bc_gap) > 1.5
     assert loglog_slope(result.horizons, result.dagger_gap) < 1.2
+
+
+@pytest.mark.slow
+def test_the_full_covariate_shift_experiment_shows_quadratic_against_linear_growth():
+    result = covariate_shift_experiment()  # horizons 5, 10, 20, 40; ε = 0.03; 10 runs; 4 rounds of 10 episodes
+    assert loglog_slope(result.horizons, result.bc_gap) > 1.6
+    assert 0.8 < loglog_slope(result.horizons, result.dagger_gap) < 1.1
 
 
 def test_the_covariate_shift_experiment_is_deterministic_given_its_seed():

@@ -30,6 +30,10 @@ FORBIDDEN = [
     ("modules", "envs", "a module works on tensors, whatever env made them"),
     ("functional", "envs", "the functional layer is pure tensor math"),
     *((shared, room, "the shared modules serve every room") for shared in SHARED for room in MAIN_LINE + BESIDE),
+    # imitation (experts, demonstrations, BC, DAgger) assembles envs, planning, modules and data, and writes no run folder
+    *((room, "imitation", "imitation learning is built from the rooms below it, none of which needs it")
+      for room in ("functional", "modules", "objectives", "envs", "planning", "data", *SHARED)),
+    ("imitation", "io", "imitation learning returns its records; io saves them"),
 ]
 
 
@@ -123,6 +127,8 @@ def test_the_recipe_check_sees_every_import_form(tmp_path, source, found):
     ("envs", "from components.loops import seed_everything\n", True),
     ("io", "from components.loops import seed_everything\n", False),
     ("objectives", "from components.functional import td_errors\n", False),
+    ("planning", "from components.imitation import dagger\n", True),
+    ("imitation", "from components.planning import value_iteration\n", False),
 ])
 def test_the_room_check_sees_a_wrong_import(tmp_path, room, source, found):
     (tmp_path / "components" / room).mkdir(parents=True)
