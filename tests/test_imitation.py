@@ -10,9 +10,9 @@ from tensordict.nn import TensorDictModule
 from components.envs import FiniteMDP, make_env
 from components.envs.drift_corridor import (STEER_BACK, STRAIGHT, drift_corridor_model, drift_corridor_offsets)
 from components.imitation import (BehaviourCloningLoss, CallableExpert, Demonstrations, TabularExpert, beta_schedule,
-                                  collect_demonstrations, covariate_shift_experiment, dagger, exact_policy_value,
+                                  collect_demonstrations, covariate_shift_experiment, exact_policy_value,
                                   fit_behaviour_cloning, learner_table, loglog_slope, softmax_table_learner,
-                                  state_probabilities)
+                                  run_dagger, state_probabilities)
 from components.modules import mlp_categorical_policy, policy_head, policy_probabilities, softmax_table_policy
 from components.planning import value_iteration
 
@@ -167,7 +167,7 @@ def test_daggers_dataset_holds_the_states_each_round_visited_labelled_by_the_exp
     env = FiniteMDP(model, [4], seed=2)
     expert = optimal_expert(model)
     learner = softmax_table_learner(depth + 1, 3, [4], error=0.3, observation_map=offsets)
-    records, data = dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta="first", seed=3)
+    records, data = run_dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta="first", seed=3)
     assert [r.labels for r in records] == [steps, 2 * steps, 3 * steps] == [r.dataset_size for r in records]
     assert [r.new_labels for r in records] == [steps] * rounds and data.labels == rounds * steps
     d = data.data
@@ -188,7 +188,7 @@ def test_daggers_dataset_holds_the_states_each_round_visited_labelled_by_the_exp
 def test_daggers_records_follow_the_geometric_schedule_and_keep_each_rounds_learner():
     env = make_env("drift-corridor", [2], seed=1)
     learner = softmax_table_policy(env.n_states, env.n_actions, [2])
-    records, _ = dagger(env, optimal_expert(env.model), learner, rounds=3, steps_per_round=8, beta="geometric",
+    records, _ = run_dagger(env, optimal_expert(env.model), learner, rounds=3, steps_per_round=8, beta="geometric",
                         decay=0.5, fit_steps=20)
     assert [r.beta for r in records] == [1.0, 0.5, 0.25]
     assert torch.equal(records[-1].learner_state["module.0.table"], policy_head(learner).table.detach())
@@ -201,7 +201,7 @@ def test_dagger_with_beta_one_in_every_round_collects_behaviour_clonings_data():
     env = make_env("gridworld-4x3", [2], seed=11)  # stochastic: the same seed must give the same episodes
     expert = optimal_expert(env.model)
     learner = softmax_table_policy(env.n_states, env.n_actions, [2])
-    _, aggregated = dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta=1.0, fit_steps=5)
+    _, aggregated = run_dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta=1.0, fit_steps=5)
     env = make_env("gridworld-4x3", [2], seed=11)
     cloned = Demonstrations(rounds * steps, [2])
     for _ in range(rounds):
@@ -296,7 +296,7 @@ def test_dagger_refuses_bad_parameters_before_it_runs(kwargs, match):
     env = make_env("drift-corridor", [2])
     learner = softmax_table_policy(env.n_states, env.n_actions, [2])
     with pytest.raises(ValueError, match=match):
-        dagger(env, optimal_expert(env.model), learner, **kwargs)
+        run_dagger(env, optimal_expert(env.model), learner, **kwargs)
 
 
 def test_dagger_stops_at_an_expert_that_labels_outside_the_action_space():
@@ -304,4 +304,4 @@ def test_dagger_stops_at_an_expert_that_labels_outside_the_action_space():
     learner = softmax_table_policy(env.n_states, env.n_actions, [2])
     wrong = CallableExpert(lambda obs: torch.full_like(obs, 3), 3, name="four-armed")
     with pytest.raises(ValueError, match=r"expert 'four-armed' returned actions outside .* \[0, 2\]"):
-        dagger(env, wrong, learner, rounds=2, steps_per_round=4)
+        run_dagger(env, wrong, learner, rounds=2, steps_per_round=4)

@@ -21,7 +21,7 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
   buffer with their count (``labels``), saved and loaded as plain tensors; :func:`collect_demonstrations`.
 * :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``) and
   :func:`fit_behaviour_cloning` (full-batch Adam or SGD).
-* :mod:`~components.imitation.dagger` -- :func:`dagger`, :class:`MixturePolicy`, :func:`beta_schedule`.
+* :mod:`~components.imitation.dagger` -- :func:`run_dagger`, :class:`MixturePolicy`, :func:`beta_schedule`.
 * :mod:`~components.imitation.learners` -- :func:`softmax_table_learner` (a softmax table over what the learner
   sees, with an explicit per-step error ε), :func:`exact_policy_value` (exact ``J`` on a finite model).
 * :mod:`~components.imitation.covariate_shift` -- :func:`covariate_shift_experiment` on the drift corridor
@@ -30,7 +30,7 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
-from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, dagger
+from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
 from components.imitation.experts import CallableExpert, Expert, TabularExpert
 from components.imitation.learners import (UniformActionMixture, exact_policy_value, learner_table,
@@ -47,7 +47,7 @@ __all__ = [
     "fit_behaviour_cloning",
     "BCFit",
     "OPTIMIZERS",
-    "dagger",
+    "run_dagger",
     "DaggerRound",
     "MixturePolicy",
     "beta_schedule",

@@ -14,8 +14,8 @@ Online Learning", Algorithm 3.1 (lecture note 004, "Dataset Aggregation (DAgger)
 Behaviour cloning learns only on the expert's own states; when the learner makes a mistake it reaches
 states the expert never showed, where its errors compound -- a gap ``J(π*) − J(π̂)`` that can grow with
 ``ε T²`` over a horizon ``T`` at a per-step error ε (Ross & Bagnell, 2010, Theorem 2.1). DAgger's data come
-from the learner's own state distribution, and its gap grows with ``ε T`` (Ross, Gordon & Bagnell, 2011,
-Theorem 3.2 with the cost-to-go bound ``u``). The label budget is counted as for behaviour cloning: one
+from the learner's own state distribution, and its gap grows with ``u ε T``, ``u`` the most one mistake
+costs in the remaining return (Ross, Gordon & Bagnell, 2011, §3). The label budget is counted as for behaviour cloning: one
 expert label per visited state, ``rounds × steps_per_round`` per run.
 
 β schedules (:func:`beta_schedule`): ``"first"`` (``β_1 = 1``, then 0: the first round is behaviour
@@ -40,7 +40,7 @@ from components.functional.sampling import spawn_seeds
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, fit_behaviour_cloning
 from components.imitation.demonstrations import Demonstrations, collect_demonstrations
 
-__all__ = ["BETA_SCHEDULES", "beta_schedule", "MixturePolicy", "DaggerRound", "dagger"]
+__all__ = ["BETA_SCHEDULES", "beta_schedule", "MixturePolicy", "DaggerRound", "run_dagger"]
 
 BETA_SCHEDULES = ("first", "geometric")
 """The named β schedules of :func:`beta_schedule`."""
@@ -147,7 +147,7 @@ class DaggerRound:
     value: torch.Tensor | None = None
 
 
-def dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps_per_round: int, beta="first",
+def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps_per_round: int, beta="first",
            decay: float = 0.5, fit_steps: int = 300, optimizer: str = "adam", lr: float = 0.1, seed: int = 0,
            evaluate: Callable | None = None, demonstrations: Demonstrations | None = None,
            ) -> tuple[list[DaggerRound], Demonstrations]:
