@@ -201,12 +201,16 @@ def test_dagger_with_beta_one_in_every_round_collects_behaviour_clonings_data():
     env = make_env("gridworld-4x3", [2], seed=11)  # stochastic: the same seed must give the same episodes
     expert = optimal_expert(env.model)
     learner = softmax_table_policy(env.n_states, env.n_actions, [2])
-    _, aggregated = run_dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta=1.0, fit_steps=5)
+    _, aggregated = run_dagger(env, expert, learner, rounds=rounds, steps_per_round=steps, beta=1.0, fit_steps=30,
+                               from_scratch=True)
     env = make_env("gridworld-4x3", [2], seed=11)
     cloned = Demonstrations(rounds * steps, [2])
     for _ in range(rounds):
         collect_demonstrations(env, expert, steps, into=cloned)
     assert (aggregated.data == cloned.data).all()
+    bc = softmax_table_policy(env.n_states, env.n_actions, [2])
+    fit_behaviour_cloning(bc, cloned, steps=30)
+    assert torch.equal(policy_head(bc).table, policy_head(learner).table)  # and the same learner
 
 
 def test_exact_value_is_the_finite_horizon_return_of_the_learner():

@@ -150,6 +150,7 @@ class DaggerRound:
 def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps_per_round: int, beta="first",
            decay: float = 0.5, fit_steps: int = 300, optimizer: str = "adam", lr: float = 0.1, seed: int = 0,
            evaluate: Callable | None = None, demonstrations: Demonstrations | None = None,
+           from_scratch: bool = False,
            ) -> tuple[list[DaggerRound], Demonstrations]:
     """Run DAgger (Ross, Gordon & Bagnell, 2011, Algorithm 3.1) for ``rounds`` rounds; returns the records and the dataset.
 
@@ -157,7 +158,8 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
     per copy (:func:`~components.imitation.demonstrations.collect_demonstrations`, episodes restarting as they
     end), labels every visited state with ``expert``, adds them to the dataset and refits ``learner`` on all of
     it (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`, continuing from its current
-    parameters).
+    parameters, or with ``from_scratch`` from the parameters it started with, as the paper's "train π̂_{i+1}
+    on D").
 
     Args:
         env: the env, batch ``[n_runs]`` for independent runs (the learner batched the same way).
@@ -170,6 +172,8 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
         seed: seeds the learner's action sampling and the mixture's choices (a named stream of it, inside a
             forked torch RNG: the global generator is left as it was); the env draws from its own generator.
         evaluate: optional ``learner -> value`` called after every round (e.g. ``lambda a: exact_policy_value(model, a, [n_runs])``).
+        from_scratch: refit every round from the learner's initial parameters (then, with β = 1 in every round,
+            the last learner is behaviour cloning's on the same data).
         demonstrations: an initial dataset to aggregate into (default: an empty one of capacity
             ``rounds × steps_per_round``).
 
@@ -187,6 +191,7 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
     check_count(fit_steps, "fit_steps")
     check_choice(optimizer, "optimizer", OPTIMIZERS)
     check_positive(lr, "lr")
+    initial_state = copy.deepcopy(learner.state_dict()) if from_scratch else None
     if demonstrations is None:
         demonstrations = Demonstrations(rounds * steps_per_round, env.batch_size)
     records = []
@@ -196,6 +201,8 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
             before = demonstrations.labels
             policy = MixturePolicy(expert, learner, beta_i)
             collect_demonstrations(env, expert, steps_per_round, policy=policy, into=demonstrations)
+            if initial_state is not None:
+                learner.load_state_dict(initial_state)
             fit = fit_behaviour_cloning(learner, demonstrations, steps=fit_steps, optimizer=optimizer, lr=lr)
             value = None
             if evaluate is not None:
