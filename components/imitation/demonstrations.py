@@ -142,7 +142,7 @@ def collect_demonstrations(env, expert: TensorDictModuleBase, steps: int, *, pol
     rollout = env.rollout(steps, policy if policy is not None else expert, break_when_any_done=False)
     visited = TensorDict({"observation": rollout.get("observation"),
                           "behaviour_action": rollout.get("action")}, batch_size=rollout.batch_size)
-    labelled = expert(visited.select("observation").clone())
+    labelled = expert(rollout.select(*getattr(expert, "in_keys", ["observation"])).clone())
     visited.set("action", labelled.get("action"))
     if "action_probabilities" in labelled.keys():
         visited.set("action_probabilities", labelled.get("action_probabilities"))
