@@ -295,6 +295,8 @@ def test_bad_parameters_are_refused_naming_them(call, match):
     (dict(rounds=2, steps_per_round=5, beta=-0.5), r"beta must lie in \[0, 1\]"),
     (dict(rounds=2, steps_per_round=5, lr=-1.0), r"lr must be > 0"),
     (dict(rounds=2, steps_per_round=5, seed=-1), r"seed must be an integer in \[0, 2\*\*63 - 1\]"),
+    (dict(rounds=2, steps_per_round=5, fit_steps=0), r"fit_steps must be an integer >= 1"),
+    (dict(rounds=2, steps_per_round=5, demonstrations=Demonstrations(8, [2])), r"capacity of at least 10"),
 ])
 def test_dagger_refuses_bad_parameters_before_it_runs(kwargs, match):
     env = make_env("drift-corridor", [2])

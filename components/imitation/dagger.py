@@ -148,10 +148,9 @@ class DaggerRound:
 
 
 def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps_per_round: int, beta="first",
-           decay: float = 0.5, fit_steps: int = 300, optimizer: str = "adam", lr: float = 0.1, seed: int = 0,
-           evaluate: Callable | None = None, demonstrations: Demonstrations | None = None,
-           from_scratch: bool = False,
-           ) -> tuple[list[DaggerRound], Demonstrations]:
+               decay: float = 0.5, fit_steps: int = 300, optimizer: str = "adam", lr: float = 0.1, seed: int = 0,
+               evaluate: Callable | None = None, demonstrations: Demonstrations | None = None,
+               from_scratch: bool = False) -> tuple[list[DaggerRound], Demonstrations]:
     """Run DAgger (Ross, Gordon & Bagnell, 2011, Algorithm 3.1) for ``rounds`` rounds; returns the records and the dataset.
 
     Each round runs :class:`MixturePolicy` ``β_i π* + (1 − β_i) π̂_i`` in ``env`` for ``steps_per_round`` steps
@@ -181,8 +180,9 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
         ``(records, demonstrations)``: one :class:`DaggerRound` per round, and the aggregated dataset.
 
     Raises:
-        ValueError: bad ``rounds``, ``steps_per_round``, ``beta``, ``decay``, ``seed`` (naming the parameter), and what
-            the fitting refuses.
+        ValueError: bad ``rounds``, ``steps_per_round``, ``beta``, ``decay``, ``seed``, ``fit_steps``, ``optimizer``,
+            ``lr`` (naming the parameter), ``demonstrations`` without room for the rounds' labels, and an expert
+            that labels outside the action space.
     """
     rounds = check_count(rounds, "rounds")
     steps_per_round = check_count(steps_per_round, "steps_per_round")
@@ -194,6 +194,10 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
     initial_state = copy.deepcopy(learner.state_dict()) if from_scratch else None
     if demonstrations is None:
         demonstrations = Demonstrations(rounds * steps_per_round, env.batch_size)
+    elif demonstrations.capacity < len(demonstrations) + rounds * steps_per_round:
+        raise ValueError(f"demonstrations has room for {demonstrations.capacity - len(demonstrations)} more labelled "
+                         f"states, but {rounds} rounds of {steps_per_round} steps add {rounds * steps_per_round}: "
+                         f"give it a capacity of at least {len(demonstrations) + rounds * steps_per_round}")
     records = []
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spawn_seeds(seed, 1, stream="dagger")[0])
