@@ -179,6 +179,7 @@ def test_daggers_dataset_holds_the_states_each_round_visited_labelled_by_the_exp
         within = (torch.arange(steps - 1) + 1) % T != 0
         followed = model.P[obs[:, :-1], acted[:, :-1], obs[:, 1:]]
         assert (followed[:, within] == 1).all() and (obs[:, ~torch.cat([torch.tensor([False]), within])] == 0).all()
+    assert d["expert_acted"][:, :steps].all() and not d["expert_acted"][:, steps:].any()  # β = 1, 0, 0
     x = offsets[d["observation"]]
     assert (x[:, :steps] == 0).all()  # round 1: the expert drove and never left the road
     assert (x[:, steps:] > 0).any()  # later rounds: the learner left it, and the expert said how to come back
@@ -207,7 +208,8 @@ def test_dagger_with_beta_one_in_every_round_collects_behaviour_clonings_data():
     cloned = Demonstrations(rounds * steps, [2])
     for _ in range(rounds):
         collect_demonstrations(env, expert, steps, into=cloned)
-    assert (aggregated.data == cloned.data).all()
+    assert aggregated.data["expert_acted"].all()
+    assert (aggregated.data.exclude("expert_acted") == cloned.data).all()
     bc = softmax_table_policy(env.n_states, env.n_actions, [2])
     fit_behaviour_cloning(bc, cloned, steps=30)
     assert torch.equal(policy_head(bc).table, policy_head(learner).table)  # and the same learner

@@ -13,7 +13,8 @@ reads them back as one TensorDict ``[*run_shape, N]``, samples last (the kit's l
 the last batch dimension); :attr:`Demonstrations.labels` is ``N``, the expert labels of each run.
 
 Keys: ``observation`` (the state), ``action`` (the expert's label), ``behaviour_action`` (the action actually
-taken there; the expert's own when it drove), and ``action_probabilities`` where the expert has them.
+taken there; the expert's own when it drove), ``action_probabilities`` where the expert has them, and
+``expert_acted`` where the acting policy says who drove (DAgger's :class:`~components.imitation.dagger.MixturePolicy`).
 
 :func:`collect_demonstrations` runs a policy in an environment for a number of steps (one TorchRL rollout,
 episodes restarting as they end) and labels every visited state with the expert.
@@ -142,6 +143,8 @@ def collect_demonstrations(env, expert: TensorDictModuleBase, steps: int, *, pol
     rollout = env.rollout(steps, policy if policy is not None else expert, break_when_any_done=False)
     visited = TensorDict({"observation": rollout.get("observation"),
                           "behaviour_action": rollout.get("action")}, batch_size=rollout.batch_size)
+    if "expert_acted" in rollout.keys():  # written by DAgger's MixturePolicy: who drove at each step
+        visited.set("expert_acted", rollout.get("expert_acted"))
     labelled = expert(rollout.select(*getattr(expert, "in_keys", ["observation"])).clone())
     visited.set("action", labelled.get("action"))
     if "action_probabilities" in labelled.keys():
