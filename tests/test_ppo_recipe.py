@@ -11,7 +11,9 @@ import torch
 
 pytest.importorskip("dm_control")
 
+from components.io import on_policy  # noqa: E402
 from components.io.checkpoint import ExperimentMismatchError  # noqa: E402
+from components.objectives.ppo import GeneralizedAdvantages  # noqa: E402
 from recipes import ppo  # noqa: E402
 
 #: Episodes of 50 agent steps (--max-steps), 4 envs x 25 steps per batch: every second batch ends at episode ends.
@@ -65,7 +67,7 @@ def test_the_normaliser_is_saved_and_frozen_at_evaluation(tmp_path, monkeypatch)
     """The checkpoint holds the training env's statistics (counted over every env step and reset); the evaluation
     env plays with a frozen copy of them, so its episodes do not move the statistics."""
     seen = []
-    real = ppo.evaluate_policy
+    real = on_policy.evaluate_policy
 
     def recording(env, policy, **kwargs):
         norm = env.transform
@@ -75,7 +77,7 @@ def test_the_normaliser_is_saved_and_frozen_at_evaluation(tmp_path, monkeypatch)
         seen.append((norm.frozen, all(torch.equal(before[k], after[k]) for k in before), before))
         return out
 
-    monkeypatch.setattr(ppo, "evaluate_policy", recording)
+    monkeypatch.setattr(on_policy, "evaluate_policy", recording)
     _run(tmp_path, "run", "--frames", "200")
     assert [frozen and unchanged for frozen, unchanged, _ in seen] == [True, True]
     saved = _state(tmp_path / "run")["extra"]["obs_norm"]["_extra_state"]
@@ -117,14 +119,14 @@ def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path, monkeypatch):
 
 
 def test_a_nan_in_the_loss_stops_the_run_naming_it(tmp_path, monkeypatch):
-    real = ppo.GeneralizedAdvantages.__call__
+    real = GeneralizedAdvantages.__call__
 
     def poisoned(self, rollout):
         out = real(self, rollout)
         rollout.set("advantage", torch.full_like(rollout.get("advantage"), float("nan")))
         return out
 
-    monkeypatch.setattr(ppo.GeneralizedAdvantages, "__call__", poisoned)
+    monkeypatch.setattr(GeneralizedAdvantages, "__call__", poisoned)
     with pytest.raises(ValueError, match="non-finite loss_objective at gradient step 0"):
         _run(tmp_path, "run", "--frames", "100")
 

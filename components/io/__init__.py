@@ -35,6 +35,8 @@ Modules:
 * :mod:`.td_control` -- the steps (build -> train -> report) of the sarsa, expected_sarsa, nstep_sarsa and
   q_learning recipes, written once: :func:`~.td_control.run_td_control`.
 * :mod:`.checkpoint` -- :func:`save_training` / :func:`load_training` (``--resume``).
+* :mod:`.on_policy` -- the steps of the ppo, a2c and trpo recipes, written once: their flags
+  (:class:`~.on_policy.OnPolicyConfig`), parts, loop, checkpoints and report (:func:`~.on_policy.run_on_policy`).
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
