@@ -41,6 +41,7 @@ import dataclasses
 import functools
 import math
 import pathlib
+import time
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -256,7 +257,7 @@ def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> O
 def new_state() -> dict:
     """The training loop's state at the start of a run (what a checkpoint saves)."""
     return dict(agent_steps=0, iterations=0, updates=0, episodes=0, next_eval=0, next_checkpoint=None,
-                history=[], evals=[], wall_s_before=0.0, metrics_rows=0)
+                history=[], evals=[], wall_s_before=0.0, metrics_rows=0, collect_s=0.0, update_s=0.0)
 
 
 def resume(checkpoint, parts: OnPolicyParts, run: RunDir) -> dict:
@@ -320,7 +321,10 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
     try:
         if not state["evals"]:
             evaluate()
+        started = time.perf_counter()
         for batch in parts.collector:  # [num_envs, steps_per_env]
+            collected = time.perf_counter()
+            state["collect_s"] += collected - started
             state["agent_steps"] += batch.numel()
             env_steps = state["agent_steps"] * config.action_repeat
             done = batch["next", "done"].squeeze(-1)
@@ -335,6 +339,7 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
             parts.advantages(batch)
             stats, steps = update(batch)
             sync_weights(parts.collector)
+            state["update_s"] += time.perf_counter() - collected
             state["iterations"] += 1
             state["updates"] += steps
             log(env_steps=env_steps, iteration=state["iterations"],
@@ -351,6 +356,7 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
             if env_steps >= state["next_checkpoint"] and bool(done[:, -1].all()):
                 save("periodic")
                 state["next_checkpoint"] += config.checkpoint_every
+            started = time.perf_counter()
         save("finished")
     except KeyboardInterrupt as stop:
         save("interrupted")
@@ -362,9 +368,11 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
 
 
 def progress(config: OnPolicyConfig, state: dict) -> dict:
-    """The counts of the training ``state`` that go into the summary."""
+    """The counts of the training ``state`` that go into the summary, and where the time went: ``collect_s``
+    (stepping the envs with the policy) and ``update_s`` (advantages and the update), whole run."""
     return dict(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
-                iterations=state["iterations"], updates=state["updates"], episodes=state["episodes"])
+                iterations=state["iterations"], updates=state["updates"], episodes=state["episodes"],
+                collect_s=round(state.get("collect_s", 0.0), 2), update_s=round(state.get("update_s", 0.0), 2))
 
 
 def report(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, state: dict) -> dict:
