@@ -63,13 +63,8 @@ from components.envs.wrappers import n_actions_of, with_discrete_actions
 from components.loops.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import ProgressSignal
-from components.io.checkpoint import (
-    check_same_experiment,
-    copy_saved_metrics,
-    load_training,
-    open_checkpoint,
-    save_training,
-)
+from components.loops.threads import torch_threads
+from components.io.checkpoint import check_resume, copy_saved_metrics, load_training, save_training
 from components.io.video import record_episode
 
 
@@ -510,18 +505,11 @@ def main(argv: list[str] | None = None) -> dict:
     :func:`report` draws the curves and returns the summary numbers."""
     config = parse_config(Config, argv)
     seed_everything(config.seed)
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        checkpoint = None
-        if config.resume is not None:  # checked before a new run folder is made
-            checkpoint = open_checkpoint(config.resume)
-            check_same_experiment(config.resume, config, may_differ=BUDGET_FLAGS)
-            done = checkpoint.manifest["agent_steps"] * config.action_repeat
-            if done >= config.frames:
-                print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to "
-                      f"do (give a larger --frames to continue)")
-                return {"recipe": "dqn", "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
+    checkpoint, reached = check_resume(config, "dqn", may_differ=BUDGET_FLAGS,
+                                       env_steps_per_agent_step=config.action_repeat)
+    if reached is not None:
+        return reached
+    with torch_threads(config.threads):
         with RunDir.create("dqn", config) as run:
             parts = build(config, run)
             try:
@@ -530,8 +518,6 @@ def main(argv: list[str] | None = None) -> dict:
             finally:
                 parts.collector.shutdown()
             return run.write_summary(**progress(config, state), **report(config, run, parts, state))
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 if __name__ == "__main__":

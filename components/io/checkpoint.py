@@ -62,7 +62,7 @@ from components.io.rundir import json_text, to_jsonable
 from components.loops.seeding import global_random_states, restore_global_random_states
 
 __all__ = ["save_training", "open_checkpoint", "Checkpoint", "load_training", "check_same_experiment", "experiment_differences",
-           "saved_config", "copy_saved_metrics", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
+           "saved_config", "check_resume", "copy_saved_metrics", "random_states_to_tensors", "tensors_to_random_states", "CheckpointError",
            "ExperimentMismatchError", "CHECKPOINT_DIR", "FORMAT_VERSION", "RUNTIME_FLAGS"]
 
 CHECKPOINT_DIR = "checkpoint"
@@ -339,6 +339,27 @@ def load_training(checkpoint: Checkpoint, *, loss, actor, optimizer, buffer, col
     sync_weights(collector)
     restore_global_random_states(tensors_to_random_states(payload["random"]))
     return payload["state"]
+
+
+def check_resume(config, recipe: str, *, may_differ: Iterable[str], env_steps_per_agent_step: int = 1):
+    """``--resume``, checked before a new run folder is made: ``(checkpoint, None)`` to continue from, or
+    ``(None, summary)`` when the run already holds ``--frames`` env steps (it says so; nothing to train), or
+    ``(None, None)`` without ``--resume``.
+
+    Raises:
+        FileNotFoundError, CheckpointError: those of :func:`open_checkpoint`.
+        ExperimentMismatchError: flags other than ``may_differ`` (and the runtime flags) differ.
+    """
+    if config.resume is None:
+        return None, None
+    checkpoint = open_checkpoint(config.resume)
+    check_same_experiment(config.resume, config, may_differ=may_differ)
+    done = checkpoint.manifest["agent_steps"] * env_steps_per_agent_step
+    if done >= config.frames:
+        print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to "
+              f"do (give a larger --frames to continue)")
+        return None, {"recipe": recipe, "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
+    return checkpoint, None
 
 
 def copy_saved_metrics(checkpoint: Checkpoint, run, rows: int) -> None:

@@ -52,13 +52,7 @@ from torchrl.envs.transforms import VecNormV2
 from components.checks import check_discount, check_non_negative, check_positive, check_unit_interval
 from components.envs import make_env, task_kind
 from components.functional import spawn_seeds
-from components.io.checkpoint import (
-    check_same_experiment,
-    copy_saved_metrics,
-    load_training,
-    open_checkpoint,
-    save_training,
-)
+from components.io.checkpoint import check_resume, copy_saved_metrics, load_training, save_training
 from components.io.config import BaseConfig, check_counts, parse_config
 from components.io.plots import plot_curves
 from components.io.rundir import RunDir, RunTerminated
@@ -67,6 +61,7 @@ from components.loops.collection import make_collector, sync_weights
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import ProgressSignal
 from components.loops.seeding import seed_everything
+from components.loops.threads import torch_threads
 from components.modules import MLPQ
 from components.modules.policies import gaussian_policy
 from components.objectives.ppo import GeneralizedAdvantages
@@ -409,18 +404,11 @@ def run_on_policy(recipe: str, config_class: type[OnPolicyConfig], argv: list[st
     """
     config = parse_config(config_class, argv)
     seed_everything(config.seed)
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        checkpoint = None
-        if config.resume is not None:  # checked before a new run folder is made
-            checkpoint = open_checkpoint(config.resume)
-            check_same_experiment(config.resume, config, may_differ=BUDGET_FLAGS)
-            done = checkpoint.manifest["agent_steps"] * config.action_repeat
-            if done >= config.frames:
-                print(f"--frames {config.frames}: already reached, {config.resume} holds {done} env steps; nothing to "
-                      f"do (give a larger --frames to continue)")
-                return {"recipe": recipe, "status": "budget_reached", "env_steps": done, "resume": str(config.resume)}
+    checkpoint, reached = check_resume(config, recipe, may_differ=BUDGET_FLAGS,
+                                       env_steps_per_agent_step=config.action_repeat)
+    if reached is not None:
+        return reached
+    with torch_threads(config.threads):
         with RunDir.create(recipe, config) as run:
             parts = build_on_policy(config, optimize_actor=optimize_actor)
             try:
@@ -429,5 +417,3 @@ def run_on_policy(recipe: str, config_class: type[OnPolicyConfig], argv: list[st
             finally:
                 parts.collector.shutdown()
             return run.write_summary(**progress(config, state), **report(config, run, parts, state))
-    finally:
-        torch.set_num_threads(previous_threads)

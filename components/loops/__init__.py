@@ -20,7 +20,7 @@ measured; none writes files: progress and metrics go to the objects the caller p
   policy-gradient agent for a task (the short corridor's book features, softmax tables, MLPs, tile coding),
   and :func:`~.policy_agents.per_run_step_sizes` (several step sizes in one batch of runs).
 * :mod:`.episodes` -- :class:`EpisodeStats` (returns and lengths of finished episodes per run).
-* :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`.
+* :mod:`.seeding` -- :func:`seed_everything`; :mod:`.threads` -- :func:`single_thread`, :func:`torch_threads`.
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
@@ -36,7 +36,7 @@ from .fused_control import FusedTabularControl
 from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_finished, run_online_control
 from .tabular_control import TabularControl, build_fused_control, build_tabular_control, train_tabular_control
 from .seeding import global_random_states, restore_global_random_states, seed_everything
-from .threads import single_thread
+from .threads import single_thread, torch_threads
 
 __all__ = [
     "EpisodeCurveLog",
@@ -58,6 +58,7 @@ __all__ = [
     "restore_global_random_states",
     "seed_everything",
     "single_thread",
+    "torch_threads",
     "TabularControl",
     "build_fused_control",
     "build_tabular_control",

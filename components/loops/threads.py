@@ -11,15 +11,21 @@ import contextlib
 
 import torch
 
-__all__ = ["single_thread"]
+__all__ = ["single_thread", "torch_threads"]
 
 
 @contextlib.contextmanager
-def single_thread():
-    """``with single_thread(): ...`` runs the block with ``torch.set_num_threads(1)``, then restores."""
+def torch_threads(n: int):
+    """``with torch_threads(n): ...`` runs the block with ``torch.set_num_threads(n)``, then restores (a deep
+    recipe's ``--threads``)."""
     previous = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(n)
     try:
         yield
     finally:
         torch.set_num_threads(previous)
+
+
+def single_thread():
+    """``with single_thread(): ...`` runs the block with ``torch.set_num_threads(1)``, then restores."""
+    return torch_threads(1)
