@@ -56,7 +56,8 @@ from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import CORRECTIONS, DeepQLoss
-from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_counts, parse_config, plot_curves
+from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_counts, parse_config
+from components.io.plots import plot_greedy_and_training_returns
 from components.checks import check_finite
 from components.loops import seed_everything
 from components.envs.wrappers import n_actions_of, with_discrete_actions
@@ -478,14 +479,8 @@ def report(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     the summary numbers of the training ``state`` (returned, not yet written)."""
     head = head_used(parts)
     if state["evals"]:
-        x = torch.tensor([e[0] for e in state["evals"]])
-        fig = plot_curves(x, {"greedy policy": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
-                          "return", f"{head} DQN: {config.task}")
-        if state["history"]:
-            steps, returns = torch.tensor(state["history"]).T
-            fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (with ε)")
-            fig.axes[0].legend()
-        run.save_figure(fig, "returns.png")
+        run.save_figure(plot_greedy_and_training_returns(state["evals"], state["history"], f"{head} DQN: {config.task}",
+                                                         training_label="training episodes (with ε)"), "returns.png")
     if config.video:
         print(f"video: {record_episode(parts.eval_env, parts.policy, run.path / 'greedy_policy.gif', max_steps=1000)}")
     final = state["evals"][-1][1] if state["evals"] else float("nan")

@@ -54,7 +54,7 @@ from components.envs import make_env, task_kind
 from components.functional import spawn_seeds
 from components.io.checkpoint import check_resume, copy_saved_metrics, load_training, save_training
 from components.io.config import BaseConfig, check_counts, parse_config
-from components.io.plots import plot_curves
+from components.io.plots import plot_greedy_and_training_returns
 from components.io.rundir import RunDir, RunTerminated
 from components.io.video import record_episode
 from components.loops.collection import make_collector, sync_weights
@@ -372,14 +372,10 @@ def progress(config: OnPolicyConfig, state: dict) -> dict:
 
 def report(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, state: dict) -> dict:
     """The greedy evaluations and the training episodes' returns against env steps, the video, the summary numbers."""
-    x = torch.tensor([e[0] for e in state["evals"]])
-    fig = plot_curves(x, {"greedy (mean action)": torch.tensor([[e[1] for e in state["evals"]]])}, "env steps",
-                      "return", f"{config.METHOD}: {config.task}")
-    if state["history"]:
-        steps, returns = torch.tensor(state["history"]).T
-        fig.axes[0].plot(steps, returns, ".", alpha=0.4, label="training episodes (sampled actions)")
-        fig.axes[0].legend()
-    run.save_figure(fig, "returns.png")
+    run.save_figure(plot_greedy_and_training_returns(state["evals"], state["history"], f"{config.METHOD}: {config.task}",
+                                                     greedy_label="greedy (mean action)",
+                                                     training_label="training episodes (sampled actions)"),
+                    "returns.png")
     if config.video:
         print(f"video: {record_episode(parts.eval_env, parts.actor, run.path / 'greedy_policy.gif', max_steps=1000)}")
     final = state["evals"][-1][1]

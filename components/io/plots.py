@@ -13,7 +13,7 @@ import matplotlib
 import numpy as np
 import torch
 
-__all__ = ["episodes_vs_steps", "plot_curves", "use_agg_backend"]
+__all__ = ["episodes_vs_steps", "plot_curves", "plot_greedy_and_training_returns", "use_agg_backend"]
 
 
 def use_agg_backend() -> None:
@@ -122,4 +122,17 @@ def episodes_vs_steps(steps_so_far: torch.Tensor, label: str, task: str):
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
+    return fig
+
+
+def plot_greedy_and_training_returns(evaluations, history, title: str, *, greedy_label: str = "greedy policy",
+                                     training_label: str = "training episodes"):
+    """A deep recipe's ``returns.png``: the greedy evaluations ``[(env_steps, return), ...]`` as a curve and the
+    training episodes ``[(env_steps, return), ...]`` as dots, against env steps."""
+    x = torch.tensor([e[0] for e in evaluations])
+    fig = plot_curves(x, {greedy_label: torch.tensor([[e[1] for e in evaluations]])}, "env steps", "return", title)
+    if history:
+        steps, returns = torch.tensor(history).T
+        fig.axes[0].plot(steps, returns, ".", alpha=0.4, label=training_label)
+        fig.axes[0].legend()
     return fig
