@@ -90,6 +90,26 @@ def test_without_normalisation_there_is_no_normaliser(tmp_path):
     assert "obs_norm" not in _state(tmp_path / "run")["extra"]
 
 
+def test_the_reward_scale_scales_what_the_learner_sees_not_the_reported_returns(tmp_path, monkeypatch):
+    seen = []
+    real = GeneralizedAdvantages.__call__
+
+    def recording(self, rollout):
+        seen.append(rollout.copy())
+        return real(self, rollout)
+
+    monkeypatch.setattr(GeneralizedAdvantages, "__call__", recording)
+    summary = _run(tmp_path, "run", "--frames", "200", "--reward-scale", "0.5")
+    batch = seen[0]  # the first 25 steps of each env's first episode
+    rewards = batch.get(("next", "reward")).squeeze(-1)
+    torch.testing.assert_close(rewards.cumsum(-1), 0.5 * batch.get(("next", "episode_reward")).squeeze(-1))
+    with open(tmp_path / "run" / "metrics.csv") as file:
+        returns = [float(r["train_return"]) for r in csv.DictReader(file) if r.get("train_return") not in ("", "nan")]
+    assert returns and summary["final_train_return"] > 0
+    total = sum(float(b.get(("next", "reward")).sum()) for b in seen)
+    assert total == pytest.approx(0.5 * sum(r * 4 for r in returns), rel=1e-4)  # 4 envs end each episode together
+
+
 def test_the_truncation_flag_reaches_the_advantages(tmp_path, monkeypatch):
     """Every episode here ends by its time limit: bootstrapping there or not changes the first update."""
     outcomes = {}

@@ -47,7 +47,7 @@ from typing import ClassVar
 
 import torch
 from torchrl.envs import TransformedEnv
-from torchrl.envs.transforms import VecNormV2
+from torchrl.envs.transforms import RewardScaling, VecNormV2
 
 from components.checks import check_discount, check_non_negative, check_positive, check_unit_interval
 from components.envs import make_env, task_kind
@@ -126,6 +126,9 @@ class OnPolicyConfig(BaseConfig):
     obs_norm: bool = True
     """Normalise observations by running statistics (TorchRL's VecNormV2 over all envs)."""
 
+    reward_scale: float = 1.0
+    """Multiply the rewards the learner sees by this (TorchRL's RewardScaling; returns are reported unscaled)."""
+
     bootstrap_truncation: bool = True
     """A time-limit step bootstraps from v̂ of its last observation; --no-bootstrap-truncation treats it as a
     termination (CleanRL's choice)."""
@@ -172,6 +175,7 @@ class OnPolicyConfig(BaseConfig):
         check_non_negative(self.critic_coeff, "--critic-coeff")
         check_positive(self.max_grad_norm, "--max-grad-norm")
         check_positive(self.std_init, "--std-init")
+        check_positive(self.reward_scale, "--reward-scale")
         if self.resume is not None and not self.resume.is_dir():
             raise ValueError(f"--resume {str(self.resume)!r} is not a folder: give the folder of an earlier run")
 
@@ -182,12 +186,15 @@ class OnPolicyConfig(BaseConfig):
 
 
 def make_training_env(task: str, num_envs: int, action_repeat: int, max_steps: int | None, obs_norm: bool,
-                      seed: int):
-    """``num_envs`` copies of the task as one batched env, behind a fresh observation normaliser (--obs-norm)."""
+                      seed: int, reward_scale: float = 1.0):
+    """``num_envs`` copies of the task as one batched env, behind a fresh observation normaliser (--obs-norm)
+    and a reward scaling (--reward-scale; the env's ``episode_reward`` stays the unscaled return)."""
     env = make_env(task, batch_size=[num_envs], seed=seed, max_steps=max_steps,
                    **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
     if obs_norm:  # one set of statistics for all envs (reduce_batch_dims), ≈ a running mean over 10^5 steps
         env = TransformedEnv(env, VecNormV2(in_keys=["observation"], decay=0.99999, reduce_batch_dims=True))
+    if reward_scale != 1.0:
+        env = TransformedEnv(env, RewardScaling(loc=0.0, scale=reward_scale, in_keys=["reward"]))
     return env
 
 
@@ -225,7 +232,7 @@ def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> O
     """The parts of ``config``; ``optimize_actor=False`` gives Adam the critic's parameters only (TRPO steps the
     policy itself)."""
     make_agent_env = functools.partial(make_training_env, config.task, config.num_envs, config.action_repeat,
-                                       config.max_steps, config.obs_norm)
+                                       config.max_steps, config.obs_norm, reward_scale=config.reward_scale)
     env = make_agent_env(config.seed)
     observation_dim = env.observation_spec["observation"].shape[-1]
     space = env.action_spec.space
@@ -243,10 +250,17 @@ def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> O
                                seed=config.seed)
     eval_env = make_training_env(config.task, config.eval_episodes, config.action_repeat, config.max_steps,
                                  config.obs_norm, config.seed + 1)
-    train_norm = env.transform if config.obs_norm else None
-    eval_norm = eval_env.transform if config.obs_norm else None
+    train_norm = _normaliser(env) if config.obs_norm else None
+    eval_norm = _normaliser(eval_env) if config.obs_norm else None
     shuffle = torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="minibatches")[0])
     return OnPolicyParts(actor, critic, optimizer, advantages, collector, eval_env, train_norm, eval_norm, shuffle)
+
+
+def _normaliser(env) -> VecNormV2:
+    """The VecNormV2 of a :func:`make_training_env` env (TorchRL composes a reward scaling after it into one
+    ``Compose``)."""
+    transforms = getattr(env.transform, "transforms", [env.transform])
+    return next(t for t in transforms if isinstance(t, VecNormV2))
 
 
 def new_state() -> dict:
