@@ -24,11 +24,14 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 * :mod:`~components.imitation.dagger` -- :func:`run_dagger`, :class:`MixturePolicy`, :func:`beta_schedule`.
 * :mod:`~components.imitation.learners` -- :func:`softmax_table_learner` (a softmax table over what the learner
   sees, with an explicit per-step error ε), :func:`exact_policy_value` (exact ``J`` on a finite model).
+* :mod:`~components.imitation.comparison` -- :func:`compare_imitation`: behaviour cloning and DAgger on one finite
+  MDP at equal label budgets, with the expert's and a random policy's exact values (the ``imitation`` recipe's curves).
 * :mod:`~components.imitation.covariate_shift` -- :func:`covariate_shift_experiment` on the drift corridor
   (:mod:`components.envs.drift_corridor`): the gap against the horizon for both methods at equal label budgets.
 """
 
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
+from components.imitation.comparison import METHODS, ImitationComparison, compare_imitation
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
 from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
@@ -57,6 +60,9 @@ __all__ = [
     "learner_table",
     "state_probabilities",
     "exact_policy_value",
+    "compare_imitation",
+    "ImitationComparison",
+    "METHODS",
     "covariate_shift_experiment",
     "CovariateShiftResult",
     "loglog_slope",

@@ -28,17 +28,10 @@ from collections.abc import Sequence
 
 import torch
 
-from components.checks import check_count, check_seed, check_unit_interval
+from components.checks import check_choice, check_count, check_seed, check_unit_interval
 from components.envs.drift_corridor import drift_corridor_model, drift_corridor_offsets
-from components.envs.finite_mdp import FiniteMDP
 from components.functional.sampling import spawn_seeds
-from components.imitation.behaviour_cloning import fit_behaviour_cloning
-from components.imitation.dagger import run_dagger
-from components.imitation.demonstrations import collect_demonstrations
-from components.imitation.experts import TabularExpert
-from components.imitation.learners import exact_policy_value, softmax_table_learner
-from components.planning.dp import value_iteration
-from components.planning.policy_gradient import policy_objective
+from components.imitation.comparison import METHODS, compare_imitation
 
 __all__ = ["CovariateShiftResult", "covariate_shift_experiment", "loglog_slope"]
 
@@ -51,30 +44,43 @@ class CovariateShiftResult:
         horizons: the horizons ``T``.
         labels: expert labels per run, the same for both methods (``rounds × episodes_per_round × T``).
         expert_value: ``J(π*)`` (``T``: the expert never leaves the road).
-        bc_value / dagger_value: the learners' exact ``J``, ``[n_runs]`` per horizon.
-        bc_gap / dagger_gap: ``J(π*) − J``, averaged over runs.
-        dagger_gap_by_round: DAgger's mean gap after each round, per horizon.
+        bc_value / dagger_value: the learners' exact ``J``, ``[n_runs]`` per horizon (None: the method was not run).
+        bc_gap / dagger_gap: ``J(π*) − J``, averaged over runs (None: not run).
+        dagger_gap_by_round: DAgger's mean gap after each round, per horizon (None: not run).
     """
 
     horizons: list[int]
     labels: list[int]
     expert_value: list[float]
-    bc_value: list[torch.Tensor]
-    dagger_value: list[torch.Tensor]
-    bc_gap: list[float]
-    dagger_gap: list[float]
-    dagger_gap_by_round: list[list[float]]
+    bc_value: list[torch.Tensor] | None
+    dagger_value: list[torch.Tensor] | None
+    bc_gap: list[float] | None
+    dagger_gap: list[float] | None
+    dagger_gap_by_round: list[list[float]] | None
 
     def table(self) -> list[dict]:
-        """One row per horizon: ``horizon``, ``labels``, ``expert``, ``bc_gap``, ``dagger_gap`` (floats)."""
-        return [dict(horizon=T, labels=n, expert=j, bc_gap=b, dagger_gap=d)
-                for T, n, j, b, d in zip(self.horizons, self.labels, self.expert_value, self.bc_gap, self.dagger_gap)]
+        """One row per horizon: ``horizon``, ``labels``, ``expert``, and ``bc_gap``, ``dagger_gap`` for the methods run."""
+        rows = []
+        for i, (T, n, j) in enumerate(zip(self.horizons, self.labels, self.expert_value)):
+            row = dict(horizon=T, labels=n, expert=j)
+            if self.bc_gap is not None:
+                row["bc_gap"] = self.bc_gap[i]
+            if self.dagger_gap is not None:
+                row["dagger_gap"] = self.dagger_gap[i]
+            rows.append(row)
+        return rows
 
 
 def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, error: float = 0.03, depth: int = 3,
                                rounds: int = 4, episodes_per_round: int = 10, n_runs: int = 10, fit_steps: int = 300,
-                               lr: float = 0.1, seed: int = 0) -> CovariateShiftResult:
+                               lr: float = 0.1, beta="first", decay: float = 0.5, seed: int = 0,
+                               methods: Sequence[str] = METHODS) -> CovariateShiftResult:
     """Behaviour cloning and DAgger on the drift corridor at each horizon, equal label budgets, exact values.
+
+    Each horizon is one :func:`~components.imitation.comparison.compare_imitation` on
+    :func:`~components.envs.drift_corridor.drift_corridor_model` ``(T, depth)``, the learners seeing the offset
+    (:func:`~components.envs.drift_corridor.drift_corridor_offsets`), behaviour cloning fitted once at the
+    whole budget.
 
     Args:
         horizons: the horizons ``T`` (integers >= 1).
@@ -84,13 +90,15 @@ def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, err
         episodes_per_round: episodes (of ``T`` steps) per DAgger round and run.
         n_runs: independent runs (a batch: one env copy and one table per run).
         fit_steps, lr: each fit's Adam steps and step size.
+        beta, decay: DAgger's β schedule (:func:`~components.imitation.dagger.beta_schedule`; default ``"first"``).
         seed: the env's seed and DAgger's sampling stream (a named stream per horizon).
+        methods: which of ``"bc"``, ``"dagger"`` to run (the other's fields are None).
 
     Returns:
         a :class:`CovariateShiftResult`.
 
     Raises:
-        ValueError: naming the parameter, for a horizon, count, ε or seed out of range.
+        ValueError: naming the parameter, for a horizon, count, ε, β, method or seed out of range.
     """
     horizons = [check_count(T, "horizons") for T in horizons]
     if not horizons:
@@ -100,41 +108,31 @@ def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, err
     episodes_per_round = check_count(episodes_per_round, "episodes_per_round")
     n_runs = check_count(n_runs, "n_runs")
     seed = check_seed(seed)
+    methods = [check_choice(m, "methods", METHODS) for m in methods]
     env_seeds = spawn_seeds(seed, len(horizons), stream="covariate_shift")
     out = {key: [] for key in ("labels", "expert_value", "bc_value", "dagger_value", "bc_gap", "dagger_gap",
                                "dagger_gap_by_round")}
     for T, env_seed in zip(horizons, env_seeds):
-        model = drift_corridor_model(T, depth)
-        offsets = drift_corridor_offsets(T, depth)
-        plan = value_iteration(model)
-        expert = TabularExpert(plan.policy, model.n_actions, name="value-iteration expert")
-        expert_value = float(policy_objective(model, torch.nn.functional.one_hot(plan.policy, model.n_actions)
-                                              .to(model.P.dtype)))
         steps = episodes_per_round * T
-        budget = rounds * steps
-
-        def learner():
-            return softmax_table_learner(depth + 1, model.n_actions, [n_runs], error=error, observation_map=offsets)
-
-        def evaluate(actor):
-            return exact_policy_value(model, actor, [n_runs])
-
-        env = FiniteMDP(model, [n_runs], seed=env_seed, name="drift-corridor")
-        bc = learner()
-        fit_behaviour_cloning(bc, collect_demonstrations(env, expert, budget), steps=fit_steps, lr=lr)
-        bc_value = evaluate(bc)
-
-        env = FiniteMDP(model, [n_runs], seed=env_seed, name="drift-corridor")
-        records, _ = run_dagger(env, expert, learner(), rounds=rounds, steps_per_round=steps, beta="first",
-                               fit_steps=fit_steps, lr=lr, seed=env_seed, evaluate=evaluate)
-        dagger_value = records[-1].value
-        out["labels"].append(budget)
+        comparison = compare_imitation(drift_corridor_model(T, depth), n_runs=n_runs, error=error, rounds=rounds,
+                                       steps_per_round=steps, fit_steps=fit_steps, lr=lr, beta=beta, decay=decay,
+                                       seed=env_seed, observation_map=drift_corridor_offsets(T, depth),
+                                       n_observations=depth + 1, methods=methods, bc_budgets=[rounds * steps],
+                                       name="drift-corridor")
+        expert_value = comparison.expert_value
+        out["labels"].append(comparison.labels[-1])
         out["expert_value"].append(expert_value)
-        out["bc_value"].append(bc_value)
-        out["dagger_value"].append(dagger_value)
-        out["bc_gap"].append(float((expert_value - bc_value).mean()))
-        out["dagger_gap"].append(float((expert_value - dagger_value).mean()))
-        out["dagger_gap_by_round"].append([float((expert_value - r.value).mean()) for r in records])
+        if comparison.bc_value is not None:
+            out["bc_value"].append(comparison.bc_value[-1])
+            out["bc_gap"].append(float((expert_value - comparison.bc_value[-1]).mean()))
+        if comparison.dagger_value is not None:
+            out["dagger_value"].append(comparison.dagger_value[-1])
+            out["dagger_gap"].append(float((expert_value - comparison.dagger_value[-1]).mean()))
+            out["dagger_gap_by_round"].append([float((expert_value - v).mean()) for v in comparison.dagger_value])
+    if "bc" not in methods:
+        out.update(bc_value=None, bc_gap=None)
+    if "dagger" not in methods:
+        out.update(dagger_value=None, dagger_gap=None, dagger_gap_by_round=None)
     return CovariateShiftResult(horizons=horizons, **out)
 
 
