@@ -31,7 +31,8 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 """
 
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
-from components.imitation.comparison import METHODS, ImitationComparison, compare_imitation
+from components.imitation.comparison import (METHODS, ImitationComparison, compare_imitation, expected_episode_length,
+                                             expert_episode_length)
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
 from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
@@ -63,6 +64,8 @@ __all__ = [
     "compare_imitation",
     "ImitationComparison",
     "METHODS",
+    "expected_episode_length",
+    "expert_episode_length",
     "covariate_shift_experiment",
     "CovariateShiftResult",
     "loglog_slope",

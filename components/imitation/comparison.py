@@ -17,6 +17,7 @@ policy's exact values come with it, as the two reference lines of a learning cur
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import torch
@@ -32,7 +33,7 @@ from components.imitation.learners import exact_policy_value, softmax_table_lear
 from components.planning.dp import value_iteration
 from components.planning.policy_gradient import policy_objective
 
-__all__ = ["METHODS", "ImitationComparison", "compare_imitation"]
+__all__ = ["METHODS", "ImitationComparison", "compare_imitation", "expected_episode_length", "expert_episode_length"]
 
 METHODS = ("bc", "dagger")
 """The imitation methods :func:`compare_imitation` runs: behaviour cloning and DAgger."""
@@ -131,3 +132,26 @@ def compare_imitation(model: FiniteModel, *, n_runs: int = 10, error: float = 0.
         betas = [r.beta for r in records]
     return ImitationComparison(labels=labels, expert_value=expert_value, random_value=random_value,
                                bc_labels=list(bc_budgets), bc_value=bc_value, dagger_value=dagger_value, betas=betas)
+
+
+def expert_episode_length(model: FiniteModel) -> int:
+    """The optimal (value-iteration) expert's expected episode length on ``model``, rounded up: an episode's worth of labels.
+
+    :func:`expected_episode_length` of the expert's policy; the drift corridor of horizon ``T`` gives ``T``.
+    """
+    policy = value_iteration(model).policy
+    one_hot = torch.nn.functional.one_hot(policy, model.n_actions).to(model.P.dtype)
+    return math.ceil(float(expected_episode_length(model, one_hot)) - 1e-9)
+
+
+def expected_episode_length(model: FiniteModel, probabilities: torch.Tensor) -> torch.Tensor:
+    """The expected number of steps from the start to termination under ``π``: ``Σ_s d_0(s) n_π(s)``.
+
+    ``n_π = 1 + P_π n_π`` on the non-terminal states (0 on terminal ones): the undiscounted value of a reward
+    of 1 per step (:func:`~components.planning.policy_objective` on the model with ``R = 1`` and ``γ = 1``).
+
+    Raises:
+        ValueError: (from the solve, naming ``probabilities``) a policy that from some state never terminates.
+    """
+    steps = dataclasses.replace(model, R=torch.ones_like(model.R))
+    return policy_objective(steps, probabilities, gamma=1.0)

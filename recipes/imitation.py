@@ -1,0 +1,279 @@
+"""Imitation learning: behaviour cloning and DAgger against an optimal expert, with exact values and the covariate shift (note 004).
+
+Behaviour cloning is supervised learning of the expert's labels on the expert's own states; DAgger (Ross,
+Gordon & Bagnell, 2011, Algorithm 3.1) runs the learner, has the expert label the states it visits,
+aggregates and retrains::
+
+    D ← ∅
+    for i = 1 … N:
+        run π_i = β_i π* + (1 − β_i) π̂_i;  D ← D ∪ {(s, π*(s)) : s visited};  π̂_{i+1} ← fit on D
+
+On a finite task the expert is the optimal policy (value iteration), the learners softmax tables with a
+per-step error ε (with probability ε a uniformly random action), one per run, and every value is exact
+(one linear solve per policy), so the curves carry no sampling noise. Two experiments
+(components.imitation.compare_imitation and covariate_shift_experiment; the recipe adds no math):
+
+* on --task, J(learner) against the expert labels per run (behaviour cloning fitted at each round's budget
+  on the expert's trajectories, DAgger after each round), with J(expert) and J(uniformly random policy);
+* on the drift corridor, the gap J(expert) − J(learner) against the horizon T at equal label budgets
+  (--rounds × --episodes-per-round × T): behaviour cloning's grows about as ε T² (Ross & Bagnell, 2010),
+  DAgger's as ε T; log-log slopes fitted.
+
+Measured with the defaults (``python -m recipes imitation``, seed 0): the gaps at T = 5, 10, 20, 40 are
+0.243, 0.780, 2.640, 9.083 for behaviour cloning and 0.126, 0.205, 0.412, 0.820 for DAgger (slopes 1.74 and
+0.91)::
+
+    python -m recipes imitation                                  # both methods, both experiments
+    python -m recipes imitation --method dagger --beta geometric --decay 0.5
+    python -m recipes imitation --task gridworld-4x3 --no-covariate-shift
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from components.checks import check_count, check_positive, check_unit_interval
+from components.envs import TASKS, make_env
+from components.envs.drift_corridor import drift_corridor_offsets
+from components.imitation import (BETA_SCHEDULES, beta_schedule, compare_imitation, covariate_shift_experiment,
+                                  expert_episode_length, loglog_slope)
+from components.io import BaseConfig, RunDir, parse_config, plot_curves
+from components.loops import seed_everything
+
+METHOD_CHOICES = ("bc", "dagger", "both")
+
+
+@dataclasses.dataclass
+class Config(BaseConfig):
+    """Behaviour cloning and DAgger on a finite task, exact values; the covariate-shift experiment on the drift corridor."""
+
+    task: str = "drift-corridor"
+    """Finite task of the learning curves (drift-corridor, gridworld-4x3, cliff-walking, windy-gridworld, ...)."""
+
+    method: str = "both"
+    """bc (behaviour cloning), dagger, or both."""
+
+    covariate_shift: bool = True
+    """Also run the covariate-shift experiment (the gap against the horizon on the drift corridor)."""
+
+    horizons: tuple[int, ...] = (5, 10, 20, 40)
+    """Covariate shift: the drift corridor's horizons T."""
+
+    depth: int = 3
+    """Covariate shift: the drift corridor's ditch offset (>= 2)."""
+
+    error: float = 0.03
+    """The learners' per-step error ε in [0, 1]: a uniformly random action with probability ε."""
+
+    rounds: int = 4
+    """DAgger's rounds N; behaviour cloning is fitted at each round's label budget."""
+
+    episodes_per_round: int = 10
+    """Expert-length episodes of labels per round and run (the curves: the expert's expected episode length, 16
+    steps on drift-corridor; the covariate shift: T steps)."""
+
+    runs: int = 10
+    """Independent runs (one learner table and one env copy each, one batch)."""
+
+    fit_steps: int = 300
+    """Adam steps of each behaviour-cloning fit (every DAgger round refits on the whole dataset)."""
+
+    lr: float = 0.1
+    """Adam's step size."""
+
+    beta: str = "first"
+    """DAgger's β schedule: first (β_1 = 1, then 0), geometric (β_i = decay^(i−1)), a number in [0, 1], or one
+    number per round separated by commas (1,0.5,0,0)."""
+
+    decay: float = 0.5
+    """The geometric schedule's p."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.task not in TASKS:
+            raise ValueError(f"--task {self.task!r} is not a finite-MDP task (exact values need the task's model); "
+                             f"choose one of {', '.join(TASKS)}")
+        if TASKS[self.task].max_steps is not None:
+            raise ValueError(f"--task {self.task} ends by a time limit, not in its model: exact values need a task "
+                             f"whose episodes end in terminal states")
+        if self.method not in METHOD_CHOICES:
+            raise ValueError(f"--method must be one of {', '.join(METHOD_CHOICES)}, got {self.method!r}")
+        if self.covariate_shift and not self.horizons:
+            raise ValueError("--horizons needs at least one horizon T (or --no-covariate-shift)")
+        for T in self.horizons:
+            check_count(T, "--horizons")
+        check_count(self.depth, "--depth", minimum=2)
+        check_unit_interval(self.error, "--error")
+        for flag in ("rounds", "episodes_per_round", "runs", "fit_steps"):
+            check_count(getattr(self, flag), "--" + flag.replace("_", "-"))
+        check_positive(self.lr, "--lr")
+        check_unit_interval(self.decay, "--decay")
+        try:
+            beta_schedule(self.beta_value(), self.rounds, self.decay)
+        except ValueError as error:
+            raise ValueError(f"--beta: {error}") from None
+
+    def methods(self) -> list[str]:
+        return ["bc", "dagger"] if self.method == "both" else [self.method]
+
+    def beta_value(self):
+        """--beta as :func:`~components.imitation.beta_schedule` takes it: a name, a number or a list."""
+        if self.beta in BETA_SCHEDULES:
+            return self.beta
+        try:
+            numbers = [float(b) for b in self.beta.split(",")]
+        except ValueError:
+            raise ValueError(f"--beta must be one of {', '.join(BETA_SCHEDULES)}, a number in [0, 1] or one number "
+                             f"per round separated by commas, got {self.beta!r}") from None
+        return numbers[0] if len(numbers) == 1 else numbers
+
+
+def build(config: Config):
+    """The task's model, what the learner sees (the offset on the drift corridor, else the state) and the
+    labels per round (``--episodes-per-round`` × the expert's expected episode length)."""
+    model = make_env(config.task).model
+    observation_map = n_observations = None
+    if config.task == "drift-corridor":  # a driver sees the offset, not the time (as in the covariate shift)
+        observation_map = drift_corridor_offsets()
+        n_observations = int(observation_map.max()) + 1
+    steps_per_round = config.episodes_per_round * expert_episode_length(model)
+    return model, observation_map, n_observations, steps_per_round
+
+
+def train(config: Config, run: RunDir, model, observation_map, n_observations, steps_per_round):
+    """The learning curves on --task, then (unless --no-covariate-shift) the gap against the horizon."""
+    bar = run.progress(total=1 + config.covariate_shift, desc="experiments")
+    curves = compare_imitation(model, n_runs=config.runs, error=config.error, rounds=config.rounds,
+                               steps_per_round=steps_per_round, fit_steps=config.fit_steps, lr=config.lr,
+                               beta=config.beta_value(), decay=config.decay, seed=config.seed,
+                               observation_map=observation_map, n_observations=n_observations,
+                               methods=config.methods(), name=config.task)
+    bar.update()
+    shift = None
+    if config.covariate_shift:
+        shift = covariate_shift_experiment(config.horizons, error=config.error, depth=config.depth,
+                                           rounds=config.rounds, episodes_per_round=config.episodes_per_round,
+                                           n_runs=config.runs, fit_steps=config.fit_steps, lr=config.lr,
+                                           beta=config.beta_value(), decay=config.decay, seed=config.seed,
+                                           methods=config.methods())
+        bar.update()
+    return curves, shift
+
+
+def _slope(horizons, gaps):
+    try:
+        return loglog_slope(horizons, gaps)
+    except ValueError:  # one horizon, or a gap of 0 (ε = 0): no slope to fit
+        return None
+
+
+def report_curves(config: Config, run: RunDir, curves) -> dict:
+    """J against the labels and against DAgger's rounds, with the expert and the random policy; metrics rows."""
+    import matplotlib.pyplot as plt
+
+    values = {"behaviour cloning": curves.bc_value, "DAgger": curves.dagger_value}
+    values = {name: torch.stack(v, -1) for name, v in values.items() if v is not None}  # [runs, rounds]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    plot_curves(curves.labels, values, "expert labels per run", "exact J(learner)", ax=axes[0])
+    if "DAgger" in values:
+        plot_curves(range(1, config.rounds + 1), {"DAgger": values["DAgger"]}, "DAgger round", "exact J(learner)",
+                    ax=axes[1])
+        axes[1].set_xticks(range(1, config.rounds + 1))
+    else:
+        axes[1].set_visible(False)
+    for ax in axes:
+        ax.axhline(curves.expert_value, color="k", ls="--", lw=1, label="expert")
+        ax.axhline(curves.random_value, color="0.5", ls=":", lw=1, label="uniformly random")
+        ax.legend()
+    fig.suptitle(f"Imitation on {config.task}: ε = {config.error}, {config.runs} runs")
+    run.save_figure(fig, "imitation_curves")
+    for name, v in values.items():
+        for i, labels in enumerate(curves.labels):
+            run.log(experiment="curves", method=name, round=i + 1, labels=labels, value=float(v[:, i].mean()),
+                    value_se=float(v[:, i].std() / len(v[:, i]) ** 0.5) if len(v) > 1 else 0.0,
+                    expert=curves.expert_value, random=curves.random_value)
+    out = dict(labels=curves.labels, expert_value=curves.expert_value, random_value=curves.random_value)
+    if curves.bc_value is not None:
+        out["bc_value"] = [float(v.mean()) for v in curves.bc_value]
+    if curves.dagger_value is not None:
+        out["dagger_value"] = [float(v.mean()) for v in curves.dagger_value]
+        out["betas"] = curves.betas
+    return out
+
+
+def report_shift(config: Config, run: RunDir, shift) -> dict:
+    """The gap against T on log-log axes with the fitted slopes and ∝T, ∝T² references; metrics rows and a table."""
+    import matplotlib.pyplot as plt
+
+    T = shift.horizons
+    gaps = {"behaviour cloning": shift.bc_gap, "DAgger": shift.dagger_gap}
+    gaps = {name: g for name, g in gaps.items() if g is not None}
+    slopes = {name: _slope(T, g) for name, g in gaps.items()}
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for name, g in gaps.items():
+        slope = "" if slopes[name] is None else f", slope {slopes[name]:.2f}"
+        ax.plot(T, g, "o-", label=f"{name}{slope}")
+    anchor = [g for g in gaps.values() if g[0] > 0]
+    if anchor:
+        base = min(g[0] for g in anchor)
+        ax.plot(T, [base * t / T[0] for t in T], color="0.6", ls="--", lw=1, label="∝ T")
+        ax.plot(T, [base * (t / T[0]) ** 2 for t in T], color="0.6", ls=":", lw=1, label="∝ T²")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(T, [str(t) for t in T])
+    ax.set_xticks([], minor=True)
+    ax.set_xlabel("horizon T")
+    ax.set_ylabel("gap J(expert) − J(learner)")
+    ax.set_title(f"Covariate shift on the drift corridor: ε = {config.error}, equal label budgets")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    run.save_figure(fig, "covariate_shift")
+    rows = shift.table()
+    for row in rows:
+        run.log(experiment="covariate_shift", **row)
+    header = "     T   labels   expert" + "".join(f" {k:>11}" for k in ("bc_gap", "dagger_gap") if k in rows[0])
+    print(header)
+    for row in rows:
+        print(f"{row['horizon']:>6} {row['labels']:>8} {row['expert']:>8.2f}"
+              + "".join(f" {row[k]:>11.3f}" for k in ("bc_gap", "dagger_gap") if k in row))
+    out = dict(horizons=T, covariate_labels=shift.labels, covariate_expert_value=shift.expert_value)
+    if shift.bc_gap is not None:
+        out.update(bc_gap=shift.bc_gap, bc_slope=slopes["behaviour cloning"])
+    if shift.dagger_gap is not None:
+        out.update(dagger_gap=shift.dagger_gap, dagger_slope=slopes["DAgger"],
+                   dagger_gap_by_round=shift.dagger_gap_by_round)
+    return out
+
+
+def report(config: Config, run: RunDir, curves, shift, steps_per_round: int) -> dict:
+    """The figures, metrics rows, printed table and summary numbers of both experiments."""
+    results = report_curves(config, run, curves)
+    print(f"{config.task}: J(expert) = {curves.expert_value:.3f}, J(random) = {curves.random_value:.3f}")
+    for key, name in (("bc_value", "behaviour cloning"), ("dagger_value", "DAgger")):
+        if key in results:
+            print(f"  {name:<18} J at {curves.labels} labels: " + ", ".join(f"{v:.3f}" for v in results[key]))
+    n_methods = len(config.methods())
+    env_steps = n_methods * config.runs * curves.labels[-1]
+    episodes = n_methods * config.runs * config.rounds * config.episodes_per_round
+    if shift is not None:
+        results.update(report_shift(config, run, shift))
+        env_steps += n_methods * config.runs * sum(shift.labels)
+        episodes += n_methods * config.runs * config.rounds * config.episodes_per_round * len(shift.horizons)
+    return dict(env_steps=env_steps, episodes=episodes, method=config.method, steps_per_round=steps_per_round,
+                runs=config.runs, error=config.error, **results)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the recipe with command-line arguments ``argv`` (default: ``sys.argv[1:]``); returns the summary."""
+    config = parse_config(Config, argv)
+    seed_everything(config.seed)
+    model, observation_map, n_observations, steps_per_round = build(config)
+    with RunDir.create("imitation", config) as run:
+        curves, shift = train(config, run, model, observation_map, n_observations, steps_per_round)
+        return run.write_summary(**report(config, run, curves, shift, steps_per_round))
+
+
+if __name__ == "__main__":
+    main()
