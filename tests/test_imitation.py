@@ -313,3 +313,65 @@ def test_dagger_stops_at_an_expert_that_labels_outside_the_action_space():
     wrong = CallableExpert(lambda obs: torch.full_like(obs, 3), 3, name="four-armed")
     with pytest.raises(ValueError, match=r"expert 'four-armed' returned actions outside .* \[0, 2\]"):
         run_dagger(env, wrong, learner, rounds=2, steps_per_round=4)
+
+
+# --------------------------------------------------------------------------- an expert from a dqn checkpoint
+DQN_TINY = ["--task", "cartpole-balance", "--action-repeat", "4", "--hidden", "16", "--batch-size", "32",
+            "--buffer-size", "5000", "--learning-starts", "100", "--updates-per-step", "0.25", "--eval-every", "1000",
+            "--eval-episodes", "1", "--no-progress", "--frames", "300"]
+
+
+@pytest.fixture(scope="module", params=["decoupled", "joint"])
+def dqn_run(request, tmp_path_factory):
+    """A tiny dqn run (300 frames) of each head: its folder and flags."""
+    from recipes import dqn
+
+    folder = tmp_path_factory.mktemp("dqn") / request.param
+    flags = [*DQN_TINY, "--head", request.param, *(["--dueling"] if request.param == "joint" else [])]
+    dqn.main([*flags, "--out", str(folder)])
+    return folder, flags
+
+
+def test_checkpoint_expert_acts_as_the_trained_dqn_agent_greedily(dqn_run):
+    """The same greedy actions as the recipe's own agent (built by dqn.build_agent, the checkpoint loaded) on the
+    same observations: the states of an episode and random ones."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from components.imitation import CheckpointExpert
+    from components.io import parse_config
+    from recipes import dqn
+
+    folder, flags = dqn_run
+    config = parse_config(dqn.Config, [*flags, "--out", str(folder.parent / "unused")])
+    _, env, network, policy, loss = dqn.build_agent(config, config.seed)
+    loss.load_state_dict(torch.load(folder / "checkpoint" / "state.pt", weights_only=True)["loss"])
+    observations = env.rollout(40).get("observation")
+    noise = torch.randn(60, observations.shape[-1], generator=torch.Generator().manual_seed(1))
+    observations = torch.cat([observations, noise.to(observations.dtype)])
+    td = TensorDict(observation=observations, batch_size=[len(observations)])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        agent = policy(td.clone())["action"]
+    expert = CheckpointExpert(folder)
+    labelled = expert(td.clone())["action"]
+    assert labelled.dtype == torch.long and torch.equal(labelled, agent.long())
+    values = network(td.clone())["action_value"]
+    assert torch.equal(labelled, values.argmax(-1))
+    assert expert.config["head"] in flags
+
+
+def test_checkpoint_expert_refuses_another_recipes_run_and_a_missing_checkpoint(dqn_run, tmp_path):
+    from components.imitation import CheckpointExpert
+    from recipes import run_recipe
+
+    folder, _ = dqn_run
+    other = tmp_path / "planning"
+    assert run_recipe("value_iteration", ["--out", str(other), "--no-progress"])["recipe"] == "value_iteration"
+    with pytest.raises(ValueError, match="'value_iteration' recipe.*dqn"):
+        CheckpointExpert(other)
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        CheckpointExpert(tmp_path / "nowhere")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "summary.json").write_text((folder / "summary.json").read_text())
+    with pytest.raises(FileNotFoundError, match="no checkpoint/state.pt"):
+        CheckpointExpert(empty)

@@ -16,7 +16,8 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 
 * :mod:`~components.imitation.experts` -- :class:`Expert` (reads ``observation``, writes ``action`` and maybe
   ``action_probabilities``, refuses actions outside the action space), :class:`TabularExpert` (a planner's
-  policy table), :class:`CallableExpert` (any callable or TensorDict module).
+  policy table), :class:`CallableExpert` (any callable or TensorDict module), :class:`CheckpointExpert` (the
+  greedy policy of a ``dqn`` run's checkpoint).
 * :mod:`~components.imitation.demonstrations` -- :class:`Demonstrations`, labelled states in a ``torchrl.data``
   buffer with their count (``labels``), saved and loaded as plain tensors; :func:`collect_demonstrations`.
 * :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``) and
@@ -36,7 +37,7 @@ from components.imitation.comparison import (METHODS, ImitationComparison, compa
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
 from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
-from components.imitation.experts import CallableExpert, Expert, TabularExpert
+from components.imitation.experts import CallableExpert, CheckpointExpert, Expert, TabularExpert
 from components.imitation.learners import (UniformActionMixture, exact_policy_value, learner_table,
                                            softmax_table_learner, state_probabilities)
 
@@ -44,6 +45,7 @@ __all__ = [
     "Expert",
     "TabularExpert",
     "CallableExpert",
+    "CheckpointExpert",
     "Demonstrations",
     "collect_demonstrations",
     "DEMONSTRATION_FORMAT",

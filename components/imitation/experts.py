@@ -11,10 +11,14 @@ fails where it labels, not later as a silent index error in training.
   most probable action, and its probabilities).
 * :class:`CallableExpert` -- any callable ``observation -> action`` or any TensorDict module writing
   ``action`` (a trained actor, a greedy Q-network).
+* :class:`CheckpointExpert` -- the greedy policy ``argmax_a Q(s, a)`` of a run of the ``dqn`` recipe, loaded
+  from its run folder (the Q-network's weights only, none of its training state).
 """
 
 from __future__ import annotations
 
+import json
+import pathlib
 from collections.abc import Callable
 
 import torch
@@ -23,8 +27,9 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
 from components.checks import check_count, check_float_tensor, check_probability_rows
+from components.modules.q_networks import DecoupledQ, MLPQ
 
-__all__ = ["Expert", "TabularExpert", "CallableExpert"]
+__all__ = ["Expert", "TabularExpert", "CallableExpert", "CheckpointExpert"]
 
 
 class Expert(TensorDictModuleBase):
@@ -183,3 +188,85 @@ class CallableExpert(Expert):
     def act(self, observation):
         with torch.no_grad():
             return self.expert(observation), None
+
+
+class CheckpointExpert(Expert):
+    """The greedy policy of a trained ``dqn`` run, ``a*(s) = argmax_a Q(s, a; w)``, loaded from its run folder.
+
+    The ``dqn`` recipe (Mnih et al., 2015; the kit's :class:`~components.objectives.DeepQLoss`) writes
+    ``checkpoint/state.pt``, read here with ``torch.load(weights_only=True)`` (tensors only, nothing unpickled):
+    its online network's weights (``loss``'s ``value_network_params``) go into the network the recipe builds,
+    an :class:`~components.modules.MLPQ` (``--head joint``: one index per joint action, ``[*B]``) or a
+    :class:`~components.modules.DecoupledQ` (``--head decoupled``: one bin per action dimension, ``[*B, D]``),
+    with the run's ``config.json`` widths and dueling choice and the shapes of the saved weights. The optimizer,
+    replay, target network and exploration schedule are not loaded: the expert is greedy (ε = 0), what the
+    recipe's greedy evaluations run. Observations are what the trained agent saw (its training env's).
+
+    Args:
+        run_folder: the ``dqn`` run's folder (holding ``summary.json``, ``config.json``, ``checkpoint/``).
+        name: the expert's name in error messages (default ``"dqn expert (<folder>)"``).
+        observation_key, action_key: as :class:`Expert`.
+
+    Attributes:
+        network: the loaded Q-network (``observation`` -> ``action_value``), in eval mode.
+        config: the run's ``config.json``.
+
+    Raises:
+        FileNotFoundError: no such folder, or no ``checkpoint/state.pt`` in it.
+        ValueError: the folder is a run of another recipe (``summary.json`` names it), or its state holds no
+            Q-network weights.
+    """
+
+    RECIPE = "dqn"
+
+    def __init__(self, run_folder, *, name: str | None = None, observation_key: NestedKey = "observation",
+                 action_key: NestedKey = "action"):
+        folder = pathlib.Path(run_folder)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"run_folder {folder}: no such folder (give the folder of a dqn run)")
+        try:
+            recipe = json.loads((folder / "summary.json").read_text()).get("recipe")
+        except (OSError, ValueError, AttributeError):
+            recipe = None
+        if recipe != self.RECIPE:
+            found = f"a run of the {recipe!r} recipe" if recipe else "not a recipe run (no readable summary.json)"
+            raise ValueError(f"run_folder {folder} is {found}: CheckpointExpert loads the Q-network of a "
+                             f"{self.RECIPE!r} run")
+        state_file = folder / "checkpoint" / "state.pt"
+        if not state_file.is_file():
+            raise FileNotFoundError(f"run_folder {folder}: no checkpoint/state.pt (a dqn run writes one at its "
+                                    f"checkpoints and at its end)")
+        config = json.loads((folder / "config.json").read_text())
+        payload = torch.load(state_file, weights_only=True)
+        prefix = "value_network_params."
+        weights = {key[len(prefix):]: value for key, value in payload.get("loss", {}).items()
+                   if key.startswith(prefix)}
+        if "trunk.0.weight" not in weights or "advantage.weight" not in weights:
+            raise ValueError(f"{state_file} holds no Q-network weights under loss.{prefix}*")
+        observation_dim = weights["trunk.0.weight"].shape[1]
+        outputs = weights["advantage.weight"].shape[0]
+        hidden, dueling = tuple(config["hidden"]), bool(config.get("dueling", False))
+        if config.get("head") == "decoupled":
+            bins = int(config["action_bins"])
+            network = DecoupledQ(observation_dim, outputs // bins, bins, hidden, dueling=dueling,
+                                 observation_key=observation_key)
+            n_actions = bins
+        else:
+            network = MLPQ(observation_dim, outputs, hidden, dueling=dueling, observation_key=observation_key)
+            n_actions = outputs
+        network.load_state_dict(weights)
+        network.eval()
+        super().__init__(n_actions, name=name or f"dqn expert ({folder})", observation_key=observation_key,
+                         action_key=action_key)
+        self.network = network
+        self.config = config
+
+    def act(self, observation):
+        with torch.no_grad():
+            return self.network.action_values(observation).argmax(-1), None
+
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions, _ = self.act(tensordict.get(self.observation_key))  # [*B] (joint) or [*B, D] (decoupled)
+        tensordict.set(self.action_key, self.check_actions(actions))
+        return tensordict
