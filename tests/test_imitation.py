@@ -375,3 +375,33 @@ def test_checkpoint_expert_refuses_another_recipes_run_and_a_missing_checkpoint(
     (empty / "summary.json").write_text((folder / "summary.json").read_text())
     with pytest.raises(FileNotFoundError, match="no checkpoint/state.pt"):
         CheckpointExpert(empty)
+
+
+# --------------------------------------------------------------------------- compare_imitation
+def test_expected_episode_length_is_the_horizon_and_minus_the_return_of_a_minus_one_per_step_task():
+    from components.imitation import expected_episode_length, expert_episode_length
+    from components.planning import policy_objective
+
+    assert expert_episode_length(drift_corridor_model(7, 3)) == 7
+    model = make_env("short-corridor").model  # −1 per step, γ = 1: the return is minus the length
+    probabilities = torch.tensor([0.4, 0.6], dtype=model.P.dtype).expand(model.n_states, 2)
+    torch.testing.assert_close(expected_episode_length(model, probabilities), -policy_objective(model, probabilities))
+
+
+def test_compare_imitation_bc_budgets_are_fits_on_the_first_labels_and_its_inputs_are_checked():
+    from components.imitation import compare_imitation
+
+    model = make_env("gridworld-4x3").model
+    kwargs = dict(n_runs=2, error=0.1, rounds=2, steps_per_round=6, fit_steps=50, seed=3)
+    curves = compare_imitation(model, methods=["bc"], **kwargs)
+    assert curves.labels == [6, 12] and curves.bc_labels == [6, 12] and curves.dagger_value is None
+    env = FiniteMDP(model, [2], seed=3)
+    data = collect_demonstrations(env, optimal_expert(model), 12).data
+    learner = softmax_table_learner(model.n_states, model.n_actions, [2], error=0.1)
+    fit_behaviour_cloning(learner, data[..., :6], steps=50, lr=0.1)
+    torch.testing.assert_close(curves.bc_value[0], exact_policy_value(model, learner, [2]))
+    assert curves.random_value < curves.expert_value == pytest.approx(0.705, abs=1e-3)
+    with pytest.raises(ValueError, match="bc_budgets"):
+        compare_imitation(model, bc_budgets=[13], **kwargs)
+    with pytest.raises(ValueError, match="methods"):
+        compare_imitation(model, methods=["gail"], **kwargs)
