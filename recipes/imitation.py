@@ -19,14 +19,14 @@ per-step error ε (with probability ε a uniformly random action), one per run, 
   (--rounds × --episodes-per-round × T): behaviour cloning's grows about as ε T² (Ross & Bagnell, 2010),
   DAgger's as ε T; log-log slopes fitted.
 
-Measured with the defaults (``python -m recipes imitation``, seed 0, one thread: 24 s): on the 16-step drift
+Measured with the defaults (``python -m recipes imitation``, seed 0, one thread: 24-26 s): on the 16-step drift
 corridor J(expert) = 16 and J(random) = 1.594; behaviour cloning reaches 14.224 at every budget from 160 to 640
 labels per run (the expert shows only the road, so more of its labels teach nothing new), DAgger 14.224 (round
 1 is behaviour cloning's data), then 15.670, 15.672, 15.672. The gaps at T = 5, 10, 20, 40 are 0.243, 0.780,
 2.640, 9.083 for behaviour cloning and 0.126, 0.205, 0.412, 0.820 for DAgger (log-log slopes 1.74 and 0.91).
 ``episodes`` in summary.json counts episodes of the expert's expected length (exact on the drift corridor)::
 
-    python -m recipes imitation                                  # both methods, both experiments (24 s)
+    python -m recipes imitation                                  # both methods, both experiments (~25 s)
     python -m recipes imitation --method dagger --beta geometric --decay 0.5
     python -m recipes imitation --task gridworld-4x3 --no-covariate-shift
 """
