@@ -16,7 +16,8 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 
 * :mod:`~components.imitation.experts` -- :class:`Expert` (reads ``observation``, writes ``action`` and maybe
   ``action_probabilities``, refuses actions outside the action space), :class:`TabularExpert` (a planner's
-  policy table), :class:`CallableExpert` (any callable or TensorDict module).
+  policy table), :class:`CallableExpert` (any callable or TensorDict module), :class:`CheckpointExpert` (the
+  greedy policy of a ``dqn`` run's checkpoint).
 * :mod:`~components.imitation.demonstrations` -- :class:`Demonstrations`, labelled states in a ``torchrl.data``
   buffer with their count (``labels``), saved and loaded as plain tensors; :func:`collect_demonstrations`.
 * :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``) and
@@ -24,15 +25,19 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 * :mod:`~components.imitation.dagger` -- :func:`run_dagger`, :class:`MixturePolicy`, :func:`beta_schedule`.
 * :mod:`~components.imitation.learners` -- :func:`softmax_table_learner` (a softmax table over what the learner
   sees, with an explicit per-step error ε), :func:`exact_policy_value` (exact ``J`` on a finite model).
+* :mod:`~components.imitation.comparison` -- :func:`compare_imitation`: behaviour cloning and DAgger on one finite
+  MDP at equal label budgets, with the expert's and a random policy's exact values (the ``imitation`` recipe's curves).
 * :mod:`~components.imitation.covariate_shift` -- :func:`covariate_shift_experiment` on the drift corridor
   (:mod:`components.envs.drift_corridor`): the gap against the horizon for both methods at equal label budgets.
 """
 
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
+from components.imitation.comparison import (METHODS, ImitationComparison, compare_imitation, expected_episode_length,
+                                             expert_episode_length)
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
 from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
-from components.imitation.experts import CallableExpert, Expert, TabularExpert
+from components.imitation.experts import CallableExpert, CheckpointExpert, Expert, TabularExpert
 from components.imitation.learners import (UniformActionMixture, exact_policy_value, learner_table,
                                            softmax_table_learner, state_probabilities)
 
@@ -40,6 +45,7 @@ __all__ = [
     "Expert",
     "TabularExpert",
     "CallableExpert",
+    "CheckpointExpert",
     "Demonstrations",
     "collect_demonstrations",
     "DEMONSTRATION_FORMAT",
@@ -57,6 +63,11 @@ __all__ = [
     "learner_table",
     "state_probabilities",
     "exact_policy_value",
+    "compare_imitation",
+    "ImitationComparison",
+    "METHODS",
+    "expected_episode_length",
+    "expert_episode_length",
     "covariate_shift_experiment",
     "CovariateShiftResult",
     "loglog_slope",
