@@ -58,8 +58,8 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
     a, b = _state(tmp_path / "whole"), _state(tmp_path / "second")
     for name, value in a["loss"].items():
         torch.testing.assert_close(b["loss"][name], value, rtol=0, atol=0, msg=name)
-    for name, value in a["extra"]["obs_norm"]["_extra_state"].items():
-        torch.testing.assert_close(b["extra"]["obs_norm"]["_extra_state"][name], value, rtol=0, atol=0, msg=name)
+    for name, value in a["extra"]["obs_norm"].items():
+        torch.testing.assert_close(b["extra"]["obs_norm"][name], value, rtol=0, atol=0, msg=name)
     assert (tmp_path / "second" / "metrics.csv").read_text() == (tmp_path / "whole" / "metrics.csv").read_text()
 
 
@@ -71,18 +71,19 @@ def test_the_normaliser_is_saved_and_frozen_at_evaluation(tmp_path, monkeypatch)
 
     def recording(env, policy, **kwargs):
         norm = env.transform
-        before = {k: v.clone() for k, v in norm.state_dict()["_extra_state"].items()}
+        before = {k: v.clone() for k, v in norm.state_dict().items()}
         out = real(env, policy, **kwargs)
-        after = norm.state_dict()["_extra_state"]
+        after = norm.state_dict()
         seen.append((norm.frozen, all(torch.equal(before[k], after[k]) for k in before), before))
         return out
 
     monkeypatch.setattr(on_policy, "evaluate_policy", recording)
     _run(tmp_path, "run", "--frames", "200")
     assert [frozen and unchanged for frozen, unchanged, _ in seen] == [True, True]
-    saved = _state(tmp_path / "run")["extra"]["obs_norm"]["_extra_state"]
-    assert int(saved["count.-|-.observation"]) > 0
-    torch.testing.assert_close(seen[-1][2]["loc.-|-.observation"], saved["loc.-|-.observation"])  # the same statistics
+    saved = _state(tmp_path / "run")["extra"]["obs_norm"]
+    steps_per_env = 200 // 4  # one 50-step episode each: the first reset, 50 steps, the reset that ended it
+    assert int(saved["count"]) == 4 * (1 + steps_per_env + steps_per_env // 50)
+    torch.testing.assert_close(seen[-1][2]["mean"], saved["mean"])  # the same statistics
 
 
 def test_without_normalisation_there_is_no_normaliser(tmp_path):

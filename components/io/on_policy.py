@@ -23,10 +23,15 @@ and defaults) and a ``make_update(config, parts)`` returning ``update(batch) -> 
 advantages bootstrap there from v̂ of the last observation (``--no-bootstrap-truncation`` treats the limit as
 a termination, CleanRL's choice).
 
-**Observation normalisation** is TorchRL's ``VecNormV2`` with one set of statistics over all envs
-(``reduce_batch_dims``), decay 0.99999 (a running mean over about 10^5 steps; its estimates are bias-corrected,
-measured: normalised observations of mean ≈ 0 and standard deviation ≈ 1 from the first steps). The evaluation
-env plays with a frozen copy of the training statistics; the checkpoint saves them.
+**Observation normalisation** is the kit's :class:`~components.envs.normalize.RunningObservationNorm`: one set
+of statistics over all envs, the mean and variance of every observation so far, equally weighted, clipped to
+±10, as CleanRL's ``NormalizeObservation`` (late in a run the statistics hardly move). Not TorchRL's
+``VecNormV2``: with equal weights (``decay=1``) it returns NaN for an observation that has been constant (the
+module of the transform says why), and a decaying average (``decay=0.99999``, about the last 10^5 steps) keeps
+moving with the policy's state distribution: measured on cartpole-swingup, seed 0, PPO with it reached a greedy
+691 at 666k env steps and then fell to 3 at 1M, its training returns from ~700 to ~210 within 40k steps, while
+the angular velocity's normalising mean drifted to 5.0 (a spinning pole). The evaluation env plays with a
+frozen copy of the training statistics; the checkpoint saves them.
 
 **Checkpoints and resume** follow :mod:`components.io.checkpoint` (no replay: ``buffer=None``). A checkpoint is
 written at the first batch ending with every env at an episode end after each ``--checkpoint-every`` env
@@ -47,10 +52,11 @@ from typing import ClassVar
 
 import torch
 from torchrl.envs import TransformedEnv
-from torchrl.envs.transforms import RewardScaling, VecNormV2
+from torchrl.envs.transforms import RewardScaling
 
 from components.checks import check_discount, check_non_negative, check_positive, check_unit_interval
 from components.envs import make_env, task_kind
+from components.envs.normalize import RunningObservationNorm
 from components.functional import spawn_seeds
 from components.io.checkpoint import check_resume, copy_saved_metrics, load_training, save_training
 from components.io.config import BaseConfig, check_counts, parse_config
@@ -124,7 +130,7 @@ class OnPolicyConfig(BaseConfig):
     """The Gaussian's initial σ (before the tanh), a learned state-independent parameter."""
 
     obs_norm: bool = True
-    """Normalise observations by running statistics (TorchRL's VecNormV2 over all envs)."""
+    """Normalise observations by the running mean and variance over all envs and steps (RunningObservationNorm)."""
 
     reward_scale: float = 1.0
     """Multiply the rewards the learner sees by this (TorchRL's RewardScaling; returns are reported unscaled)."""
@@ -191,8 +197,8 @@ def make_training_env(task: str, num_envs: int, action_repeat: int, max_steps: i
     and a reward scaling (--reward-scale; the env's ``episode_reward`` stays the unscaled return)."""
     env = make_env(task, batch_size=[num_envs], seed=seed, max_steps=max_steps,
                    **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
-    if obs_norm:  # one set of statistics for all envs (reduce_batch_dims), ≈ a running mean over 10^5 steps
-        env = TransformedEnv(env, VecNormV2(in_keys=["observation"], decay=0.99999, reduce_batch_dims=True))
+    if obs_norm:  # one set of statistics for all envs, every observation weighed equally
+        env = TransformedEnv(env, RunningObservationNorm(env.observation_spec["observation"].shape[-1]))
     if reward_scale != 1.0:
         env = TransformedEnv(env, RewardScaling(loc=0.0, scale=reward_scale, in_keys=["reward"]))
     return env
@@ -219,8 +225,8 @@ class OnPolicyParts:
     advantages: GeneralizedAdvantages
     collector: object
     eval_env: object
-    train_norm: VecNormV2 | None
-    eval_norm: VecNormV2 | None
+    train_norm: RunningObservationNorm | None
+    eval_norm: RunningObservationNorm | None
     shuffle: torch.Generator
 
     def networks(self) -> torch.nn.ModuleDict:
@@ -256,11 +262,11 @@ def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> O
     return OnPolicyParts(actor, critic, optimizer, advantages, collector, eval_env, train_norm, eval_norm, shuffle)
 
 
-def _normaliser(env) -> VecNormV2:
-    """The VecNormV2 of a :func:`make_training_env` env (TorchRL composes a reward scaling after it into one
+def _normaliser(env) -> RunningObservationNorm:
+    """The normaliser of a :func:`make_training_env` env (TorchRL composes a reward scaling after it into one
     ``Compose``)."""
     transforms = getattr(env.transform, "transforms", [env.transform])
-    return next(t for t in transforms if isinstance(t, VecNormV2))
+    return next(t for t in transforms if isinstance(t, RunningObservationNorm))
 
 
 def new_state() -> dict:
