@@ -1,12 +1,12 @@
 """Imitation learning: behaviour cloning and DAgger, learning a policy from an expert's labelled states (lecture note 004).
 
-Instead of a reward, the learner is shown what an expert does: "collect data through expert demonstration --
-sequence of states and actions ``s_0, a_0, s_1, a_1, …``, learn ``π_θ(a_t|s_t)`` from data via regression"
-(note 004). For discrete actions the regression is the cross-entropy ``−(1/N) Σ_i ln π_θ(a*_i|s_i)`` of the
-learner's softmax policy on the expert's labels ``a*_i``: **behaviour cloning**, plain supervised learning.
+Instead of a reward, the learner is shown what an expert does: the expert's trajectories
+``s_0, a_0, s_1, a_1, …`` become a dataset of (state, action) pairs, and the policy ``π_θ(a|s)`` is fitted to it
+as a regression (note 004). For discrete actions the regression is the cross-entropy
+``−(1/N) Σ_i ln π_θ(a*_i|s_i)`` of the learner's softmax policy on the expert's labels ``a*_i``: **behaviour
+cloning**, plain supervised learning.
 
-It "usually doesn't work due to drift: small mistakes add up, and take the system far from trained states".
-The learner is trained on the states the *expert* visits; when it acts, every small mistake takes it into
+On its own it tends to fail, because of drift: the learner is trained on the states the *expert* visits; when it acts, every small mistake takes it into
 states the expert never showed, where it has learned nothing and errs again. With a per-step error ε over a
 horizon ``T``, the mistake at step ``t`` costs up to the ``T − t`` steps that remain, so the gap
 ``J(expert) − J(learner)`` can grow with ``ε T²`` (Ross & Bagnell, 2010). **DAgger**, dataset aggregation

@@ -1,6 +1,7 @@
 """Behaviour cloning: supervised learning of the expert's labels, cross-entropy of the learner's softmax policy.
 
-Lecture note 004: "learn ``π_θ(a_t|s_t)`` from data via regression". For discrete actions the regression
+Lecture note 004: fit ``π_θ(a_t|s_t)`` to the expert's (state, action) pairs as a regression. For discrete
+actions the regression
 is maximum likelihood of the expert's labels, the cross-entropy
 
 ``L(θ) = −(1/N) Σ_{i=1..N} ln π_θ(a*_i | s_i)``

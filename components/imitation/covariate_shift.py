@@ -1,7 +1,7 @@
 """The covariate-shift experiment: behaviour cloning's gap grows with T², DAgger's with T, at equal label budgets.
 
-Lecture note 004: behaviour cloning "usually doesn't work due to drift: small mistakes add up, and take the
-system far from trained states"; Ross & Bagnell (2010, Theorem 2.1): a learner with per-step error ε on the
+Lecture note 004: behaviour cloning tends to fail by drift, each small mistake taking the learner further from
+the states it was trained on; Ross & Bagnell (2010, Theorem 2.1): a learner with per-step error ε on the
 expert's state distribution can lose ``J(π*) − J(π̂) ≤ T² ε`` (and, on examples like this one, does lose
 order ``ε T²``), because after a mistake at step ``t`` it is in states it was never trained on for the
 remaining ``T − t`` steps; DAgger (Ross, Gordon & Bagnell, 2011, §3) trains on the learner's own

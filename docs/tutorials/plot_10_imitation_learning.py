@@ -95,7 +95,8 @@ print(f"J(expert) = {T}, J(behaviour cloning) = {bc_value.mean():.3f}")
 # %%
 # On the road the clone drives straight with probability :math:`1 - 2\varepsilon/3`. On the verge it was
 # never shown anything, so its table is still uniform there: two of its three actions push it further
-# out. This is the lecture's "drift": "small mistakes add up, and take the system far from trained states".
+# out. This is the lecture's drift: small mistakes accumulate and carry the learner away from the
+# states it was trained on.
 # The data come from the expert's state distribution, the test from the learner's own, and the two differ
 # exactly where it matters. A mistake at step :math:`t` leaves the learner off the road, in untrained
 # states, for up to the :math:`T - t` steps that remain, so over a horizon :math:`T` the expected loss can
