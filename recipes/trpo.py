@@ -28,7 +28,8 @@ from typing import ClassVar
 
 from components.functional import normalize_advantages
 from components.io.on_policy import OnPolicyConfig, OnPolicyParts, run_on_policy
-from components.objectives.trust_region import TrustRegionUpdate
+from components.objectives.ppo import optimize_epochs
+from components.objectives.trust_region import TrustRegionUpdate, ValueRegressionLoss
 
 
 @dataclasses.dataclass
@@ -79,17 +80,17 @@ def make_update(config: Config, parts: OnPolicyParts):
     trust_region = TrustRegionUpdate(parts.actor, max_kl=config.max_kl, damping=config.damping,
                                      cg_iterations=config.cg_iterations, backtrack_ratio=config.backtrack_ratio,
                                      max_backtracks=config.max_backtracks)
+    critic_loss = ValueRegressionLoss(parts.critic)
 
     def update(batch):
         if config.normalize_advantage:
             batch.set("advantage", normalize_advantages(batch.get("advantage")))
         step = trust_region.step(batch)
-        critic_loss = TrustRegionUpdate.fit_critic(parts.critic, batch, parts.optimizer, epochs=config.critic_epochs,
-                                                   minibatch_size=config.critic_minibatch_size,
-                                                   generator=parts.shuffle)
-        critic_steps = config.critic_epochs * -(-config.batch_steps // config.critic_minibatch_size)
+        critic = optimize_epochs(batch, critic_loss, parts.optimizer, epochs=config.critic_epochs,
+                                 minibatch_size=config.critic_minibatch_size, max_grad_norm=None,
+                                 generator=parts.shuffle)
         return {"kl": step.kl, "surrogate_gain": step.improvement, "step_accepted": int(step.accepted),
-                "backtracks": step.backtracks, "loss_critic": critic_loss}, critic_steps
+                "backtracks": step.backtracks, "loss_critic": critic.last["loss_value"]}, critic.gradient_steps
 
     return update
 

@@ -140,11 +140,12 @@ def a2c_loss(actor, critic, *, entropy_coeff: float = 0.0, critic_coeff: float =
 @dataclasses.dataclass
 class EpochStats:
     """What :func:`optimize_epochs` did: the mean of each loss output over its mini-batches, the first
-    mini-batch's outputs (before any step in this batch: the ratio is exactly 1 there), and the number of
-    gradient steps."""
+    mini-batch's outputs (before any step in this batch: the ratio is exactly 1 there), the last one's, and
+    the number of gradient steps."""
 
     means: dict[str, float]
     first: dict[str, float]
+    last: dict[str, float]
     gradient_steps: int
 
 
@@ -192,5 +193,5 @@ def optimize_epochs(batch: TensorDictBase, loss_module, optimizer: torch.optim.O
             for key, value in values.items():
                 sums[key] = sums.get(key, 0.0) + value
             steps += 1
-    return EpochStats({k: v / steps for k, v in sums.items()}, first, steps)
+    return EpochStats({k: v / steps for k, v in sums.items()}, first, values, steps)
 

@@ -42,12 +42,14 @@ import dataclasses
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from components.checks import check_count, check_interval, check_non_negative, check_positive
+from components.objectives.ppo import optimize_epochs
 
-__all__ = ["conjugate_gradient", "fisher_vector_product", "policy_kl", "TrustRegionUpdate", "TrustRegionStep"]
+__all__ = ["conjugate_gradient", "fisher_vector_product", "policy_kl", "TrustRegionUpdate", "TrustRegionStep",
+           "ValueRegressionLoss"]
 
 
 def conjugate_gradient(matrix_vector_product: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
@@ -248,24 +250,26 @@ class TrustRegionUpdate:
                    minibatch_size: int = 64, generator: torch.Generator | None = None,
                    value_key="state_value", target_key="value_target") -> float:
         """Regress the critic on the value targets: ``epochs`` passes of shuffled mini-batches of
-        ``½ (v̂(s) − target)²``. Returns the last mini-batch's mean loss.
+        ``½ (v̂(s) − target)²`` (:func:`~components.objectives.optimize_epochs` over a
+        :class:`ValueRegressionLoss`, no gradient clipping). Returns the last mini-batch's mean loss.
 
         Raises:
             ValueError: counts below 1, an empty batch.
         """
-        epochs = check_count(epochs, "epochs")
-        minibatch_size = check_count(minibatch_size, "minibatch_size")
-        if batch.batch_size.numel() == 0:  # (TensorDict.numel() of an empty batch is 1 in tensordict 0.15)
-            raise ValueError("fit_critic: the batch is empty")
-        flat = batch.reshape(-1)
-        loss = torch.zeros(())
-        for _ in range(epochs):
-            order = torch.randperm(len(flat), generator=generator)
-            for start in range(0, len(flat), minibatch_size):
-                minibatch = flat[order[start:start + minibatch_size]].copy()
-                values = critic(minibatch).get(value_key)
-                loss = 0.5 * (values - minibatch.get(target_key).reshape(values.shape).detach()).pow(2).mean()
-                optimizer.zero_grad()
-                loss.backward()
-                optimizer.step()
-        return float(loss.detach())
+        stats = optimize_epochs(batch, ValueRegressionLoss(critic, value_key=value_key, target_key=target_key),
+                                optimizer, epochs=epochs, minibatch_size=minibatch_size, max_grad_norm=None,
+                                generator=generator)
+        return stats.last["loss_value"]
+
+
+class ValueRegressionLoss(torch.nn.Module):
+    """``loss_value = mean ½ (v̂(s) − target)²`` of a critic on a batch (TRPO's critic fit, by regression)."""
+
+    def __init__(self, critic, *, value_key="state_value", target_key="value_target"):
+        super().__init__()
+        self.critic, self.value_key, self.target_key = critic, value_key, target_key
+
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        values = self.critic(batch).get(self.value_key)
+        target = batch.get(self.target_key).reshape(values.shape).detach()
+        return TensorDict({"loss_value": 0.5 * (values - target).pow(2).mean()}, [])
