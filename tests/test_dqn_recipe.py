@@ -236,6 +236,7 @@ def shut_down_ray():
     ray.shutdown()
 
 
+@pytest.mark.xdist_group("worker_processes")
 @pytest.mark.parametrize("kind", ["multi", "ray"])
 def test_dqn_runs_with_worker_processes(tmp_path, kind, shut_down_ray):
     _needs(kind)
@@ -244,6 +245,7 @@ def test_dqn_runs_with_worker_processes(tmp_path, kind, shut_down_ray):
     assert summary["episodes"] == 2  # 250 agent steps per worker: each finishes one episode
 
 
+@pytest.mark.xdist_group("worker_processes")
 @pytest.mark.parametrize("kind", ["multi", "ray"])
 def test_worker_collectors_get_the_trained_weights_and_their_slices_stay_consecutive(kind, shut_down_ray):
     """Multi-process and Ray collectors (a local Ray instance): batches [workers, T], the workers act with

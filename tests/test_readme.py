@@ -151,3 +151,19 @@ def test_every_readme_command_parses_and_every_preset_says_how_long_it_takes():
             key = f"{name} --preset {flags[flags.index('--preset') + 1]}"
             assert stated.group(1) == recipe_times._human(TIMES[key]["seconds"]), (
                 f"README: `{key}` says ~{stated.group(1)}; docs/recipe_times.json measured {TIMES[key]['seconds']} s")
+
+
+def test_ci_runs_the_readmes_quickstart_commands_and_the_landing_page_shows_them():
+    """The README's two Quickstart commands are what .ci/run runs (its test command word for word) and what
+    docs/index.rst shows: a change of the test command (e.g. pytest-xdist's ``-n auto``) reaches all three."""
+    readme = README.read_text(encoding="utf-8")
+    block = re.search(r"^## Quickstart\n.*?^```bash\n(.*?)^```$", readme, flags=re.S | re.M)
+    assert block, "README.md's Quickstart has no ```bash block"
+    install, test = block.group(1).strip().splitlines()
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    ci_commands = [line.strip() for line in ci.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    assert test in ci_commands, f"CI does not run the README's test command {test!r}"
+    assert any(line.startswith(install.split(" && .venv/bin/python -m recipes")[0].replace("-e \".[test,docs]\"", "-q -e \".[test,docs]\""))
+               for line in ci_commands), "CI does not install the kit as the README does"
+    index = INDEX.read_text(encoding="utf-8")
+    assert f"   {install}\n   {test}\n" in index
