@@ -28,6 +28,8 @@ eligibility traces are not a loss but an updater (:class:`EligibilityTraceUpdate
   bootstraps), TorchRL's ``ClipPPOLoss`` and ``A2CLoss`` with CleanRL's defaults, and the epochs of mini-batches.
 * :mod:`~components.objectives.trust_region` -- TRPO's policy update (:class:`TrustRegionUpdate`): the natural
   gradient by conjugate gradient on Fisher-vector products, scaled to a KL radius, with a line search.
+* :mod:`~components.objectives.target_updates` -- :class:`FusedSoftUpdate`, TorchRL's Polyak target update
+  ``w⁻ ← (1 − τ) w⁻ + τ w`` in one fused call per gradient step.
 """
 
 from components.objectives.mc_control import MCControlLoss, first_visit_mask, sample_average_weights
@@ -40,6 +42,7 @@ from components.objectives.sparse_traces import SparseTraceUpdater
 from components.objectives.policy_gradient import PolicyGradientLoss, baseline_advantages, episode_step_index
 from components.objectives.actor_critic import ActorCriticLoss, ActorCriticTraces
 from components.objectives.ppo import EpochStats, GeneralizedAdvantages, a2c_loss, optimize_epochs, ppo_loss
+from components.objectives.target_updates import FusedSoftUpdate
 from components.objectives.trust_region import TrustRegionStep, TrustRegionUpdate, conjugate_gradient, fisher_vector_product, policy_kl
 
 __all__ = [
@@ -53,6 +56,7 @@ __all__ = [
     "BOOTSTRAPS",
     "CORRECTIONS",
     "DeepQLoss",
+    "FusedSoftUpdate",
     "EligibilityTraceUpdater",
     "TrueOnlineTDLambda",
     "control_trace_step",

@@ -60,6 +60,7 @@ joint one-step targets equal DQNLoss's.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import torch
@@ -231,9 +232,34 @@ class ActionValueLoss(LossModule):
         """Importance sampling and Retrace use ``ρ = π/μ``; Tree-Backup and Q(λ) need no μ at all."""
         return self.correction in ("is", "retrace")
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys this loss reads from stored steps (TorchRL's ``in_keys`` of a loss): what a replay memory
+        must keep. ``update_mask`` and ``priority_weight`` are not among them: they are written at sampling
+        time. A recipe stores ``batch.select(*loss.in_keys)`` and leaves out what the collector writes for
+        its own use (the policy's ``action_value``, ``step_count``, ``episode_reward``...), which makes
+        every sample cheaper to index."""
+        keys = self.tensor_keys
+        read = [keys.observation, keys.action, ("next", keys.observation), keys.reward, keys.terminated]
+        if self.correction is not None or self.n_steps > 1:
+            read.append(keys.done)  # where a multi-step return stops (a one-step target needs terminated only)
+        if self.bootstrap == "sarsa":
+            read.append(keys.next_action)
+        if self.bootstrap == "expected_sarsa" and self.target_policy is None:
+            read += [keys.next_action_probs] + ([keys.action_probs] if self.correction is not None else [])
+        if self.needs_behaviour_log_prob:
+            read.append(keys.action_log_prob)
+        return read
+
     # ------------------------------------------------------------------ inputs and network calls
     def _per_step(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         return per_step_entry(tensordict, key, type(self).__name__)
+
+    def _required(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__} needs {key!r} in the input")
+        return value
 
     def _actions(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         """Int ``[*B, T]`` (joint) or ``[*B, T, D]`` (decoupled)."""
@@ -245,12 +271,45 @@ class ActionValueLoss(LossModule):
         return self._per_step(tensordict, key).long()
 
     def _action_values(self, observation: torch.Tensor, batch_size, target: bool = False) -> torch.Tensor:
-        """``Q(s, ·)`` of the online weights, or of the target copy with ``target=True`` (if there is one)."""
+        """``Q(s, ·)`` of the online weights, or of the target copy with ``target=True`` (if there is one).
+
+        A network with a tensor method ``action_values(observation)`` (:class:`~components.modules.MLPQ`,
+        :class:`~components.modules.DecoupledQ`) is called with the tensor, and the target weights are read
+        by a copy of it that holds them (:meth:`_target_network`); any other TensorDict module is called on
+        a TensorDict, with the target weights swapped in by TorchRL's ``to_module`` for the call. Same
+        numbers; the first way skips two TensorDict round trips and the swap, a fifth of a DQN gradient
+        step (docs/benchmarks.rst, "Where a DQN gradient step goes")."""
+        network = self.value_network
+        if callable(getattr(network, "action_values", None)):
+            if target and self.delay_value:
+                network = self._target_network()
+            return network.action_values(observation)
         inputs = TensorDict({self.tensor_keys.observation: observation}, batch_size=batch_size)
         if target and self.delay_value:
             with self.target_value_network_params.to_module(self.value_network):
                 return self.value_network(inputs).get(self.tensor_keys.action_value)
         return self.value_network(inputs).get(self.tensor_keys.action_value)
+
+    def _target_network(self):
+        """A copy of the value network whose tensors *are* the target parameters ``w⁻`` (not copies of them):
+        the target updaters and an in-place ``load_state_dict`` change ``w⁻`` in place, so the copy always
+        computes ``Q(·; w⁻)``. Made on first use; :meth:`_apply` (``.to(device)``, ``.double()``) and
+        ``load_state_dict`` replace or may replace the tensors, so they drop it and the next call makes it
+        again. Not a registered submodule: it adds nothing to ``parameters()`` or the state dict."""
+        linked = self.__dict__.get("_linked_target_network")
+        if linked is None:
+            linked = copy.deepcopy(self.value_network)
+            self.target_value_network_params.to_module(linked)
+            self.__dict__["_linked_target_network"] = linked
+        return linked
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__.pop("_linked_target_network", None)
+        return super()._apply(fn, *args, **kwargs)
+
+    def load_state_dict(self, *args, **kwargs):
+        self.__dict__.pop("_linked_target_network", None)
+        return super().load_state_dict(*args, **kwargs)
 
     def _policy_probabilities(self, tensordict, q_values, observation, key) -> torch.Tensor:
         """``π(·|s)`` of Expected SARSA's target policy: from the input under ``key``, else from ``target_policy``."""
@@ -267,22 +326,37 @@ class ActionValueLoss(LossModule):
         return q_values.mean(-1) if self.decoupled else q_values
 
     # ------------------------------------------------------------------ targets
-    def bootstrap_values(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``b(s_{t+1})`` of every step ``[*B, T]`` (no gradient): ``Q(s', a')``, ``Σ π Q(s', ·)`` or ``max Q(s', ·)``."""
-        batch_size = tensordict.batch_size
+    def bootstrap_values(self, tensordict: TensorDictBase, where: torch.Tensor | None = None) -> torch.Tensor:
+        """``b(s_{t+1})`` of every step ``[*B, T]`` (no gradient): ``Q(s', a')``, ``Σ π Q(s', ·)`` or ``max Q(s', ·)``.
+
+        ``where``: bool ``[*B, T]``, the steps whose ``b`` is needed; only their next states go through the
+        networks and the other entries are 0 (an n-step return reads ``b`` at a few steps of a slice only)."""
         with torch.no_grad():
-            next_observation = tensordict.get(("next", self.tensor_keys.observation))
-            next_q = self._action_values(next_observation, batch_size, target=True)
-            picking = self._action_values(next_observation, batch_size) if self._picks_online else next_q
-            if self.bootstrap == "sarsa":
-                return joint_action_value(next_q, self._next_action(tensordict), decoupled=self.decoupled)
-            if self.bootstrap == "q_learning":
-                if picking is next_q:
-                    return self._value(next_q.amax(-1))
-                return joint_action_value(next_q, picking.argmax(-1), decoupled=self.decoupled)
-            probabilities = self._policy_probabilities(tensordict, picking, next_observation,
-                                                       self.tensor_keys.next_action_probs)
-            return self._value(expected_values(next_q, probabilities))
+            next_observation = self._required(tensordict, ("next", self.tensor_keys.observation))
+            event_dims = next_observation.ndim - tensordict.batch_dims  # 1 for features, 0 for state ids
+            if where is None:
+                return self._bootstrap(tensordict, next_observation, event_dims, lambda value: value)
+            values = self._bootstrap(tensordict, next_observation[where], event_dims, lambda value: value[where])
+            return torch.zeros(where.shape, dtype=values.dtype, device=values.device).masked_scatter_(where, values)
+
+    def _bootstrap(self, tensordict, next_observation, event_dims: int, select) -> torch.Tensor:
+        """``b`` for the next states given; ``select`` picks the matching entries of other per-step inputs."""
+        shape = next_observation.shape[: next_observation.ndim - event_dims]
+        next_q = self._action_values(next_observation, shape, target=True)
+        picking = self._action_values(next_observation, shape) if self._picks_online else next_q
+        if self.bootstrap == "sarsa":
+            return joint_action_value(next_q, select(self._next_action(tensordict)), decoupled=self.decoupled)
+        if self.bootstrap == "q_learning":
+            if picking is next_q:
+                return self._value(next_q.amax(-1))
+            return joint_action_value(next_q, picking.argmax(-1), decoupled=self.decoupled)
+        key = self.tensor_keys.next_action_probs
+        given = tensordict.get(key, None)
+        if given is not None:
+            probabilities = select(given).to(picking.dtype)
+        else:
+            probabilities = self._policy_probabilities(TensorDict(), picking, next_observation, key)
+        return self._value(expected_values(next_q, probabilities))
 
     @property
     def _picks_online(self) -> bool:
@@ -294,11 +368,13 @@ class ActionValueLoss(LossModule):
             raise KeyError(f"SARSA needs the next action under {self.tensor_keys.next_action!r}")
         return self._actions(tensordict, self.tensor_keys.next_action)
 
-    def targets(self, tensordict: TensorDictBase, q_values: torch.Tensor | None = None) -> torch.Tensor:
-        """The targets ``G_t`` ``[*B, T]`` (no gradient). ``q_values``: the online ``Q(s_t, ·)`` if already computed."""
+    def targets(self, tensordict: TensorDictBase, q_values: torch.Tensor | None = None,
+                bootstrap_where: torch.Tensor | None = None) -> torch.Tensor:
+        """The targets ``G_t`` ``[*B, T]`` (no gradient). ``q_values``: the online ``Q(s_t, ·)`` if already computed;
+        ``bootstrap_where``: the steps whose bootstrap value the returns read (:meth:`bootstrap_values`)."""
         keys = self.tensor_keys
         with torch.no_grad():
-            next_values = self.bootstrap_values(tensordict)
+            next_values = self.bootstrap_values(tensordict, bootstrap_where)
             rewards = self._per_step(tensordict, keys.reward).to(next_values.dtype)
             terminated = self._per_step(tensordict, keys.terminated).bool()
             if self.correction is None and self.n_steps == 1:
@@ -311,7 +387,7 @@ class ActionValueLoss(LossModule):
     def _lambda_returns(self, tensordict, q_values, rewards, next_values, terminated, done) -> torch.Tensor:
         keys = self.tensor_keys
         batch_size = tensordict.batch_size
-        observation = tensordict.get(keys.observation)
+        observation = self._required(tensordict, keys.observation)
         action = self._actions(tensordict, keys.action)
         online = q_values.detach() if q_values is not None else self._action_values(observation, batch_size)
         evaluated = self._action_values(observation, batch_size, target=True) if self.delay_value else online
@@ -355,18 +431,18 @@ class ActionValueLoss(LossModule):
         if tensordict.batch_dims < 1:
             raise ValueError(f"{type(self).__name__} needs a time dimension last: pass tensordict.unsqueeze(-1) "
                              f"for one step or for transitions")
-        action = self._actions(tensordict, keys.action)
-        q_values = self._action_values(tensordict.get(keys.observation), tensordict.batch_size)
-        chosen = joint_action_value(q_values, action, decoupled=self.decoupled)
-        target = self.targets(tensordict, q_values).to(chosen.dtype)
-        error = target - chosen
-        if self.loss_function == "l2":
-            per_step = 0.5 * error.pow(2)
-        else:
-            per_step = F.smooth_l1_loss(chosen, target, reduction="none")
         mask = None
         if tensordict.get(keys.update_mask, None) is not None:
             mask = self._per_step(tensordict, keys.update_mask).bool()
+        if mask is not None and self.correction is None and self.gather_updated_steps and self._rows_are_free:
+            return self._forward_updated_steps(tensordict, mask)
+        action = self._actions(tensordict, keys.action)
+        q_values = self._action_values(self._required(tensordict, keys.observation), tensordict.batch_size)
+        chosen = joint_action_value(q_values, action, decoupled=self.decoupled)
+        target = self.targets(tensordict, q_values).to(chosen.dtype)
+        error = target - chosen
+        per_step = self._distance(chosen, target, error)
+        if mask is not None:
             per_step = torch.where(mask, per_step, torch.zeros_like(per_step))
             error = torch.where(mask, error, torch.zeros_like(error))
         if tensordict.get(keys.priority_weight, None) is not None:
@@ -375,6 +451,59 @@ class ActionValueLoss(LossModule):
             loss = per_step.sum()
         else:
             loss = per_step.sum() / (mask.sum().clamp_min(1) if mask is not None else max(per_step.numel(), 1))
-        td_error = error.detach()
-        tensordict.set(keys.priority, td_error.abs())
+        return self._output(tensordict, loss, error.detach())
+
+    gather_updated_steps: bool = True
+    """With an ``update_mask``, no correction and a network that maps rows on their own, run the networks on
+    the updated steps and the bootstrap states their returns read only (:meth:`_forward_updated_steps`);
+    ``False`` runs them on every step and masks afterwards. Same loss and TD errors (up to float rounding);
+    a test compares the two."""
+
+    @property
+    def _rows_are_free(self) -> bool:
+        """The network maps each observation on its own, so a gathered subset of rows can go through it: a
+        network with the tensor method ``action_values`` (:class:`~components.modules.MLPQ`,
+        :class:`~components.modules.DecoupledQ`). A batched table or linear head reads run ``i``'s
+        observations with run ``i``'s weights and needs the runs' layout kept."""
+        return callable(getattr(self.value_network, "action_values", None))
+
+    def _forward_updated_steps(self, tensordict: TensorDictBase, mask: torch.Tensor) -> TensorDictBase:
+        """The loss on the steps of ``update_mask`` only. A slice of ``2n − 1`` steps sampled for n-step returns
+        updates its first ``n`` steps (all of them where it ends an episode), and their returns bootstrap from
+        the states ``n − 1`` and more steps in, or where an episode stops: so the online network's forward and
+        backward passes run on those ``n`` steps, and the bootstrap passes on the states the returns read,
+        instead of every step of the slice (3 of 5 for the dqn recipe's n = 3). A one-step or n-step return
+        does not read ``Q(s_t, ·)`` of other steps, which is why a correction (λ-returns) takes the full path."""
+        keys = self.tensor_keys
+        observation = self._required(tensordict, keys.observation)[mask]
+        chosen = joint_action_value(self._action_values(observation, observation.shape[:1]),
+                                    self._actions(tensordict, keys.action)[mask], decoupled=self.decoupled)
+        target = self.targets(tensordict, bootstrap_where=self._bootstrap_steps(tensordict, mask))[mask]
+        target = target.to(chosen.dtype)
+        error = target - chosen
+        per_step = self._distance(chosen, target, error)
+        if tensordict.get(keys.priority_weight, None) is not None:
+            per_step = per_step * self._per_step(tensordict, keys.priority_weight)[mask].to(per_step.dtype)
+        loss = per_step.sum() if self.reduction == "sum" else per_step.sum() / max(per_step.numel(), 1)
+        every_step = torch.zeros(mask.shape, dtype=error.dtype, device=error.device)
+        return self._output(tensordict, loss, every_step.masked_scatter_(mask, error.detach()))
+
+    def _bootstrap_steps(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
+        """Steps whose ``b(s_{t+1})`` a return of an updated step may read: the updated steps themselves for
+        one-step targets; for n-step returns every step ``n − 1`` or more into the slice, every step where an
+        episode ends, and the slice's last step (where :func:`~components.functional.n_step_returns` bootstraps)."""
+        if self.n_steps == 1:
+            return mask
+        length = mask.shape[-1]
+        index = torch.arange(length, device=mask.device)
+        reachable = (index >= self.n_steps - 1) | (index == length - 1)
+        return reachable | self._per_step(tensordict, self.tensor_keys.done).bool()
+
+    def _distance(self, chosen: torch.Tensor, target: torch.Tensor, error: torch.Tensor) -> torch.Tensor:
+        if self.loss_function == "l2":
+            return 0.5 * error.pow(2)
+        return F.smooth_l1_loss(chosen, target, reduction="none")
+
+    def _output(self, tensordict: TensorDictBase, loss: torch.Tensor, td_error: torch.Tensor) -> TensorDictBase:
+        tensordict.set(self.tensor_keys.priority, td_error.abs())
         return TensorDict({"loss_td": loss, "td_error": td_error}, batch_size=[])
