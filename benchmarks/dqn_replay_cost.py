@@ -26,7 +26,6 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402  (torch before dm_control: see components/envs/dm_control.py)
-from torchrl.objectives import SoftUpdate  # noqa: E402
 
 from components.data.replay import TRAJECTORY_KEY  # noqa: E402
 from components.loops.collection import flat_batch, make_collector  # noqa: E402
@@ -47,8 +46,9 @@ def filled_agent(config: dqn.Config, batch, fill: int, cache_boundaries: bool):
     """The recipe's loss, optimizer, target updater and replay, the replay holding ``fill`` agent steps."""
     _, _, _, _, loss = dqn.build_agent(config, config.seed)
     buffer = dqn.build_replay(config, cache_boundaries=cache_boundaries)
-    agent = dict(loss=loss, optimizer=torch.optim.Adam(loss.parameters(), lr=config.lr),
-                 target_updater=SoftUpdate(loss, tau=config.tau), buffer=buffer, batch=batch, copies=0,
+    agent = dict(loss=loss, optimizer=dqn.make_optimizer(loss, config.lr),
+                 target_updater=dqn.FusedSoftUpdate(loss, tau=config.tau), buffer=buffer,
+                 batch=batch.select(*dqn.replay_keys(config, loss)), copies=0,
                  ids_per_copy=int(batch[TRAJECTORY_KEY].max()) + 1)
     for _ in range(max(1, fill // batch.numel())):
         write(agent, batch.numel())

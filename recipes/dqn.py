@@ -11,7 +11,7 @@ control from states (DecQN, Seyde et al. 2023: per-dimension heads over bang-off
         sample slices of D, starting at i w.p. ∝ p_i^α    sample_slices / buffer.sample (prioritized)
         y ← r + … + γ^n Q(s_{t+n}, argmax_a Q(s_{t+n}, a; w); w⁻)     DeepQLoss (double DQN, n-step or Retrace)
         w ← w − η ∇_w ℓ(y − Q(s, a; w))                   Adam on the Huber loss
-        w⁻ ← (1 − τ) w⁻ + τ w                             torchrl.objectives.SoftUpdate
+        w⁻ ← (1 − τ) w⁻ + τ w                             FusedSoftUpdate (TorchRL's SoftUpdate, one fused lerp)
         p_i ← |y − Q(s, a; w)| for the sampled steps      buffer.update_tensordict_priority
 
 Steps are collected by TorchRL's ``Collector`` in batches of ``--frames-per-batch`` agent steps; every
@@ -44,18 +44,20 @@ import dataclasses
 from typing import ClassVar
 import functools
 import pathlib
+import time
 
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import TransformedEnv
-from torchrl.objectives import SoftUpdate
 
 from components.data import complete_returns_mask, make_replay_buffer, sample_batch
+from components.data.replay import TRAJECTORY_KEY
 from components.envs import make_env, task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import CORRECTIONS, DeepQLoss
+from components.objectives.target_updates import FusedSoftUpdate
 from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_counts, parse_config
 from components.io.plots import plot_greedy_and_training_returns
 from components.checks import check_finite
@@ -306,6 +308,26 @@ def build_replay(config: Config, scratch_dir: pathlib.Path | None = None, cache_
                               generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
 
 
+def make_optimizer(loss: DeepQLoss, lr: float) -> torch.optim.Adam:
+    """Adam over the loss's trainable weights, in PyTorch's default (single-tensor) implementation on the CPU.
+
+    PyTorch's fused kernel (``fused=True``) ran the Adam step 3.5x faster for the 256-256 MLP, and its
+    weights differ from these only by float rounding at first (3e-8 after 50 steps), but rounding grows
+    in a run: at the zoo settings on CartPole-v1 (benchmarks/dqn_vs_sb3.py) seeds 0-2 ended at greedy
+    returns of 114, 161 and 95 with it and 500, 451 and 500 without. Until more seeds say whether that is
+    chance, the recipe keeps the implementation its results were measured with."""
+    return torch.optim.Adam(loss.parameters(), lr=lr)
+
+
+def replay_keys(config: Config, loss: DeepQLoss) -> list:
+    """What the replay memory stores of each collected step: the keys the loss reads
+    (:attr:`~components.objectives.ActionValueLoss.in_keys`) and, for slices, the collector's trajectory
+    ids that tell episodes apart. The rest of what the collector writes (the policy's ``action_value``,
+    ``step_count``, ``episode_reward``, the root ``done`` flags...) is left out: each sample indexes half
+    as many tensors."""
+    return [*loss.in_keys, *([TRAJECTORY_KEY] if config.slice_len is not None else [])]
+
+
 BUDGET_FLAGS = ("frames", "eval_every", "eval_episodes", "checkpoint_every", "ray_address")
 """Config fields a resumed run may change (besides the runtime flags of every recipe): how long it runs, how
 often it evaluates and saves, where Ray runs. Every other field defines the experiment and must match."""
@@ -321,7 +343,7 @@ class Parts:
     actor: EpsilonGreedyActor
     loss: DeepQLoss
     optimizer: torch.optim.Optimizer
-    target_updater: SoftUpdate
+    target_updater: FusedSoftUpdate
     buffer: object
     collector: object
     eval_env: object
@@ -335,8 +357,8 @@ def build(config: Config, run: RunDir) -> Parts:
     eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
                         **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
     eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
-    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    target_updater = SoftUpdate(loss, tau=config.tau)
+    optimizer = make_optimizer(loss, config.lr)
+    target_updater = FusedSoftUpdate(loss, tau=config.tau)
     buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
     collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                seed=config.seed, workers=config.workers, ray_address=config.ray_address)
@@ -348,7 +370,8 @@ def new_state(config: Config) -> dict:
     ``losses``: those of the gradient steps since the last logged episode (their mean goes into its row);
     ``metrics_rows``: rows written to metrics.csv (a resumed run copies that many from the saved run)."""
     return dict(agent_steps=0, updates=0, episodes=0, next_eval=0, next_checkpoint=config.checkpoint_every,
-                history=[], evals=[], eval_wall_s=[], wall_s_before=0.0, losses=[], metrics_rows=0)
+                history=[], evals=[], eval_wall_s=[], wall_s_before=0.0, losses=[], metrics_rows=0,
+                collect_s=0.0, update_s=0.0)
 
 
 def resume(checkpoint, parts: Parts, run: RunDir) -> dict:
@@ -396,9 +419,11 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     try:
         if not state["evals"]:
             evaluate()  # the untrained policy
+        waiting_since = time.perf_counter()
         for batch in collector:
+            state["collect_s"] = state.get("collect_s", 0.0) + time.perf_counter() - waiting_since
             batch = flat_batch(batch)  # [workers, T] -> [workers·T], each worker's steps consecutive
-            buffer.extend(batch)
+            buffer.extend(batch.select(*replay_keys(config, parts.loss)))
             state["agent_steps"] += batch.numel()
             env_steps = state["agent_steps"] * config.action_repeat
             actor.step(batch.numel())
@@ -412,6 +437,7 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
             run.results.update(progress(config, state))
             if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
                 due = int(state["agent_steps"] * config.updates_per_step) - state["updates"]
+                updating_since = time.perf_counter()
                 for _ in range(due):
                     last_loss = update(config, parts.loss, parts.optimizer, parts.target_updater, buffer,
                                        state["updates"])
@@ -420,6 +446,7 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
                     run.results["updates"] = state["updates"]
                 if due > 0:
                     sync_weights(collector)  # workers act with the new weights
+                state["update_s"] = state.get("update_s", 0.0) + time.perf_counter() - updating_since
             bar.update(batch.numel() * config.action_repeat)
             signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
                                  "loss": last_loss, "ε": actor.epsilon})
@@ -431,6 +458,7 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
             if env_steps >= state["next_checkpoint"] and done[-1]:
                 save("periodic")
                 state["next_checkpoint"] += config.checkpoint_every
+            waiting_since = time.perf_counter()
         save("finished")
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (RunTerminated)
         save("interrupted")
@@ -456,16 +484,19 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
     torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
     optimizer.step()
     target_updater.step()
-    if config.prioritized:
-        buffer.update_tensordict_priority(sample.reshape(-1))
+    if config.prioritized:  # (the two keys TorchRL reads: reshaping the whole sample costs more than the update)
+        buffer.update_tensordict_priority(sample.select("index", loss.tensor_keys.priority).reshape(-1))
     return out["loss_td"].item()
 
 
 def progress(config: Config, state: dict) -> dict:
     """The counts of the training ``state`` that go into the summary (and into ``run.results`` as the run goes,
-    so that an interrupted or failed run's summary has them)."""
+    so that an interrupted or failed run's summary has them), and where the time went, over the whole run:
+    ``collect_s`` waiting for the collector's batches (acting and stepping the envs), ``update_s`` in the
+    gradient steps (sampling, loss, backward, Adam, target and priority updates)."""
     return dict(env_steps=state["agent_steps"] * config.action_repeat, agent_steps=state["agent_steps"],
-                action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"])
+                action_repeat=config.action_repeat, episodes=state["episodes"], updates=state["updates"],
+                collect_s=round(state.get("collect_s", 0.0), 2), update_s=round(state.get("update_s", 0.0), 2))
 
 
 def head_used(parts: Parts) -> str:
