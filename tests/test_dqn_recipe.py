@@ -39,6 +39,25 @@ def test_dqn_runs_and_writes_its_outputs(tmp_path, flags):
         assert (tmp_path / "run" / name).is_file(), name
     assert not (tmp_path / "run" / "checkpoint.tmp").exists() and not (tmp_path / "run" / "checkpoint.old").exists()
     assert summary["head"] == ("joint" if "joint" in flags else "decoupled")
+    # where the time went: collecting and updating, both measured, together within the run's wall time
+    assert summary["collect_s"] > 0 and summary["update_s"] > 0
+    assert summary["collect_s"] + summary["update_s"] <= summary["wall_time_s"]
+
+
+def test_the_replay_memory_keeps_what_the_loss_reads_and_not_what_the_collector_writes_for_itself(tmp_path):
+    """The stored keys are the loss's in_keys (and the trajectory ids of slices): the policy's action values,
+    step counts and running returns stay out of the replay memory."""
+    config = dqn.parse_config(dqn.Config, TINY + ["--out", str(tmp_path)])
+    _, _, _, _, loss = dqn.build_agent(config, 0)
+    keys = dqn.replay_keys(config, loss)
+    assert ("next", "observation") in keys and ("collector", "traj_ids") in keys and ("next", "done") in keys
+    assert "action_value" not in keys and "step_count" not in keys and ("next", "episode_reward") not in keys
+    one_step = dqn.parse_config(dqn.Config, TINY + ["--n-steps", "1", "--out", str(tmp_path)])
+    _, _, _, _, one_step_loss = dqn.build_agent(one_step, 0)
+    assert ("collector", "traj_ids") not in dqn.replay_keys(one_step, one_step_loss)  # transitions, not slices
+    retrace = dqn.parse_config(dqn.Config, TINY + ["--correction", "retrace", "--out", str(tmp_path)])
+    _, _, _, _, retrace_loss = dqn.build_agent(retrace, 0)
+    assert "action_log_prob" in dqn.replay_keys(retrace, retrace_loss)  # μ(a|s) for the importance ratios
 
 
 def test_a_gymnasium_task_trains_with_the_default_flags_and_a_joint_head(tmp_path):
