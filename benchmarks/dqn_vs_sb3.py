@@ -9,6 +9,10 @@ Stable-Baselines3 is not a dependency of the kit: install it into the benchmark'
   block of ``--updates`` gradient steps; the driver asks the variants in turn, one block at a time, for
   ``--repeats`` rounds, so that they share the machine's load. The table gives the medians and the
   median, over rounds, of each variant's time divided by the first variant's (measured in the same round).
+* ``--what collect``: milliseconds per env step of acting and stepping alone (no gradient steps), ε held
+  at 0.04 so that the network picks the actions, in blocks of 256 steps timed in turn as above.
+* ``--what profile``: where a gradient step of this checkout goes, by the profiler labels of
+  ``dqn.update``'s phases (sampling, loss, backward and clipping, Adam, target update, priorities).
 * ``--what run``: whole training runs of ``--frames`` env steps, ``--seeds`` seeds, one run at a time, the
   variants alternating: env steps per second of training (acting, stepping and updating; the kit's two
   evaluations, before and after, are left out, and SB3 evaluates after training), gradient steps per second
@@ -26,6 +30,7 @@ SB3 copies the weights every 10 env steps, the kit moves them by τ = 0.005 afte
 Run (each line one measurement; ``--what run`` takes about 15 minutes per variant at 50k steps and 3 seeds)::
 
     python benchmarks/dqn_vs_sb3.py --what update --variants kit sb3
+    python benchmarks/dqn_vs_sb3.py --what profile --settings defaults --task cartpole-swingup
     python benchmarks/dqn_vs_sb3.py --what run --variants kit sb3 --seeds 0 1 2
     git worktree add /tmp/kit-before <commit> && \\
         python benchmarks/dqn_vs_sb3.py --what update --settings defaults --task cartpole-swingup \\
@@ -67,8 +72,9 @@ def kit_flags(settings: str, task: str) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------------- workers
-def kit_update_worker(settings: str, task: str, fill: int) -> None:
-    """Fill the recipe's replay memory, then time ``update`` blocks on the driver's word (stdin: a count)."""
+def filled_kit_agent(settings: str, task: str, fill: int):
+    """The recipe's agent with ``fill`` steps of its untrained policy in its replay memory:
+    ``(dqn module, config, loss, optimizer, target updater, buffer)``."""
     import torch
 
     from components.loops.collection import flat_batch, make_collector
@@ -87,11 +93,36 @@ def kit_update_worker(settings: str, task: str, fill: int) -> None:
             break
     collector.shutdown()
     make_optimizer = getattr(dqn, "make_optimizer", lambda loss, lr: torch.optim.Adam(loss.parameters(), lr=lr))
-    optimizer = make_optimizer(loss, config.lr)
     updater_class = getattr(dqn, "FusedSoftUpdate", None) or getattr(dqn, "SoftUpdate")
-    target_updater = updater_class(loss, tau=config.tau)
-    step = 0
-    _serve(lambda n: _time_kit_updates(dqn, config, loss, optimizer, target_updater, buffer, n, step))
+    return dqn, config, loss, make_optimizer(loss, config.lr), updater_class(loss, tau=config.tau), buffer
+
+
+def kit_update_worker(settings: str, task: str, fill: int) -> None:
+    """Fill the recipe's replay memory, then time ``update`` blocks on the driver's word (stdin: a count)."""
+    agent = filled_kit_agent(settings, task, fill)
+    _serve(lambda n: _time_kit_updates(*agent, n, 0))
+
+
+def profile_kit(args) -> None:
+    """Where a gradient step of this checkout goes: the profiler labels of ``dqn.update``'s phases, summed."""
+    from torch.profiler import ProfilerActivity, profile
+
+    dqn, config, loss, optimizer, target_updater, buffer = agent = filled_kit_agent(args.settings, args.task, args.fill)
+    _time_kit_updates(*agent, 20, 0)  # warm-up
+    plain = statistics.median(_time_kit_updates(*agent, args.updates, 0) for _ in range(3))
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        profiled = _time_kit_updates(*agent, args.updates, 0)
+    totals = {event.key: event.cpu_time_total / 1000 / args.updates for event in profiler.key_averages()
+              if event.key in dqn.UPDATE_PHASES}
+    print(f"\n{args.settings} settings ({'CartPole-v1' if args.settings == 'equal' else args.task}), "
+          f"{args.fill} stored steps: {plain:.2f} ms per gradient step ({profiled:.2f} under the profiler)\n")
+    print("| phase | ms per gradient step (profiled) | share |")
+    print("| --- | ---: | ---: |")
+    for phase in dqn.UPDATE_PHASES:
+        if phase in totals:
+            print(f"| {phase} | {totals[phase]:.2f} | {totals[phase] / profiled:.0%} |")
+    rest = profiled - sum(totals.values())
+    print(f"| the rest (Python between the phases, .item()) | {rest:.2f} | {rest / profiled:.0%} |")
 
 
 def _time_kit_updates(dqn, config, loss, optimizer, target_updater, buffer, n, step) -> float:
@@ -185,12 +216,16 @@ def parse_variant(name: str) -> tuple[str, pathlib.Path | None]:
     raise SystemExit(f"--variants: each is sb3, kit or kit@<folder of a checkout>, got {name!r}")
 
 
-def measure_updates(args) -> None:
+def measure_blocks(args) -> None:
+    """``--what update`` or ``collect``: blocks timed in the variants' worker processes, in turn."""
+    collect = args.what == "collect"
+    unit = "env step" if collect else "gradient step"
+    block = args.updates if not collect else 256
     workers = {}
     for name in args.variants:
         kind, tree = parse_variant(name)
-        command = [sys.executable, __file__, "--worker", kind, "--settings", args.settings, "--task", args.task,
-                   "--fill", str(args.fill)]
+        command = [sys.executable, __file__, "--worker", f"{kind}-collect" if collect else kind, "--settings",
+                   args.settings, "--task", args.task, "--fill", str(args.fill)]
         workers[name] = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                          env=_env(tree or ROOT), cwd=str(tree or ROOT))
     times = {name: [] for name in workers}
@@ -198,24 +233,65 @@ def measure_updates(args) -> None:
         for name, worker in workers.items():  # every fill finished before the first timed block
             if worker.stdout.readline().strip() != "ready":
                 raise SystemExit(f"the worker of {name} failed before it was ready")
-            _ask(worker, 20)  # warm-up: allocator, first priorities written
+            _ask(worker, block if collect else 20)  # warm-up: allocator, first priorities, the collector built
         for repeat in range(args.repeats):
             order = list(workers) if repeat % 2 == 0 else list(workers)[::-1]
             for name in order:
-                times[name].append(_ask(workers[name], args.updates))
+                times[name].append(_ask(workers[name], block))
     finally:
         for worker in workers.values():
             worker.stdin.close()
             worker.wait()
     first = args.variants[0]
+    what = f"{args.fill} stored steps, " if not collect else "acting and stepping only (ε = 0.04), "
     print(f"\n{args.settings} settings ({'CartPole-v1' if args.settings == 'equal' else args.task}), "
-          f"{args.fill} stored steps, {args.repeats} rounds of {args.updates} gradient steps\n")
-    print(f"| variant | ms per gradient step (median) | time / {first}'s (median of rounds) | gradient steps/s |")
+          f"{what}{args.repeats} rounds of {block} {unit}s\n")
+    print(f"| variant | ms per {unit} (median) | time / {first}'s (median of rounds) | {unit}s/s |")
     print("| --- | ---: | ---: | ---: |")
     for name, values in times.items():
         ratio = statistics.median(a / b for a, b in zip(values, times[first]))
         median = statistics.median(values)
-        print(f"| {name} | {median:.2f} | {ratio:.2f}x | {1000 / median:.0f} |")
+        print(f"| {name} | {median:.3f} | {ratio:.2f}x | {1000 / median:.0f} |")
+
+
+def kit_collect_worker(settings: str, task: str) -> None:
+    """The recipe's collector with its policy at a constant ε = 0.04: blocks of env steps on the driver's word."""
+    import torch
+
+    from components.loops.collection import make_collector
+    from recipes import dqn
+
+    torch.set_num_threads(1)
+    config = dqn.parse_config(dqn.Config, kit_flags(settings, task) + ["--no-progress", "--epsilon-start", "0.04"])
+    make_agent_env, _, _, policy, _ = dqn.build_agent(config, config.seed)
+    collectors = {}
+
+    def block(n: int) -> float:
+        if n not in collectors:  # one collector per block size (the warm-up's and the timed blocks')
+            collectors[n] = iter(make_collector("single", make_agent_env, policy, frames_per_batch=n, seed=0))
+        start = time.perf_counter()
+        next(collectors[n])
+        return (time.perf_counter() - start) * 1000 / n
+
+    _serve(block)
+
+
+def sb3_collect_worker() -> None:
+    """SB3's DQN collecting without gradient steps, ε = 0.04 from the start (its network picks the actions)."""
+    import torch
+    from stable_baselines3 import DQN
+
+    torch.set_num_threads(1)
+    model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu", **{**SB3_EQUAL, "learning_starts": 0,
+                "gradient_steps": 0, "exploration_initial_eps": 0.04})
+    model.learn(100)
+
+    def block(n: int) -> float:
+        start = time.perf_counter()
+        model.learn(n, reset_num_timesteps=False)
+        return (time.perf_counter() - start) * 1000 / n
+
+    _serve(block)
 
 
 def _ask(worker, n: int) -> float:
@@ -259,7 +335,7 @@ def measure_runs(args) -> None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--what", choices=("update", "run"), default="update")
+    parser.add_argument("--what", choices=("update", "collect", "run", "profile"), default="update")
     parser.add_argument("--variants", nargs="+", default=["kit", "sb3"],
                         help="sb3, kit, or kit@<folder of another checkout>; ratios are against the first")
     parser.add_argument("--settings", choices=("equal", "defaults"), default="equal")
@@ -276,16 +352,22 @@ def main(argv=None) -> None:
         return kit_update_worker(args.settings, args.task, args.fill)
     if args.worker == "sb3":
         return sb3_update_worker(args.fill)
+    if args.worker == "kit-collect":
+        return kit_collect_worker(args.settings, args.task)
+    if args.worker == "sb3-collect":
+        return sb3_collect_worker()
     if args.worker == "sb3-run":
         return print(json.dumps(sb3_run(args.seed, args.frames)))
     for name in ("fill", "updates", "repeats", "frames"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    if args.what == "profile":
+        return profile_kit(args)  # (this checkout only)
     if args.settings == "defaults" and any(parse_variant(v)[0] == "sb3" for v in args.variants):
         parser.error("--settings defaults is the kit's own configuration: compare kit variants only")
     for name in args.variants:
         parse_variant(name)
-    measure_updates(args) if args.what == "update" else measure_runs(args)
+    measure_runs(args) if args.what == "run" else measure_blocks(args)
 
 
 if __name__ == "__main__":

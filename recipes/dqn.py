@@ -40,6 +40,7 @@ repeated k times counts k)::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from typing import ClassVar
 import functools
@@ -48,6 +49,7 @@ import time
 
 import torch
 from tensordict.nn import TensorDictSequential
+from torch.profiler import record_function
 from torchrl.envs import TransformedEnv
 
 from components.data import complete_returns_mask, make_replay_buffer, sample_batch
@@ -470,23 +472,42 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
 
 
 def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
-    """One gradient step on a sampled mini-batch; returns the loss."""
-    sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
-    if config.slice_len is None:
-        sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
-    else:
-        if config.correction is None and config.n_steps > 1:
+    """One gradient step on a sampled mini-batch; returns the loss. Its phases carry profiler labels
+    (``dqn.sample``, ``dqn.loss``...: :data:`UPDATE_PHASES`), which ``benchmarks/dqn_vs_sb3.py --what profile``
+    adds up into the breakdown of docs/benchmarks.rst."""
+    with _phase("dqn.sample"):
+        sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
+        if config.slice_len is None:
+            sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
+        elif config.correction is None and config.n_steps > 1:
             sample["update_mask"] = complete_returns_mask(sample["next", "done"], config.n_steps)
-    out = loss(sample)
-    check_finite(step, loss=out["loss_td"], td_error=out["td_error"])
-    optimizer.zero_grad()
-    out["loss_td"].backward()
-    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-    optimizer.step()
-    target_updater.step()
+    with _phase("dqn.loss"):
+        out = loss(sample)
+        check_finite(step, loss=out["loss_td"], td_error=out["td_error"])
+    with _phase("dqn.backward"):
+        optimizer.zero_grad()
+        out["loss_td"].backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+    with _phase("dqn.adam"):
+        optimizer.step()
+    with _phase("dqn.target_update"):
+        target_updater.step()
     if config.prioritized:  # (the two keys TorchRL reads: reshaping the whole sample costs more than the update)
-        buffer.update_tensordict_priority(sample.select("index", loss.tensor_keys.priority).reshape(-1))
+        with _phase("dqn.priorities"):
+            buffer.update_tensordict_priority(sample.select("index", loss.tensor_keys.priority).reshape(-1))
     return out["loss_td"].item()
+
+
+UPDATE_PHASES = ("dqn.sample", "dqn.loss", "dqn.backward", "dqn.adam", "dqn.target_update", "dqn.priorities")
+"""The profiler labels of :func:`update`'s phases: sampling (and the update mask), the loss's forward passes
+(and the finiteness check), zero_grad + backward + gradient clipping, Adam, the soft target update, and the
+priority update of prioritized replay."""
+
+
+def _phase(name: str):
+    """A ``torch.profiler`` label while a profiler runs, else nothing (a label costs about 11 µs, half a
+    percent of a gradient step each)."""
+    return record_function(name) if torch.autograd.profiler._is_profiler_enabled else contextlib.nullcontext()
 
 
 def progress(config: Config, state: dict) -> dict:
