@@ -314,10 +314,10 @@ def make_optimizer(loss: DeepQLoss, lr: float) -> torch.optim.Adam:
     """Adam over the loss's trainable weights, in PyTorch's default (single-tensor) implementation on the CPU.
 
     PyTorch's fused kernel (``fused=True``) ran the Adam step 3.5x faster for the 256-256 MLP, and its
-    weights differ from these only by float rounding at first (3e-8 after 50 steps), but rounding grows
-    in a run: at the zoo settings on CartPole-v1 (benchmarks/dqn_vs_sb3.py) seeds 0-2 ended at greedy
-    returns of 114, 161 and 95 with it and 500, 451 and 500 without. Until more seeds say whether that is
-    chance, the recipe keeps the implementation its results were measured with."""
+    weights differ from these only by float rounding at first (3e-8 after 50 steps), but at the zoo settings
+    on CartPole-v1 (benchmarks/dqn_vs_sb3.py's flags, 50k env steps) it reached a greedy 500 on 2 of 8 seeds
+    where this one did on 6 of 6 (docs/benchmarks.rst, "The DQN gradient step"). Until the cause is known the
+    recipe keeps the implementation its results were measured with."""
     return torch.optim.Adam(loss.parameters(), lr=lr)
 
 
