@@ -278,7 +278,7 @@ class ActionValueLoss(LossModule):
         by a copy of it that holds them (:meth:`_target_network`); any other TensorDict module is called on
         a TensorDict, with the target weights swapped in by TorchRL's ``to_module`` for the call. Same
         numbers; the first way skips two TensorDict round trips and the swap, a fifth of a DQN gradient
-        step (docs/benchmarks.rst, "Where a DQN gradient step goes")."""
+        step (docs/benchmarks.rst, "The DQN gradient step")."""
         network = self.value_network
         if callable(getattr(network, "action_values", None)):
             if target and self.delay_value:
@@ -293,7 +293,7 @@ class ActionValueLoss(LossModule):
     def _target_network(self):
         """A copy of the value network whose tensors *are* the target parameters ``w⁻`` (not copies of them):
         the target updaters and an in-place ``load_state_dict`` change ``w⁻`` in place, so the copy always
-        computes ``Q(·; w⁻)``. Made on first use; :meth:`_apply` (``.to(device)``, ``.double()``) and
+        computes ``Q(·; w⁻)``. Made on first use; :meth:`_apply` (``.to(device)``, ``.to(dtype)``) and
         ``load_state_dict`` replace or may replace the tensors, so they drop it and the next call makes it
         again. Not a registered submodule: it adds nothing to ``parameters()`` or the state dict."""
         linked = self.__dict__.get("_linked_target_network")

@@ -9,8 +9,8 @@ follows the trained weights ``w`` slowly. DQN copies ``w`` into ``w⁻`` every C
 :class:`FusedSoftUpdate` is TorchRL's ``SoftUpdate`` (same constructor, same ``init_``, same checkpoint
 state) with a faster ``step``. TorchRL's walks its TensorDicts of source and target parameters at every
 call and lerps them one at a time: for the dqn recipe's 256-256 MLP that cost about 0.4 ms per gradient
-step on the 2-core machine, a sixth of the whole step (profile in docs/benchmarks.rst, "Where a DQN
-gradient step goes"). This one collects the two lists of tensors once and applies
+step on the 2-core machine, about a sixth of the whole step at batch 64 (docs/benchmarks.rst, "The DQN
+gradient step"). This one collects the two lists of tensors once and applies
 ``torch._foreach_lerp_(targets, sources, τ)``: the same ``lerp`` per element, so the target weights are
 bitwise the ones TorchRL's would give (``tests/test_deep_q_fast_paths.py``).
 """
