@@ -67,6 +67,15 @@ KIT_EQUAL = ["--task", "CartPole-v1", "--head", "joint", "--hidden", "256", "256
              "--max-grad-norm", "10", "--loss-function", "smooth_l1"]
 
 
+def sb3_model(seed: int = 0, **overrides):
+    """SB3's DQN on CartPole-v1 with the zoo's settings (``overrides`` replace some), on one CPU thread."""
+    import torch
+    from stable_baselines3 import DQN
+
+    torch.set_num_threads(1)
+    return DQN("MlpPolicy", "CartPole-v1", seed=seed, device="cpu", **{**SB3_EQUAL, **overrides})
+
+
 def kit_flags(settings: str, task: str) -> list[str]:
     return list(KIT_EQUAL) if settings == "equal" else ["--task", task]
 
@@ -134,12 +143,7 @@ def _time_kit_updates(dqn, config, loss, optimizer, target_updater, buffer, n, s
 
 def sb3_update_worker(fill: int) -> None:
     """SB3's DQN with the zoo's settings, its buffer filled by ``fill`` env steps of its untrained policy."""
-    import torch
-    from stable_baselines3 import DQN
-
-    torch.set_num_threads(1)
-    model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu", **{**SB3_EQUAL, "learning_starts": 0,
-                                                                   "gradient_steps": 0})
+    model = sb3_model(learning_starts=0, gradient_steps=0)
     model.learn(fill)
 
     def block(n: int) -> float:
@@ -159,12 +163,9 @@ def _serve(block) -> None:
 
 def sb3_run(seed: int, frames: int) -> dict:
     """One SB3 training run; the time inside ``train`` (the gradient steps) is measured apart."""
-    import torch
-    from stable_baselines3 import DQN
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    torch.set_num_threads(1)
-    model = DQN("MlpPolicy", "CartPole-v1", seed=seed, device="cpu", **SB3_EQUAL)
+    model = sb3_model(seed)
     inside = {"s": 0.0, "steps": 0}
     train = model.train
 
@@ -278,12 +279,7 @@ def kit_collect_worker(settings: str, task: str) -> None:
 
 def sb3_collect_worker() -> None:
     """SB3's DQN collecting without gradient steps, ε = 0.04 from the start (its network picks the actions)."""
-    import torch
-    from stable_baselines3 import DQN
-
-    torch.set_num_threads(1)
-    model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu", **{**SB3_EQUAL, "learning_starts": 0,
-                "gradient_steps": 0, "exploration_initial_eps": 0.04})
+    model = sb3_model(learning_starts=0, gradient_steps=0, exploration_initial_eps=0.04)
     model.learn(100)
 
     def block(n: int) -> float:

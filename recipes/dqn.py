@@ -418,14 +418,17 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     bar.update(state["agent_steps"] * config.action_repeat)
     signal = ProgressSignal(bar)  # postfix: the last training episode's return, the last loss, ε
     losses, last_loss = state["losses"], None
+    stored_keys = replay_keys(config, parts.loss)
+    for timer in ("collect_s", "update_s"):  # (a checkpoint of an earlier version has no timers)
+        state.setdefault(timer, 0.0)
     try:
         if not state["evals"]:
             evaluate()  # the untrained policy
         waiting_since = time.perf_counter()
         for batch in collector:
-            state["collect_s"] = state.get("collect_s", 0.0) + time.perf_counter() - waiting_since
+            state["collect_s"] += time.perf_counter() - waiting_since
             batch = flat_batch(batch)  # [workers, T] -> [workers·T], each worker's steps consecutive
-            buffer.extend(batch.select(*replay_keys(config, parts.loss)))
+            buffer.extend(batch.select(*stored_keys))
             state["agent_steps"] += batch.numel()
             env_steps = state["agent_steps"] * config.action_repeat
             actor.step(batch.numel())
@@ -448,7 +451,7 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
                     run.results["updates"] = state["updates"]
                 if due > 0:
                     sync_weights(collector)  # workers act with the new weights
-                state["update_s"] = state.get("update_s", 0.0) + time.perf_counter() - updating_since
+                state["update_s"] += time.perf_counter() - updating_since
             bar.update(batch.numel() * config.action_repeat)
             signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
                                  "loss": last_loss, "ε": actor.epsilon})

@@ -280,7 +280,7 @@ class ActionValueLoss(LossModule):
         numbers; the first way skips two TensorDict round trips and the swap, a fifth of a DQN gradient
         step (docs/benchmarks.rst, "The DQN gradient step")."""
         network = self.value_network
-        if callable(getattr(network, "action_values", None)):
+        if self._maps_rows_alone:
             if target and self.delay_value:
                 network = self._target_network()
             return network.action_values(observation)
@@ -311,9 +311,9 @@ class ActionValueLoss(LossModule):
         self.__dict__.pop("_linked_target_network", None)
         return super().load_state_dict(*args, **kwargs)
 
-    def _policy_probabilities(self, tensordict, q_values, observation, key) -> torch.Tensor:
-        """``π(·|s)`` of Expected SARSA's target policy: from the input under ``key``, else from ``target_policy``."""
-        probabilities = tensordict.get(key, None)
+    def _policy_probabilities(self, probabilities, q_values, observation, key) -> torch.Tensor:
+        """``π(·|s)`` of Expected SARSA's target policy: ``probabilities`` (the input's entry under ``key``) if
+        given, else from ``target_policy``."""
         if probabilities is None:
             if self.target_policy is None:
                 raise KeyError(f"Expected SARSA needs target-policy probabilities: give target_policy= or write "
@@ -352,10 +352,8 @@ class ActionValueLoss(LossModule):
             return joint_action_value(next_q, picking.argmax(-1), decoupled=self.decoupled)
         key = self.tensor_keys.next_action_probs
         given = tensordict.get(key, None)
-        if given is not None:
-            probabilities = select(given).to(picking.dtype)
-        else:
-            probabilities = self._policy_probabilities(TensorDict(), picking, next_observation, key)
+        probabilities = self._policy_probabilities(None if given is None else select(given), picking,
+                                                   next_observation, key)
         return self._value(expected_values(next_q, probabilities))
 
     @property
@@ -410,7 +408,8 @@ class ActionValueLoss(LossModule):
             if self.decoupled:
                 greedy = greedy.all(-1)
             return torch.where(greedy, 0.0, float("-inf")).to(q_values.dtype)
-        probabilities = self._policy_probabilities(tensordict, q_values, observation, self.tensor_keys.action_probs)
+        key = self.tensor_keys.action_probs
+        probabilities = self._policy_probabilities(tensordict.get(key, None), q_values, observation, key)
         log_probs = log_probabilities_of_actions(probabilities, action)
         return log_probs.sum(-1) if self.decoupled else log_probs
 
@@ -434,7 +433,7 @@ class ActionValueLoss(LossModule):
         mask = None
         if tensordict.get(keys.update_mask, None) is not None:
             mask = self._per_step(tensordict, keys.update_mask).bool()
-        if mask is not None and self.correction is None and self.gather_updated_steps and self._rows_are_free:
+        if mask is not None and self.correction is None and self.gather_updated_steps and self._maps_rows_alone:
             return self._forward_updated_steps(tensordict, mask)
         action = self._actions(tensordict, keys.action)
         q_values = self._action_values(self._required(tensordict, keys.observation), tensordict.batch_size)
@@ -460,11 +459,11 @@ class ActionValueLoss(LossModule):
     a test compares the two."""
 
     @property
-    def _rows_are_free(self) -> bool:
-        """The network maps each observation on its own, so a gathered subset of rows can go through it: a
-        network with the tensor method ``action_values`` (:class:`~components.modules.MLPQ`,
-        :class:`~components.modules.DecoupledQ`). A batched table or linear head reads run ``i``'s
-        observations with run ``i``'s weights and needs the runs' layout kept."""
+    def _maps_rows_alone(self) -> bool:
+        """The network has the tensor method ``action_values(observation)`` (:class:`~components.modules.MLPQ`,
+        :class:`~components.modules.DecoupledQ`): it maps each observation on its own, so it can be called
+        on a tensor, and on a gathered subset of rows. A batched table or linear head reads run ``i``'s
+        observations with run ``i``'s weights and is called on the TensorDict, in the runs' layout."""
         return callable(getattr(self.value_network, "action_values", None))
 
     def _forward_updated_steps(self, tensordict: TensorDictBase, mask: torch.Tensor) -> TensorDictBase:
