@@ -54,7 +54,7 @@ from torchrl.envs import TransformedEnv
 
 from components.data import complete_returns_mask, make_replay_buffer, sample_batch
 from components.data.replay import TRAJECTORY_KEY
-from components.envs import make_env, task_kind
+from components.envs import task_kind
 from components.envs.discretize import FactorizedActionDiscretizer
 from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
@@ -64,7 +64,7 @@ from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_count
 from components.io.plots import plot_greedy_and_training_returns
 from components.checks import check_finite
 from components.loops import seed_everything
-from components.envs.wrappers import n_actions_of, with_discrete_actions
+from components.envs.wrappers import make_discrete_action_env, n_actions_of
 from components.loops.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import ProgressSignal
@@ -265,10 +265,8 @@ def make_training_env(task: str, action_repeat: int, head: str, action_bins: int
     """The env the agent acts in: the task with its action repeat, behind the action discretizer of ``head``
     (per dimension for decoupled, all combinations for joint; discrete tasks keep their own actions).
     A module-level function, so that worker processes can build it (``--collector multi`` / ``ray``)."""
-    env = make_env(task, seed=seed, **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
-    if head == "decoupled" and env.action_spec.dtype.is_floating_point:
-        return TransformedEnv(env, FactorizedActionDiscretizer(action_bins))
-    return with_discrete_actions(env, action_bins)[0]
+    return make_discrete_action_env(task, seed=seed, action_repeat=action_repeat, action_bins=action_bins,
+                                    factorized=head == "decoupled")
 
 
 def build_agent(config: Config, seed: int):
@@ -356,9 +354,9 @@ def build(config: Config, run: RunDir) -> Parts:
     update, the replay memory of :func:`build_replay`, with --storage memmap in the run folder, and the
     collector, which starts its workers). The caller shuts the collector down."""
     make_agent_env, env, _, policy, loss = build_agent(config, config.seed)
-    eval_env = make_env(config.task, batch_size=[config.eval_episodes], seed=config.seed + 1,
-                        **({"action_repeat": config.action_repeat} if config.action_repeat != 1 else {}))
-    eval_env = TransformedEnv(eval_env, env.transform.clone()) if isinstance(env, TransformedEnv) else eval_env
+    eval_env = make_discrete_action_env(config.task, [config.eval_episodes], seed=config.seed + 1,
+                                        action_repeat=config.action_repeat, action_bins=config.action_bins,
+                                        factorized=config.head == "decoupled")
     optimizer = make_optimizer(loss, config.lr)
     target_updater = FusedSoftUpdate(loss, tau=config.tau)
     buffer = build_replay(config, scratch_dir=run.path / "replay_storage")

@@ -10,7 +10,7 @@
 * :mod:`~components.envs.discretize` -- action discretizers (joint, factorized, with the bounds among the
   bins) and a state discretizer as TorchRL transforms.
 * :mod:`~components.envs.wrappers` -- a task as a value-based agent needs it: :func:`with_discrete_actions`,
-  :func:`make_tabular_env` (integer states and actions), :func:`observation_ranges`.
+  :func:`make_discrete_action_env` (the ``dqn`` recipe's action sets), :func:`make_tabular_env` (integer states and actions), :func:`observation_ranges`.
 """
 
 # Before anything that imports tensordict: refuse the import order that segfaults (dm_control with EGL first).
@@ -32,7 +32,8 @@ from components.envs.model import FiniteModel
 from components.envs.mountain_car import MountainCar
 from components.envs.dm_control import DMControl
 from components.envs.gym_classic import GYM_CLASSIC_TASKS, GymClassic
-from components.envs.wrappers import CONTINUOUS_GAMMA, make_tabular_env, n_actions_of, observation_ranges, with_discrete_actions
+from components.envs.wrappers import (CONTINUOUS_GAMMA, make_discrete_action_env, make_tabular_env, n_actions_of,
+                                     observation_ranges, with_discrete_actions)
 from components.envs.tasks import (
     TASKS,
     double_bandit_model,
@@ -63,6 +64,7 @@ __all__ = [
     "n_actions_of",
     "observation_ranges",
     "with_discrete_actions",
+    "make_discrete_action_env",
     "FiniteModel",
     "FiniteMDP",
     "GridWorld",

@@ -18,10 +18,12 @@ from torchrl.data import Categorical
 from torchrl.envs import TransformedEnv
 
 from components.checks import check_count
-from components.envs.discretize import JointActionDiscretizer, StateDiscretizer, estimate_ranges, observation_bounds
+from components.envs.discretize import (FactorizedActionDiscretizer, JointActionDiscretizer, StateDiscretizer,
+                                        estimate_ranges, observation_bounds)
 from components.envs.tasks import make_env, task_kind
 
-__all__ = ["CONTINUOUS_GAMMA", "n_actions_of", "with_discrete_actions", "observation_ranges", "make_tabular_env"]
+__all__ = ["CONTINUOUS_GAMMA", "n_actions_of", "with_discrete_actions", "make_discrete_action_env", "observation_ranges",
+           "make_tabular_env"]
 
 CONTINUOUS_GAMMA = 0.99
 """Discount of tabular agents on the continuous tasks, whose episodes end by a time limit (dm-control's
@@ -44,6 +46,21 @@ def with_discrete_actions(env, action_bins: int = 3):
     discretizer = JointActionDiscretizer(action_bins)
     env = TransformedEnv(env, discretizer)
     return env, discretizer.n_actions
+
+
+def make_discrete_action_env(task: str, batch_size=(), *, seed: int = 0, action_repeat: int = 1,
+                             action_bins: int = 3, factorized: bool = False):
+    """``task`` with discrete actions, as the ``dqn`` recipe's agent acts in it (and an expert loaded from one).
+
+    ``factorized=True`` (DecQN's decoupled head): a :class:`~components.envs.FactorizedActionDiscretizer`, one bin
+    index per action dimension, ``action`` ``[*B, D]``; otherwise :func:`with_discrete_actions`' joint index over
+    every combination, ``action`` ``[*B]``. A task with discrete actions keeps its own either way.
+    ``action_repeat`` is passed on only when it is not 1 (gymnasium tasks take no other value).
+    """
+    env = make_env(task, batch_size, seed=seed, **({"action_repeat": action_repeat} if action_repeat != 1 else {}))
+    if factorized and env.action_spec.dtype.is_floating_point:
+        return TransformedEnv(env, FactorizedActionDiscretizer(action_bins))
+    return with_discrete_actions(env, action_bins)[0]
 
 
 def observation_ranges(env, *, steps: int = 2000, quantiles=(0.01, 0.99), margin: float = 0.1):

@@ -1,18 +1,21 @@
 """Experts: one interface for whatever labels states with actions, a planner's table, a callable or a module.
 
 An expert is a TensorDict module: called on a tensordict holding ``observation`` it writes ``action``, the
-expert's action for every observation (int64 indices, the kit's discrete actions), and, where it has them,
+expert's action for every observation -- int64 indices for discrete actions (the kit's convention), or a
+float vector ``[..., D]`` within the action bounds for continuous ones -- and, where it has them,
 ``action_probabilities`` ``[..., A]``. Every expert checks what it writes: an action outside
-``[0, n_actions − 1]`` is a ``ValueError`` naming the expert and the allowed range, so a wrong expert
-fails where it labels, not later as a silent index error in training.
+``[0, n_actions − 1]`` (or outside ``[low, high]``) is a ``ValueError`` naming the expert and the allowed range,
+so a wrong expert fails where it labels, not later as a silent index error in training.
 
 * :class:`TabularExpert` -- a policy table: ``[S]`` actions (e.g. ``value_iteration(model).policy``, the
   optimal policy from :mod:`components.planning`) or ``[S, A]`` probabilities (the expert then writes its
   most probable action, and its probabilities).
 * :class:`CallableExpert` -- any callable ``observation -> action`` or any TensorDict module writing
   ``action`` (a trained actor, a greedy Q-network).
-* :class:`CheckpointExpert` -- the greedy policy ``argmax_a Q(s, a)`` of a run of the ``dqn`` recipe, loaded
-  from its run folder (the Q-network's weights only, none of its training state).
+* :class:`CheckpointExpert` -- a trained run loaded from its folder, its network's weights only (none of its
+  training state): the greedy policy ``argmax_a Q(s, a)`` of a ``dqn`` run, or the mean action of the Gaussian
+  policy of a ``ppo``, ``a2c`` or ``trpo`` run (with the observation normaliser's saved statistics, frozen).
+  :meth:`CheckpointExpert.make_env` builds the env it acts in (its task, action repeat and action set).
 """
 
 from __future__ import annotations
@@ -22,32 +25,63 @@ import pathlib
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from components.checks import check_count, check_float_tensor, check_probability_rows
+from components.checks import check_bounds, check_count, check_float_tensor, check_probability_rows
+from components.envs.discretize import FactorizedActionDiscretizer
+from components.envs.normalize import RunningObservationNorm
+from components.envs.tasks import make_env
+from components.envs.wrappers import make_discrete_action_env
+from components.modules.policies import gaussian_policy
 from components.modules.q_networks import DecoupledQ, MLPQ
 
-__all__ = ["Expert", "TabularExpert", "CallableExpert", "CheckpointExpert"]
+__all__ = ["Expert", "TabularExpert", "CallableExpert", "CheckpointExpert", "CHECKPOINT_RECIPES"]
+
+CHECKPOINT_RECIPES = ("dqn", "ppo", "a2c", "trpo")
+"""The recipes whose run folders :class:`CheckpointExpert` loads."""
+
+_ACTION_TOLERANCE = 1e-5
+"""How far (in action units) a continuous expert's action may lie outside its bounds: float rounding of a squash."""
 
 
 class Expert(TensorDictModuleBase):
-    """The expert interface: reads ``observation_key``, writes ``action_key`` (checked in ``[0, n_actions − 1]``).
+    """The expert interface: reads ``observation_key``, writes ``action_key`` (checked in the action space).
 
     Subclasses implement :meth:`act` (observations -> ``(actions, probabilities or None)``); ``forward`` checks
     the actions and writes them, and the probabilities under ``probabilities_key`` where the expert has them.
 
     Args:
-        n_actions: ``A``, the size of the action space.
+        n_actions: ``A``, the size of a discrete action space (actions: integers in ``[0, A − 1]``); None for
+            continuous actions, which then need ``low`` and ``high``.
         name: the expert's name in error messages.
+        low, high: continuous actions' bounds ``[D]`` (actions: floats ``[..., D]`` within them).
         observation_key, action_key, probabilities_key: keys read and written.
+
+    Attributes:
+        continuous: whether the actions are continuous vectors (else integer indices).
+        action_dim: ``D`` for continuous actions (None for discrete ones).
     """
 
-    def __init__(self, n_actions: int, *, name: str, observation_key: NestedKey = "observation",
-                 action_key: NestedKey = "action", probabilities_key: NestedKey = "action_probabilities"):
+    def __init__(self, n_actions: int | None, *, name: str, low=None, high=None,
+                 observation_key: NestedKey = "observation", action_key: NestedKey = "action",
+                 probabilities_key: NestedKey = "action_probabilities"):
         super().__init__()
-        self.n_actions = check_count(n_actions, "n_actions")
+        self.continuous = n_actions is None
+        if self.continuous:
+            if low is None or high is None:
+                raise ValueError("an expert with continuous actions (n_actions=None) needs both bounds low and high")
+            low, high = check_bounds(torch.as_tensor(low, dtype=torch.float64).reshape(-1),
+                                     torch.as_tensor(high, dtype=torch.float64).reshape(-1), "low/high")
+            self.register_buffer("low", low)
+            self.register_buffer("high", high)
+            self.n_actions, self.action_dim = None, low.numel()
+        else:
+            if low is not None or high is not None:
+                raise ValueError("low/high are the bounds of continuous actions: give n_actions=None with them")
+            self.n_actions, self.action_dim = check_count(n_actions, "n_actions"), None
         self.name = str(name)
         self.observation_key = observation_key
         self.action_key = action_key
@@ -60,8 +94,12 @@ class Expert(TensorDictModuleBase):
         raise NotImplementedError
 
     def check_actions(self, actions) -> torch.Tensor:
-        """``actions`` as int64 after checking that they are integers in ``[0, n_actions − 1]`` (ValueError naming the expert)."""
+        """``actions`` as int64 after checking that they are integers in ``[0, n_actions − 1]`` (ValueError naming
+        the expert); continuous ones as floats ``[..., D]`` after checking that they are finite and within
+        ``[low, high]`` (up to float rounding)."""
         actions = torch.as_tensor(actions)
+        if self.continuous:
+            return self._check_continuous(actions)
         if actions.is_floating_point() or actions.is_complex() or actions.dtype == torch.bool:
             raise ValueError(f"expert {self.name!r} must return integer actions in [0, {self.n_actions - 1}], got "
                              f"dtype {actions.dtype}")
@@ -72,12 +110,26 @@ class Expert(TensorDictModuleBase):
                                  f"[0, {self.n_actions - 1}], got values from {low} to {high}")
         return actions.long()
 
+    def _check_continuous(self, actions: torch.Tensor) -> torch.Tensor:
+        bounds = f"[{', '.join(f'{v:g}' for v in self.low.tolist())}] to [{', '.join(f'{v:g}' for v in self.high.tolist())}]"
+        if not actions.is_floating_point() or actions.ndim == 0 or actions.shape[-1] != self.action_dim:
+            raise ValueError(f"expert {self.name!r} must return float actions [..., {self.action_dim}] within {bounds}, "
+                             f"got dtype {actions.dtype} and shape {tuple(actions.shape)}")
+        if not torch.isfinite(actions).all():
+            raise ValueError(f"expert {self.name!r} returned a NaN or infinite action")
+        wide = actions.double()
+        if actions.numel() and ((wide < self.low - _ACTION_TOLERANCE).any() or (wide > self.high + _ACTION_TOLERANCE).any()):
+            raise ValueError(f"expert {self.name!r} returned actions outside the action space: they must lie in "
+                             f"{bounds}, got values from {actions.min().item():g} to {actions.max().item():g}")
+        return actions
+
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get(self.observation_key)
         actions, probabilities = self.act(observation)
         actions = self.check_actions(actions)
-        if actions.shape != observation.shape[: actions.ndim] or actions.ndim < tensordict.batch_dims:
+        per_observation = actions.shape[:-1] if self.continuous else actions.shape
+        if per_observation != observation.shape[: len(per_observation)] or len(per_observation) < tensordict.batch_dims:
             raise ValueError(f"expert {self.name!r} must return one action per observation: shape "
                              f"{tuple(tensordict.batch_size)}, got {tuple(actions.shape)}")
         tensordict.set(self.action_key, actions)
@@ -156,20 +208,21 @@ class CallableExpert(Expert):
 
     Args:
         expert: the callable or module.
-        n_actions: ``A``; every action it returns is checked in ``[0, A − 1]``.
+        n_actions: ``A``; every action it returns is checked in ``[0, A − 1]``. None for continuous actions,
+            with ``low`` and ``high`` (checked within them).
         name: the expert's name in error messages (default: the callable's name).
         observation_key, action_key, probabilities_key: as :class:`Expert`.
     """
 
-    def __init__(self, expert: Callable | TensorDictModuleBase, n_actions: int, *, name: str | None = None,
-                 observation_key: NestedKey = "observation", action_key: NestedKey = "action",
+    def __init__(self, expert: Callable | TensorDictModuleBase, n_actions: int | None, *, name: str | None = None,
+                 low=None, high=None, observation_key: NestedKey = "observation", action_key: NestedKey = "action",
                  probabilities_key: NestedKey = "action_probabilities"):
         if not callable(expert):
             raise ValueError(f"expert must be a callable observation -> action or a TensorDict module, got "
                              f"{type(expert).__name__}")
         name = name if name is not None else getattr(expert, "__name__", type(expert).__name__)
-        super().__init__(n_actions, name=name, observation_key=observation_key, action_key=action_key,
-                         probabilities_key=probabilities_key)
+        super().__init__(n_actions, name=name, low=low, high=high, observation_key=observation_key,
+                         action_key=action_key, probabilities_key=probabilities_key)
         self.is_module = isinstance(expert, TensorDictModuleBase)
         self.expert = expert
 
@@ -191,53 +244,82 @@ class CallableExpert(Expert):
 
 
 class CheckpointExpert(Expert):
-    """The greedy policy of a trained ``dqn`` run, ``a*(s) = argmax_a Q(s, a; w)``, loaded from its run folder.
+    """A trained run of a deep recipe, loaded from its run folder as an expert: its policy's weights, nothing else.
 
-    The ``dqn`` recipe (Mnih et al., 2015; the kit's :class:`~components.objectives.DeepQLoss`) writes
-    ``checkpoint/state.pt``, read here with ``torch.load(weights_only=True)`` (tensors only, nothing unpickled):
-    its online network's weights (``loss``'s ``value_network_params``) go into the network the recipe builds,
-    an :class:`~components.modules.MLPQ` (``--head joint``: one index per joint action, ``[*B]``) or a
-    :class:`~components.modules.DecoupledQ` (``--head decoupled``: one bin per action dimension, ``[*B, D]``),
-    with the run's ``config.json`` widths and dueling choice and the shapes of the saved weights. The optimizer,
-    replay, target network and exploration schedule are not loaded: the expert is greedy (ε = 0), what the
-    recipe's greedy evaluations run. Observations are what the trained agent saw (its training env's).
+    The recipe's ``checkpoint/state.pt`` is read with ``torch.load(weights_only=True)`` (tensors only, nothing
+    unpickled), and the network is rebuilt from the run's ``config.json`` and the shapes of the saved weights.
+    The optimizer, replay, target network and exploration are not loaded. Two kinds of run:
+
+    * ``dqn`` (Mnih et al., 2015; :class:`~components.objectives.DeepQLoss`): the greedy policy
+      ``a*(s) = argmax_a Q(s, a; w)`` (ε = 0, what the recipe's greedy evaluations run) of its online network
+      (``loss``'s ``value_network_params``), an :class:`~components.modules.MLPQ` (one index per joint action,
+      ``[*B]``) or a :class:`~components.modules.DecoupledQ` (``--head decoupled`` on continuous actions: one bin
+      per action dimension, ``[*B, D]``). ``joint_actions=True`` writes a decoupled expert's bins as the joint
+      index ``j = Σ_i b_i · n^(D−1−i)`` of :func:`~components.envs.with_discrete_actions` (the last dimension
+      fastest), so that a learner with one categorical over the joint actions can imitate it.
+    * ``ppo``, ``a2c``, ``trpo`` (:mod:`components.io.on_policy`): the mean action ``c + r · tanh(μ_θ(ŝ))`` of the
+      tanh-Gaussian policy (what those recipes' greedy evaluations send), a continuous ``[*B, D]`` within the
+      task's bounds, where ``ŝ`` is the observation normalised by the run's saved running statistics, frozen
+      (``--obs-norm``; the raw observation otherwise). The expert reads raw observations.
+
+    :meth:`make_env` builds the env the expert acts in: its task and action repeat, and for ``dqn`` its action set.
 
     Args:
-        run_folder: the ``dqn`` run's folder (holding ``summary.json``, ``config.json``, ``checkpoint/``).
-        name: the expert's name in error messages (default ``"dqn expert (<folder>)"``).
+        run_folder: the run's folder (holding ``summary.json``, ``config.json``, ``checkpoint/``).
+        joint_actions: a decoupled ``dqn`` expert writes joint indices (see above); no effect on other runs.
+        name: the expert's name in error messages (default ``"<recipe> expert (<folder>)"``).
         observation_key, action_key: as :class:`Expert`.
 
     Attributes:
-        network: the loaded Q-network (``observation`` -> ``action_value``), in eval mode.
+        recipe: the run's recipe, one of :data:`CHECKPOINT_RECIPES`.
+        network: the loaded policy: the Q-network (``observation`` -> ``action_value``) or the Gaussian actor, in
+            eval mode.
+        normaliser: the frozen :class:`~components.envs.RunningObservationNorm` of an on-policy run (or None).
         config: the run's ``config.json``.
 
     Raises:
         FileNotFoundError: no such folder, or no ``checkpoint/state.pt`` in it.
         ValueError: the folder is a run of another recipe (``summary.json`` names it), or its state holds no
-            Q-network weights.
+            policy weights.
     """
 
-    RECIPE = "dqn"
-
-    def __init__(self, run_folder, *, name: str | None = None, observation_key: NestedKey = "observation",
-                 action_key: NestedKey = "action"):
+    def __init__(self, run_folder, *, joint_actions: bool = False, name: str | None = None,
+                 observation_key: NestedKey = "observation", action_key: NestedKey = "action"):
         folder = pathlib.Path(run_folder)
         if not folder.is_dir():
-            raise FileNotFoundError(f"run_folder {folder}: no such folder (give the folder of a dqn run)")
+            raise FileNotFoundError(f"run_folder {folder}: no such folder (give the folder of a run of "
+                                    f"{', '.join(CHECKPOINT_RECIPES)})")
         try:
             recipe = json.loads((folder / "summary.json").read_text()).get("recipe")
         except (OSError, ValueError, AttributeError):
             recipe = None
-        if recipe != self.RECIPE:
+        if recipe not in CHECKPOINT_RECIPES:
             found = f"a run of the {recipe!r} recipe" if recipe else "not a recipe run (no readable summary.json)"
-            raise ValueError(f"run_folder {folder} is {found}: CheckpointExpert loads the Q-network of a "
-                             f"{self.RECIPE!r} run")
+            raise ValueError(f"run_folder {folder} is {found}: CheckpointExpert loads the policy of a run of "
+                             f"{', '.join(map(repr, CHECKPOINT_RECIPES))}")
         state_file = folder / "checkpoint" / "state.pt"
         if not state_file.is_file():
-            raise FileNotFoundError(f"run_folder {folder}: no checkpoint/state.pt (a dqn run writes one at its "
+            raise FileNotFoundError(f"run_folder {folder}: no checkpoint/state.pt (a {recipe} run writes one at its "
                                     f"checkpoints and at its end)")
-        config = json.loads((folder / "config.json").read_text())
+        self.recipe = recipe
+        self.config = json.loads((folder / "config.json").read_text())
+        self.joint_actions = bool(joint_actions)
         payload = torch.load(state_file, weights_only=True)
+        name = name or f"{recipe} expert ({folder})"
+        keys = dict(observation_key=observation_key, action_key=action_key)
+        self.normaliser = None
+        if recipe == "dqn":
+            network, n_actions = self._load_q_network(payload, state_file, observation_key)
+            super().__init__(n_actions, name=name, **keys)
+        else:
+            network, normaliser, low, high = self._load_gaussian_actor(payload, state_file, observation_key)
+            super().__init__(None, name=name, low=low, high=high, **keys)
+            self.normaliser = normaliser
+        network.eval()
+        self.network = network
+
+    # ------------------------------------------------------------------ building what the run trained
+    def _load_q_network(self, payload, state_file, observation_key):
         prefix = "value_network_params."
         weights = {key[len(prefix):]: value for key, value in payload.get("loss", {}).items()
                    if key.startswith(prefix)}
@@ -245,28 +327,86 @@ class CheckpointExpert(Expert):
             raise ValueError(f"{state_file} holds no Q-network weights under loss.{prefix}*")
         observation_dim = weights["trunk.0.weight"].shape[1]
         outputs = weights["advantage.weight"].shape[0]
-        hidden, dueling = tuple(config["hidden"]), bool(config.get("dueling", False))
-        if config.get("head") == "decoupled":
-            bins = int(config["action_bins"])
-            network = DecoupledQ(observation_dim, outputs // bins, bins, hidden, dueling=dueling,
+        hidden, dueling = tuple(self.config["hidden"]), bool(self.config.get("dueling", False))
+        self.decoupled = self._decoupled_env()
+        if self.decoupled:  # as the recipe decides: a decoupled head on continuous actions only
+            bins = int(self.config["action_bins"])
+            self.action_dims, self.bins = outputs // bins, bins
+            network = DecoupledQ(observation_dim, self.action_dims, bins, hidden, dueling=dueling,
                                  observation_key=observation_key)
-            n_actions = bins
+            n_actions = bins ** self.action_dims if self.joint_actions else bins
         else:
             network = MLPQ(observation_dim, outputs, hidden, dueling=dueling, observation_key=observation_key)
             n_actions = outputs
         network.load_state_dict(weights)
-        network.eval()
-        super().__init__(n_actions, name=name or f"dqn expert ({folder})", observation_key=observation_key,
-                         action_key=action_key)
-        self.network = network
-        self.config = config
+        return network, n_actions
 
+    def _decoupled_env(self) -> bool:
+        if self.config.get("head") != "decoupled":
+            return False
+        env = make_discrete_action_env(self.config["task"], seed=0, action_repeat=int(self.config["action_repeat"]),
+                                       action_bins=int(self.config["action_bins"]), factorized=True)
+        return isinstance(getattr(env, "transform", None), FactorizedActionDiscretizer)
+
+    def _load_gaussian_actor(self, payload, state_file, observation_key):
+        prefix = "actor."
+        weights = {key[len(prefix):]: value for key, value in payload.get("loss", {}).items()
+                   if key.startswith(prefix)}
+        first = "module.0.mean.trunk.0.weight"
+        if first not in weights or "module.0.log_std" not in weights:
+            raise ValueError(f"{state_file} holds no Gaussian policy weights under loss.{prefix}*")
+        env = self._raw_env(())
+        space = env.action_spec.space
+        low, high = space.low.reshape(-1), space.high.reshape(-1)
+        observation_dim = weights[first].shape[1]
+        actor = gaussian_policy(observation_dim, low.numel(), network="mlp", hidden=tuple(self.config["hidden"]),
+                                std="parameter", low=low, high=high, in_key=observation_key)
+        actor.load_state_dict(weights)
+        normaliser = None
+        if self.config.get("obs_norm", False):
+            normaliser = RunningObservationNorm(observation_dim, observation_key)
+            normaliser.load_state_dict(payload["extra"]["obs_norm"])
+            normaliser.freeze()
+        return actor, normaliser, low, high
+
+    def _raw_env(self, batch_size, seed: int = 0):
+        repeat = int(self.config.get("action_repeat", 1))
+        return make_env(self.config["task"], batch_size, seed=seed, max_steps=self.config.get("max_steps"),
+                        **({"action_repeat": repeat} if repeat != 1 else {}))
+
+    def make_env(self, batch_size=(), *, seed: int = 0):
+        """The env this expert acts in, ``batch_size`` copies: the run's task and action repeat; for ``dqn`` the
+        recipe's action set (per-dimension bins, or joint indices with ``joint_actions``); for the on-policy
+        recipes the task's own continuous actions and raw observations (the expert normalises them itself)."""
+        if self.recipe != "dqn":
+            return self._raw_env(batch_size, seed)
+        return make_discrete_action_env(self.config["task"], batch_size, seed=seed,
+                                        action_repeat=int(self.config["action_repeat"]),
+                                        action_bins=int(self.config["action_bins"]),
+                                        factorized=self.decoupled and not self.joint_actions)
+
+    # ------------------------------------------------------------------ acting
     def act(self, observation):
         with torch.no_grad():
-            return self.network.action_values(observation).argmax(-1), None
+            if self.recipe != "dqn":
+                return self._mean_action(observation), None
+            actions = self.network.action_values(observation).argmax(-1)
+            if self.decoupled and self.joint_actions:  # [*B, D] bins -> one joint index, last dimension fastest
+                radix = self.bins ** torch.arange(self.action_dims - 1, -1, -1, device=actions.device)
+                actions = (actions * radix).sum(-1)
+            return actions, None
+
+    def _mean_action(self, observation: torch.Tensor) -> torch.Tensor:
+        if self.normaliser is not None:
+            observation = self.normaliser._apply_transform(observation)  # frozen: the saved statistics
+        td = TensorDict({self.observation_key: observation}, batch_size=observation.shape[:-1])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.network(td).get("action")
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions, _ = self.act(tensordict.get(self.observation_key))  # [*B] (joint) or [*B, D] (decoupled)
+        if self.recipe != "dqn" or not self.decoupled or self.joint_actions:
+            return super().forward(tensordict)
+        actions, _ = self.act(tensordict.get(self.observation_key))  # [*B, D] bins of a decoupled head
         tensordict.set(self.action_key, self.check_actions(actions))
         return tensordict
