@@ -26,22 +26,32 @@ labels per run (the expert shows only the road, so more of its labels teach noth
 2.640, 9.083 for behaviour cloning and 0.126, 0.205, 0.412, 0.820 for DAgger (log-log slopes 1.74 and 0.91).
 ``episodes`` in summary.json counts episodes of the expert's expected length (exact on the drift corridor)::
 
+With ``--expert <run folder>`` the learning curves come from a trained run instead (a ``dqn`` run's greedy
+policy, or a ``ppo``/``a2c``/``trpo`` run's mean action, components.imitation.CheckpointExpert) in that run's own
+env (its dm-control or gymnasium task): one small MLP student per run (--hidden; a softmax over a ``dqn`` expert's
+joint actions, a tanh-Gaussian for a continuous expert), a round is --episodes-per-round episodes of the task's
+length, and each learner's value is its mean greedy return over --eval-episodes episodes, the same start states
+for every learner (components.imitation.compare_imitation_with_expert)::
+
     python -m recipes imitation                                  # both methods, both experiments (~25 s)
     python -m recipes imitation --method dagger --beta geometric --decay 0.5
     python -m recipes imitation --task gridworld-4x3 --no-covariate-shift
+    python -m recipes imitation --expert runs/dqn/cartpole-swingup-seed0 --rounds 5 --episodes-per-round 1 --no-covariate-shift
 """
 
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import torch
 
 from components.checks import check_count, check_positive, check_unit_interval
 from components.envs import TASKS, make_env
 from components.envs.drift_corridor import drift_corridor_offsets
-from components.imitation import (BETA_SCHEDULES, beta_schedule, compare_imitation, covariate_shift_experiment,
-                                  expert_episode_length, loglog_slope)
+from components.imitation import (BETA_SCHEDULES, CheckpointExpert, beta_schedule, compare_imitation,
+                                  compare_imitation_with_expert, covariate_shift_experiment, expert_episode_length,
+                                  loglog_slope)
 from components.io import BaseConfig, RunDir, parse_config, plot_curves
 from components.loops import seed_everything
 
@@ -50,10 +60,16 @@ METHOD_CHOICES = ("bc", "dagger", "both")
 
 @dataclasses.dataclass
 class Config(BaseConfig):
-    """Behaviour cloning and DAgger on a finite task, exact values; the covariate-shift experiment on the drift corridor."""
+    """Behaviour cloning and DAgger on a finite task with exact values, or against a trained run's policy; the
+    covariate-shift experiment on the drift corridor."""
 
-    task: str = "drift-corridor"
-    """Finite task of the learning curves (drift-corridor, gridworld-4x3, cliff-walking, windy-gridworld, ...)."""
+    task: str | None = None
+    """Finite task of the learning curves (default drift-corridor; gridworld-4x3, cliff-walking, windy-gridworld, ...).
+    With --expert: the expert's task (give none, or the same)."""
+
+    expert: pathlib.Path | None = None
+    """A trained run's folder (dqn, ppo, a2c, trpo): the learning curves imitate its policy in its own env, with MLP
+    students and greedy returns, instead of the finite task's optimal policy with exact values."""
 
     method: str = "both"
     """bc (behaviour cloning), dagger, or both."""
@@ -80,11 +96,18 @@ class Config(BaseConfig):
     runs: int = 10
     """Independent runs (one learner table and one env copy each, one batch)."""
 
-    fit_steps: int = 300
-    """Adam steps of each behaviour-cloning fit (every DAgger round refits on the whole dataset)."""
+    fit_steps: int | None = None
+    """Adam steps of each behaviour-cloning fit (every DAgger round refits on the whole dataset); default 300 for
+    the tables, 1000 for the MLP students of --expert."""
 
-    lr: float = 0.1
-    """Adam's step size."""
+    lr: float | None = None
+    """Adam's step size; default 0.1 for the tables, 0.003 for the MLP students of --expert."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """--expert: the students' hidden widths (one width for every layer)."""
+
+    eval_episodes: int = 5
+    """--expert: greedy episodes per run of each learner's evaluation."""
 
     beta: str = "first"
     """DAgger's β schedule: first (β_1 = 1, then 0), geometric (β_i = decay^(i−1)), a number in [0, 1], or one
@@ -95,10 +118,18 @@ class Config(BaseConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.task not in TASKS:
+        if self.expert is not None:
+            self._check_expert()
+        elif self.task is None:
+            self.task = "drift-corridor"
+        if self.fit_steps is None:
+            self.fit_steps = 300 if self.expert is None else 1000
+        if self.lr is None:
+            self.lr = 0.1 if self.expert is None else 3e-3
+        if self.expert is None and self.task not in TASKS:  # with --expert the run's own env: no model needed
             raise ValueError(f"--task {self.task!r} is not a finite-MDP task (exact values need the task's model); "
-                             f"choose one of {', '.join(TASKS)}")
-        if TASKS[self.task].max_steps is not None:
+                             f"choose one of {', '.join(TASKS)}, or imitate a trained run with --expert")
+        if self.expert is None and TASKS[self.task].max_steps is not None:
             raise ValueError(f"--task {self.task} ends by a time limit, not in its model: exact values need a task "
                              f"whose episodes end in terminal states")
         if self.method not in METHOD_CHOICES:
@@ -109,14 +140,29 @@ class Config(BaseConfig):
             check_count(T, "--horizons")
         check_count(self.depth, "--depth", minimum=2)
         check_unit_interval(self.error, "--error")
-        for flag in ("rounds", "episodes_per_round", "runs", "fit_steps"):
+        for flag in ("rounds", "episodes_per_round", "runs", "fit_steps", "eval_episodes"):
             check_count(getattr(self, flag), "--" + flag.replace("_", "-"))
+        if not self.hidden or len(set(self.hidden)) > 1:
+            raise ValueError(f"--hidden must give one width for every layer (e.g. 64 64), got {list(self.hidden)}")
+        for width in self.hidden:
+            check_count(width, "--hidden")
         check_positive(self.lr, "--lr")
         check_unit_interval(self.decay, "--decay")
         try:
             beta_schedule(self.beta_value(), self.rounds, self.decay)
         except ValueError as error:
             raise ValueError(f"--beta: {error}") from None
+
+    def _check_expert(self) -> None:
+        """--expert names a run a CheckpointExpert loads (its errors, as one-line flag errors), --task agrees."""
+        try:
+            expert = CheckpointExpert(self.expert)
+        except (FileNotFoundError, ValueError) as error:
+            raise ValueError(f"--expert: {error}") from None
+        if self.task is not None and self.task != expert.config["task"]:
+            raise ValueError(f"--task {self.task!r} is not the task of --expert {str(self.expert)!r} "
+                             f"({expert.config['task']!r}): give no --task with --expert, or the same")
+        self.task = expert.config["task"]
 
     def methods(self) -> list[str]:
         return ["bc", "dagger"] if self.method == "both" else [self.method]
@@ -135,7 +181,10 @@ class Config(BaseConfig):
 
 def build(config: Config):
     """The task's model, what the learner sees (the offset on the drift corridor, else the state) and the
-    labels per round (``--episodes-per-round`` × the expert's expected episode length)."""
+    labels per round (``--episodes-per-round`` × the expert's expected episode length); with --expert no model
+    (``(None, None, None, None)``: the curves count the run's own episodes)."""
+    if config.expert is not None:
+        return None, None, None, None
     model = make_env(config.task).model
     observation_map = n_observations = None
     if config.task == "drift-corridor":  # a driver sees the offset, not the time (as in the covariate shift)
@@ -148,11 +197,18 @@ def build(config: Config):
 def train(config: Config, run: RunDir, model, observation_map, n_observations, steps_per_round):
     """The learning curves on --task, then (unless --no-covariate-shift) the gap against the horizon."""
     bar = run.progress(total=1 + config.covariate_shift, desc="experiments")
-    curves = compare_imitation(model, n_runs=config.runs, error=config.error, rounds=config.rounds,
-                               steps_per_round=steps_per_round, fit_steps=config.fit_steps, lr=config.lr,
-                               beta=config.beta_value(), decay=config.decay, seed=config.seed,
-                               observation_map=observation_map, n_observations=n_observations,
-                               methods=config.methods(), name=config.task)
+    if config.expert is not None:
+        curves = compare_imitation_with_expert(
+            CheckpointExpert(config.expert, joint_actions=True), n_runs=config.runs, rounds=config.rounds,
+            episodes_per_round=config.episodes_per_round, hidden=config.hidden, fit_steps=config.fit_steps,
+            lr=config.lr, beta=config.beta_value(), decay=config.decay, eval_episodes=config.eval_episodes,
+            seed=config.seed, methods=config.methods())
+    else:
+        curves = compare_imitation(model, n_runs=config.runs, error=config.error, rounds=config.rounds,
+                                   steps_per_round=steps_per_round, fit_steps=config.fit_steps, lr=config.lr,
+                                   beta=config.beta_value(), decay=config.decay, seed=config.seed,
+                                   observation_map=observation_map, n_observations=n_observations,
+                                   methods=config.methods(), name=config.task)
     bar.update()
     shift = None
     if config.covariate_shift:
@@ -176,12 +232,17 @@ def report_curves(config: Config, run: RunDir, curves) -> dict:
     """J against the labels and against DAgger's rounds, with the expert and the random policy; metrics rows."""
     import matplotlib.pyplot as plt
 
+    value_label = "exact J(learner)" if config.expert is None else "mean greedy return"
+    title = (f"Imitation on {config.task}: ε = {config.error}, {config.runs} runs" if config.expert is None else
+             f"Imitation of a trained {CheckpointExpert(config.expert).recipe} agent on {config.task}: "
+             f"{config.runs} MLP students, {config.eval_episodes} greedy episode{'s' if config.eval_episodes != 1 else ''} each")
+
     values = {"behaviour cloning": curves.bc_value, "DAgger": curves.dagger_value}
     values = {name: torch.stack(v, -1) for name, v in values.items() if v is not None}  # [runs, rounds]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    plot_curves(curves.labels, values, "expert labels per run", "exact J(learner)", ax=axes[0])
+    plot_curves(curves.labels, values, "expert labels per run", value_label, ax=axes[0])
     if "DAgger" in values:
-        plot_curves(range(1, config.rounds + 1), {"DAgger": values["DAgger"]}, "DAgger round", "exact J(learner)",
+        plot_curves(range(1, config.rounds + 1), {"DAgger": values["DAgger"]}, "DAgger round", value_label,
                     ax=axes[1])
         axes[1].set_xticks(range(1, config.rounds + 1))
     else:
@@ -190,7 +251,7 @@ def report_curves(config: Config, run: RunDir, curves) -> dict:
         ax.axhline(curves.expert_value, color="k", ls="--", lw=1, label="expert")
         ax.axhline(curves.random_value, color="0.5", ls=":", lw=1, label="uniformly random")
         ax.legend()
-    fig.suptitle(f"Imitation on {config.task}: ε = {config.error}, {config.runs} runs")
+    fig.suptitle(title)
     run.save_figure(fig, "imitation_curves")
     for name, v in values.items():
         for i, labels in enumerate(curves.labels):
@@ -198,10 +259,11 @@ def report_curves(config: Config, run: RunDir, curves) -> dict:
                     value_se=float(v[:, i].std() / len(v[:, i]) ** 0.5) if len(v) > 1 else 0.0,
                     expert=curves.expert_value, random=curves.random_value)
     out = dict(labels=curves.labels, expert_value=curves.expert_value, random_value=curves.random_value)
-    if curves.bc_value is not None:
-        out["bc_value"] = [float(v.mean()) for v in curves.bc_value]
+    for key, per_budget in (("bc", curves.bc_value), ("dagger", curves.dagger_value)):
+        if per_budget is not None:
+            out[f"{key}_value"] = [float(v.mean()) for v in per_budget]
+            out[f"{key}_value_per_run"] = [[float(x) for x in v] for v in per_budget]
     if curves.dagger_value is not None:
-        out["dagger_value"] = [float(v.mean()) for v in curves.dagger_value]
         out["betas"] = curves.betas
     return out
 
@@ -258,13 +320,15 @@ def report(config: Config, run: RunDir, curves, shift, steps_per_round: int) -> 
         if key in results:
             print(f"  {name:<18} J at {curves.labels} labels: " + ", ".join(f"{v:.3f}" for v in results[key]))
     n_methods = len(config.methods())
-    env_steps = n_methods * config.runs * curves.labels[-1]
+    # the labelled (training) interaction; an expert's env steps count its action repeat, as its own run did
+    repeat = 1 if config.expert is None else int(CheckpointExpert(config.expert).config.get("action_repeat", 1))
+    env_steps = n_methods * config.runs * curves.labels[-1] * repeat
     episodes = n_methods * config.runs * config.rounds * config.episodes_per_round
     if shift is not None:
         results.update(report_shift(config, run, shift))
         env_steps += n_methods * config.runs * sum(shift.labels)
         episodes += n_methods * config.runs * config.rounds * config.episodes_per_round * len(shift.horizons)
-    return dict(env_steps=env_steps, episodes=episodes, method=config.method, steps_per_round=steps_per_round,
+    return dict(env_steps=env_steps, episodes=episodes, method=config.method, steps_per_round=curves.labels[0],
                 runs=config.runs, error=config.error, **results)
 
 

@@ -16,8 +16,9 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 
 * :mod:`~components.imitation.experts` -- :class:`Expert` (reads ``observation``, writes ``action`` and maybe
   ``action_probabilities``, refuses actions outside the action space), :class:`TabularExpert` (a planner's
-  policy table), :class:`CallableExpert` (any callable or TensorDict module), :class:`CheckpointExpert` (the
-  greedy policy of a ``dqn`` run's checkpoint).
+  policy table), :class:`CallableExpert` (any callable or TensorDict module), :class:`CheckpointExpert` (a
+  trained run's policy from its checkpoint: a ``dqn`` run's greedy one, a ``ppo``/``a2c``/``trpo`` run's mean
+  action; ``make_env`` builds the env it acts in).
 * :mod:`~components.imitation.demonstrations` -- :class:`Demonstrations`, labelled states in a ``torchrl.data``
   buffer with their count (``labels``), saved and loaded as plain tensors; :func:`collect_demonstrations`.
 * :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``) and
@@ -26,14 +27,17 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 * :mod:`~components.imitation.learners` -- :func:`softmax_table_learner` (a softmax table over what the learner
   sees, with an explicit per-step error ε), :func:`exact_policy_value` (exact ``J`` on a finite model).
 * :mod:`~components.imitation.comparison` -- :func:`compare_imitation`: behaviour cloning and DAgger on one finite
-  MDP at equal label budgets, with the expert's and a random policy's exact values (the ``imitation`` recipe's curves).
+  MDP at equal label budgets, with the expert's and a random policy's exact values (the ``imitation`` recipe's curves);
+  :func:`compare_imitation_with_expert`: the same against a trained expert in its env (e.g. a ``dqn`` run on
+  dm-control), MLP students, mean greedy returns.
 * :mod:`~components.imitation.covariate_shift` -- :func:`covariate_shift_experiment` on the drift corridor
   (:mod:`components.envs.drift_corridor`): the gap against the horizon for both methods at equal label budgets.
 """
 
 from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
-from components.imitation.comparison import (METHODS, ImitationComparison, compare_imitation, expected_episode_length,
-                                             expert_episode_length)
+from components.imitation.comparison import (METHODS, ImitationComparison, compare_imitation,
+                                             compare_imitation_with_expert, expected_episode_length,
+                                             expert_episode_length, imitation_curves)
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
 from components.imitation.dagger import BETA_SCHEDULES, DaggerRound, MixturePolicy, beta_schedule, run_dagger
 from components.imitation.demonstrations import DEMONSTRATION_FORMAT, Demonstrations, collect_demonstrations
@@ -64,6 +68,8 @@ __all__ = [
     "state_probabilities",
     "exact_policy_value",
     "compare_imitation",
+    "compare_imitation_with_expert",
+    "imitation_curves",
     "ImitationComparison",
     "METHODS",
     "expected_episode_length",
