@@ -165,6 +165,42 @@ def test_gaussian_runs_are_independent(std):
         assert p.grad[0].abs().sum() > 0 and p.grad[1:].abs().sum() == 0
 
 
+def test_an_mlp_gaussian_per_run_is_each_runs_own_network():
+    """runs=n: run i's loc, scale and log-density are those of a one-network policy holding run i's weights, on
+    observations [n, *extra, obs]; run i's loss reaches only run i's slice of every parameter."""
+    torch.manual_seed(0)
+    low, high = torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 4.0])
+    actor = _randomise(gaussian_policy(4, 2, network="mlp", runs=RUNS, hidden=(8, 8), low=low, high=high))
+    head = policy_head(actor)
+    assert head.log_std.shape == (RUNS, 2)
+    obs = torch.randn(RUNS, 5, 4, generator=_gen(2))
+    td = actor(TensorDict(observation=obs, batch_size=[RUNS, 5]))
+    assert td["loc"].shape == td["scale"].shape == td["action"].shape == (RUNS, 5, 2)
+    assert td["action_log_prob"].shape == (RUNS, 5)
+    stacked = dict(head.mean.networks.params.flatten_keys(".").items())
+    for i in range(RUNS):
+        alone = gaussian_policy(4, 2, network="mlp", hidden=(8, 8), low=low, high=high)
+        weights = {"module.0.log_std": head.log_std[i]}
+        for layer, name in (("0", "trunk.0"), ("2", "trunk.2"), ("4", "advantage")):
+            for kind in ("weight", "bias"):
+                weights[f"module.0.mean.{name}.{kind}"] = stacked[f"{layer}.{kind}"][i]
+        alone.load_state_dict(weights)
+        mine = alone(TensorDict(observation=obs[i], action=td["action"][i], batch_size=[5]))
+        torch.testing.assert_close(td["loc"][i], mine["loc"])
+        torch.testing.assert_close(td["scale"][i], mine["scale"])
+        torch.testing.assert_close(actor.get_dist(td).log_prob(td["action"])[i],
+                                   alone.get_dist(mine).log_prob(td["action"][i]), rtol=1e-5, atol=1e-5)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            torch.testing.assert_close(actor(td.copy())["action"][i], alone(mine.copy())["action"])
+    for i in range(RUNS):
+        actor.zero_grad()
+        actor.get_dist(td).log_prob(td["action"])[i].sum().backward()
+        for name, p in actor.named_parameters():
+            others = [j for j in range(RUNS) if j != i]
+            assert p.grad[i].abs().sum() > 0, name
+            assert p.grad[others].abs().sum() == 0, name
+
+
 # --------------------------------------------------------------------------- Gaussian policies
 def test_unbounded_gaussian_log_prob_and_entropy_are_those_of_a_normal():
     actor = _randomise(gaussian_policy(F, 2, [RUNS]))
@@ -341,5 +377,13 @@ def test_bad_inputs_are_refused_with_the_key_or_parameter_named():
         gaussian_policy(F, 1, std="learned")
     with pytest.raises(ValueError, match="batch_shape must be \\(\\) for network='mlp'"):
         gaussian_policy(4, 1, [RUNS], network="mlp")
+    with pytest.raises(ValueError, match="runs is for network='mlp'"):
+        gaussian_policy(4, 1, network="linear", runs=RUNS)
+    with pytest.raises(ValueError, match="runs needs std='parameter'"):
+        gaussian_policy(4, 1, network="mlp", std="state", runs=RUNS)
+    with pytest.raises(ValueError, match="runs must be an integer >= 1"):
+        gaussian_policy(4, 1, network="mlp", runs=0)
+    with pytest.raises(ValueError, match="'observation' of shape \\[n_runs=3"):
+        gaussian_policy(4, 1, network="mlp", runs=RUNS)(TensorDict(observation=torch.zeros(2, 4), batch_size=[2]))
     with pytest.raises(ValueError, match="inputs are required"):
         policy_probabilities(softmax_linear_policy(F, A, [RUNS]))

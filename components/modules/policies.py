@@ -23,7 +23,8 @@ The head (whose parameters an optimizer trains, and which tests inspect) is :fun
 
 The tabular and linear policies keep one parameter set per independent run (``batch_shape=[n_runs]``,
 as :class:`~components.modules.QTable` and :class:`~components.modules.LinearQ`, which they reuse); the
-MLP policies are one network, the runs being the environment's batch.
+MLP policies are one network, the runs being the environment's batch, or with ``runs=n_runs`` one network per
+run (:class:`~components.modules.RunMLP`, observations ``[n_runs, *extra, features]``).
 
 **Exploration type.** The actors sample by default (``default_interaction_type=RANDOM``), as the kit's
 :class:`~components.modules.EpsilonGreedyActor` does; under ``set_exploration_type(ExplorationType.DETERMINISTIC)``
@@ -281,8 +282,9 @@ class GaussianHead(TensorDictModuleBase):
     """The parameters ``μ(s, θ)`` and ``σ(s, θ)`` of a Gaussian policy (Sutton & Barto, 2nd ed., §13.7).
 
     Writes ``loc`` and ``scale`` ``[*batch, D]``. ``mean`` is the module writing ``loc`` (a
-    :class:`~components.modules.LinearQ` over features, batched over runs, or an
-    :class:`~components.modules.MLPQ`); the standard deviation is
+    :class:`~components.modules.LinearQ` over features, batched over runs, an
+    :class:`~components.modules.MLPQ`, or a :class:`~components.modules.RunMLP`, one network per run, with
+    ``batch_shape=[n_runs]``); the standard deviation is
 
     * ``std="parameter"``: ``σ = exp(log_std)``, a learned state-independent ``log_std`` ``[*batch_shape, D]``;
     * ``std="state"`` with a linear mean: ``σ(s) = std_init · exp(θ_σᵀ x(s))`` (eq. 13.20; the constant
@@ -349,13 +351,14 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
                     low=None, high=None, init: float | torch.Tensor = 0.0, sparse: bool = False,
                     hidden: Sequence[int] = (64, 64), activation: str = "tanh", in_key: NestedKey | None = None,
                     action_key: NestedKey = "action", dtype: torch.dtype | None = None,
-                    reparameterize: bool = False) -> ProbabilisticActor:
+                    reparameterize: bool = False, runs: int | None = None) -> ProbabilisticActor:
     """A Gaussian policy for continuous actions (Sutton & Barto, 2nd ed., §13.7):
 
         ``π(a|s, θ) = 1 / (σ(s, θ) √(2π)) · exp(−(a − μ(s, θ))² / (2 σ(s, θ)²))``   (eq. 13.19, per action dim),
 
     with ``μ(s, θ) = θ_μᵀ x(s)`` (``network="linear"``, one θ per run, dense or tile-index features) or an
-    MLP of the observation (``network="mlp"``, one network), and ``σ`` as :class:`GaussianHead` says.
+    MLP of the observation (``network="mlp"``: one network, or with ``runs=n`` one network ``μ_i`` per run,
+    ``μ(s_i, θ_i) = f_{θ_i}(s_i)`` for run ``i``'s observations), and ``σ`` as :class:`GaussianHead` says.
 
     **Bounds.** Without ``low``/``high`` the action is the Gaussian sample (TorchRL's
     :class:`~torchrl.modules.distributions.IndependentNormal`). With bounds it is squashed,
@@ -377,7 +380,7 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
         in_features: ``network="linear"``: the number of features ``F`` (read from ``in_key``, default
             ``"features"``); ``network="mlp"``: the observation's length (read from ``"observation"``).
         action_dim: ``D``, the action's length (Pendulum, MountainCarContinuous: 1).
-        batch_shape: independent runs, for ``network="linear"`` only.
+        batch_shape: independent runs, for ``network="linear"`` only (an MLP's runs are ``runs``).
         network: ``"linear"`` or ``"mlp"``.
         std: ``"parameter"`` (learned log-std) or ``"state"`` (``σ(s)``, eq. 13.20).
         std_init: σ at the start, > 0.
@@ -389,6 +392,11 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
         in_key, action_key: keys read and written.
         dtype: the linear weights' dtype.
         reparameterize: draw with ``rsample`` (pathwise gradients) instead of ``sample`` (see above).
+        runs: ``network="mlp"`` only: None (one network for the whole batch), or ``n_runs`` independent
+            policies, as :func:`mlp_categorical_policy` has them: the mean is a
+            :class:`~components.modules.RunMLP` (observations ``[n_runs, *extra, in_features]``, run ``i``'s
+            through its own weights) and the log-std a learned ``[n_runs, D]``, one row per run
+            (``std="parameter"`` only).
 
     Returns:
         the actor; ``policy_head(actor)`` is the :class:`GaussianHead` (``.mean`` the mean's module,
@@ -396,8 +404,9 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
         ``[*batch, D]`` and ``action_log_prob`` ``[*batch]``.
 
     Raises:
-        ValueError: a non-positive ``std_init``; an unknown ``network`` or ``std``; runs for an MLP; only one of
-            ``low``/``high``, bounds not of length 1 or ``D``, ``low >= high``.
+        ValueError: a non-positive ``std_init``; an unknown ``network`` or ``std``; a ``batch_shape`` for an MLP;
+            ``runs`` for a linear mean, or with ``std="state"``; only one of ``low``/``high``, bounds not of
+            length 1 or ``D``, ``low >= high``.
     """
     if not isinstance(reparameterize, bool):
         raise TypeError(f"reparameterize must be True or False, got {reparameterize!r}")
@@ -406,6 +415,14 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
     std_init = check_positive(std_init, "std_init")
     action_dim = check_count(action_dim, "action_dim")
     batch_shape = torch.Size(batch_shape)
+    if runs is not None:
+        runs = check_count(runs, "runs")
+        if network != "mlp":
+            raise ValueError(f"runs is for network='mlp' (one network per run); a linear mean keeps one θ per run "
+                             f"with batch_shape=[n_runs], got runs={runs} with network={network!r}")
+        if std != "parameter":
+            raise ValueError(f"runs needs std='parameter' (a learned log-std per run); std='state' with one network "
+                             f"per run is not built, got std={std!r}")
     if network == "linear":
         in_key = "features" if in_key is None else in_key
         mean = LinearQ(in_features, action_dim, batch_shape, init, sparse=sparse, feature_key=in_key,
@@ -417,17 +434,21 @@ def gaussian_policy(in_features: int, action_dim: int = 1, batch_shape: Sequence
         head = GaussianHead(mean, action_dim, batch_shape, std, std_init, log_std_head=log_std_head)
     else:
         if len(batch_shape):
-            raise ValueError(f"batch_shape must be () for network='mlp' (one network; the runs are the env's "
-                             f"batch), got {list(batch_shape)}")
+            raise ValueError(f"batch_shape must be () for network='mlp' (one network, the runs being the env's "
+                             f"batch; runs=n_runs gives one network per run), got {list(batch_shape)}")
         in_key = "observation" if in_key is None else in_key
-        outputs = 2 * action_dim if std == "state" else action_dim
-        mean = MLPQ(in_features, outputs, hidden, activation=activation, observation_key=in_key,
-                    action_value_key="loc")
-        if std == "state":  # the σ outputs start at std_init: zero weights, bias log(std_init)
-            with torch.no_grad():
-                mean.advantage.weight[action_dim:].zero_()
-                mean.advantage.bias[action_dim:].fill_(math.log(std_init))
-        head = GaussianHead(mean, action_dim, batch_shape, std, std_init, split=std == "state")
+        if runs is not None:
+            mean = RunMLP(in_features, action_dim, runs, hidden, activation=activation, in_key=in_key, out_key="loc")
+            head = GaussianHead(mean, action_dim, torch.Size([runs]), std, std_init)
+        else:
+            outputs = 2 * action_dim if std == "state" else action_dim
+            mean = MLPQ(in_features, outputs, hidden, activation=activation, observation_key=in_key,
+                        action_value_key="loc")
+            if std == "state":  # the σ outputs start at std_init: zero weights, bias log(std_init)
+                with torch.no_grad():
+                    mean.advantage.weight[action_dim:].zero_()
+                    mean.advantage.bias[action_dim:].fill_(math.log(std_init))
+            head = GaussianHead(mean, action_dim, batch_shape, std, std_init, split=std == "state")
 
     if (low is None) != (high is None):
         raise ValueError(f"low and high must be given together (action bounds) or not at all, got low={low!r}, "
