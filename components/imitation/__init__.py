@@ -3,8 +3,10 @@
 Instead of a reward, the learner is shown what an expert does: the expert's trajectories
 ``s_0, a_0, s_1, a_1, …`` become a dataset of (state, action) pairs, and the policy ``π_θ(a|s)`` is fitted to it
 as a regression (note 004). For discrete actions the regression is the cross-entropy
-``−(1/N) Σ_i ln π_θ(a*_i|s_i)`` of the learner's softmax policy on the expert's labels ``a*_i``: **behaviour
-cloning**, plain supervised learning.
+``−(1/N) Σ_i ln π_θ(a*_i|s_i)`` of the learner's softmax policy on the expert's labels ``a*_i``; for continuous
+ones (note 004: "MSE on the mean or negative log-likelihood") the same negative log-likelihood of a Gaussian
+policy's density at the expert's action, or the squared error ``(1/N) Σ_i ||ā_θ(s_i) − a*_i||²`` of its mean
+action ``ā_θ``: **behaviour cloning**, plain supervised learning.
 
 On its own it tends to fail, because of drift: the learner is trained on the states the *expert* visits; when it acts, every small mistake takes it into
 states the expert never showed, where it has learned nothing and errs again. With a per-step error ε over a
@@ -17,11 +19,12 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
 * :mod:`~components.imitation.experts` -- :class:`Expert` (reads ``observation``, writes ``action`` and maybe
   ``action_probabilities``, refuses actions outside the action space), :class:`TabularExpert` (a planner's
   policy table), :class:`CallableExpert` (any callable or TensorDict module), :class:`CheckpointExpert` (the
-  greedy policy of a ``dqn`` run's checkpoint).
+  greedy policy of a ``dqn`` run's checkpoint, or the mean action of a ``ppo``/``a2c``/``trpo`` run's).
 * :mod:`~components.imitation.demonstrations` -- :class:`Demonstrations`, labelled states in a ``torchrl.data``
   buffer with their count (``labels``), saved and loaded as plain tensors; :func:`collect_demonstrations`.
-* :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``) and
-  :func:`fit_behaviour_cloning` (full-batch Adam or SGD).
+* :mod:`~components.imitation.behaviour_cloning` -- :class:`BehaviourCloningLoss` (``loss_bc``, by likelihood or
+  by the mean action's squared error, :data:`BC_OBJECTIVES`) and :func:`fit_behaviour_cloning` (full-batch Adam
+  or SGD).
 * :mod:`~components.imitation.dagger` -- :func:`run_dagger`, :class:`MixturePolicy`, :func:`beta_schedule`.
 * :mod:`~components.imitation.learners` -- :func:`softmax_table_learner` (a softmax table over what the learner
   sees, with an explicit per-step error ε), :func:`exact_policy_value` (exact ``J`` on a finite model).
@@ -31,7 +34,8 @@ the learner is then trained where it goes, and its gap grows only with ``ε T``.
   (:mod:`components.envs.drift_corridor`): the gap against the horizon for both methods at equal label budgets.
 """
 
-from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, BehaviourCloningLoss, fit_behaviour_cloning
+from components.imitation.behaviour_cloning import (BC_OBJECTIVES, OPTIMIZERS, TANH_LABEL_MARGIN, BCFit,
+                                                    BehaviourCloningLoss, fit_behaviour_cloning)
 from components.imitation.comparison import (METHODS, ImitationComparison, compare_imitation, expected_episode_length,
                                              expert_episode_length)
 from components.imitation.covariate_shift import CovariateShiftResult, covariate_shift_experiment, loglog_slope
@@ -53,6 +57,8 @@ __all__ = [
     "fit_behaviour_cloning",
     "BCFit",
     "OPTIMIZERS",
+    "BC_OBJECTIVES",
+    "TANH_LABEL_MARGIN",
     "run_dagger",
     "DaggerRound",
     "MixturePolicy",

@@ -16,7 +16,10 @@ states the expert never showed, where its errors compound -- a gap ``J(π*) − 
 ``ε T²`` over a horizon ``T`` at a per-step error ε (Ross & Bagnell, 2010, Theorem 2.1). DAgger's data come
 from the learner's own state distribution, and its gap grows with ``u ε T``, ``u`` the most one mistake
 costs in the remaining return (Ross, Gordon & Bagnell, 2011, §3). The label budget is counted as for behaviour cloning: one
-expert label per visited state, ``rounds × steps_per_round`` per run.
+expert label per visited state, ``rounds × steps_per_round`` per run. The fit is behaviour cloning's
+(:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`): with ``objective="likelihood"`` the
+labels' negative log-likelihood ``−mean_i ln π̂(a*_i|s_i)``, with ``"mean_squared_error"`` (continuous actions)
+``mean_i ||ā(s_i) − a*_i||²`` of the learner's mean action ``ā``.
 
 β schedules (:func:`beta_schedule`): ``"first"`` (``β_1 = 1``, then 0: the first round is behaviour
 cloning's data, the paper's choice in its experiments), ``"geometric"`` (``β_i = p^(i−1)``), a constant in
@@ -37,7 +40,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 
 from components.checks import check_choice, check_count, check_positive, check_seed, check_unit_interval
 from components.functional.sampling import spawn_seeds
-from components.imitation.behaviour_cloning import OPTIMIZERS, BCFit, fit_behaviour_cloning
+from components.imitation.behaviour_cloning import BC_OBJECTIVES, OPTIMIZERS, BCFit, fit_behaviour_cloning
 from components.imitation.demonstrations import Demonstrations, collect_demonstrations
 
 __all__ = ["BETA_SCHEDULES", "beta_schedule", "MixturePolicy", "DaggerRound", "run_dagger"]
@@ -150,7 +153,7 @@ class DaggerRound:
 def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps_per_round: int, beta="first",
                decay: float = 0.5, fit_steps: int = 300, optimizer: str = "adam", lr: float = 0.1, seed: int = 0,
                evaluate: Callable | None = None, demonstrations: Demonstrations | None = None,
-               from_scratch: bool = False) -> tuple[list[DaggerRound], Demonstrations]:
+               from_scratch: bool = False, objective: str = "likelihood") -> tuple[list[DaggerRound], Demonstrations]:
     """Run DAgger (Ross, Gordon & Bagnell, 2011, Algorithm 3.1) for ``rounds`` rounds; returns the records and the dataset.
 
     Each round runs :class:`MixturePolicy` ``β_i π* + (1 − β_i) π̂_i`` in ``env`` for ``steps_per_round`` steps
@@ -167,7 +170,10 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
         rounds: ``N`` >= 1.
         steps_per_round: states visited (and labels added) per run in each round, >= 1.
         beta, decay: the β schedule (:func:`beta_schedule`).
-        fit_steps, optimizer, lr: the retraining (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`).
+        fit_steps, optimizer, lr, objective: the retraining
+            (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`; ``objective`` ``"likelihood"``,
+            ``−mean_i ln π̂(a*_i|s_i)``, or for continuous actions ``"mean_squared_error"``,
+            ``mean_i ||ā(s_i) − a*_i||²`` of the learner's mean action).
         seed: seeds the learner's action sampling and the mixture's choices (a named stream of it, inside a
             forked torch RNG: the global generator is left as it was); the env draws from its own generator.
         evaluate: optional ``learner -> value`` called after every round (e.g. ``lambda a: exact_policy_value(model, a, [n_runs])``).
@@ -181,7 +187,7 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
 
     Raises:
         ValueError: bad ``rounds``, ``steps_per_round``, ``beta``, ``decay``, ``seed``, ``fit_steps``, ``optimizer``,
-            ``lr`` (naming the parameter), ``demonstrations`` without room for the rounds' labels, and an expert
+            ``lr``, ``objective`` (naming the parameter), ``demonstrations`` without room for the rounds' labels, and an expert
             that labels outside the action space.
     """
     rounds = check_count(rounds, "rounds")
@@ -191,6 +197,7 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
     check_count(fit_steps, "fit_steps")
     check_choice(optimizer, "optimizer", OPTIMIZERS)
     check_positive(lr, "lr")
+    check_choice(objective, "objective", BC_OBJECTIVES)
     initial_state = copy.deepcopy(learner.state_dict()) if from_scratch else None
     if demonstrations is None:
         demonstrations = Demonstrations(rounds * steps_per_round, env.batch_size)
@@ -207,7 +214,8 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
             collect_demonstrations(env, expert, steps_per_round, policy=policy, into=demonstrations)
             if initial_state is not None:
                 learner.load_state_dict(initial_state)
-            fit = fit_behaviour_cloning(learner, demonstrations, steps=fit_steps, optimizer=optimizer, lr=lr)
+            fit = fit_behaviour_cloning(learner, demonstrations, steps=fit_steps, optimizer=optimizer, lr=lr,
+                                        objective=objective)
             value = None
             if evaluate is not None:
                 with torch.no_grad():
