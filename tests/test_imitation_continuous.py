@@ -1,5 +1,5 @@
 """Imitation learning with continuous actions (components.imitation): Gaussian behaviour cloning by likelihood and
-by the mean action's squared error, and continuous experts' checks."""
+by the mean action's squared error, DAgger with a continuous expert, and CheckpointExpert on a ppo run."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from torchrl.modules.distributions import TanhNormal
 
 from components.envs import make_env
 from components.imitation import (BC_OBJECTIVES, TANH_LABEL_MARGIN, BehaviourCloningLoss, CallableExpert,
-                                  TabularExpert, fit_behaviour_cloning, run_dagger)
+                                  CheckpointExpert, TabularExpert, fit_behaviour_cloning, run_dagger)
 from components.modules import gaussian_policy, mlp_categorical_policy, policy_head
 from components.planning import value_iteration
 
@@ -221,6 +221,90 @@ def test_runs_fitted_together_are_the_runs_fitted_alone(objective):
             torch.testing.assert_close(together[run:run + 1], single, rtol=1e-5, atol=1e-6, msg=name)
             moved |= not torch.allclose(together[run], initial[name][run])
     assert moved
+
+
+# --------------------------------------------------------------------------- an expert from a ppo checkpoint
+PPO_FLAGS = ["--frames", "4096", "--num-envs", "2", "--steps-per-env", "256", "--eval-every", "4096",
+             "--eval-episodes", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory):
+    """A tiny ppo run (4096 frames on cartpole-balance, about 20 s): its folder."""
+    from recipes import ppo
+
+    folder = tmp_path_factory.mktemp("ppo") / "run"
+    ppo.main([*PPO_FLAGS, "--out", str(folder)])
+    return folder
+
+
+def test_checkpoint_expert_sends_the_ppo_runs_own_greedy_action(ppo_run):
+    """The same actions as the recipe's actor (rebuilt by build_on_policy, the checkpoint loaded, the observations
+    normalised by the saved statistics) under DETERMINISTIC exploration: on a rollout's states and random ones."""
+    from components.envs.normalize import RunningObservationNorm
+    from components.io import parse_config
+    from components.io.on_policy import build_on_policy
+    from recipes import ppo
+
+    config = parse_config(ppo.Config, [*PPO_FLAGS, "--out", str(ppo_run.parent / "unused")])
+    parts = build_on_policy(config)
+    payload = torch.load(ppo_run / "checkpoint" / "state.pt", weights_only=True)
+    parts.networks().load_state_dict(payload["loss"])
+    norm = RunningObservationNorm(payload["extra"]["obs_norm"]["mean"].shape[-1])
+    norm.load_state_dict(payload["extra"]["obs_norm"])
+    norm.freeze()  # the saved statistics, not updated by what is compared
+
+    expert = CheckpointExpert(ppo_run)
+    env = expert.make_env([2], seed=7)
+    rollout = env.rollout(30, expert)
+    observations = rollout.get("observation").reshape(-1, rollout.get("observation").shape[-1])
+    noise = 2 * torch.randn(40, observations.shape[-1], generator=_gen(8)).to(observations.dtype)
+    for obs in (observations, noise, noise.reshape(4, 10, -1)):  # [*B, obs] of any batch shape
+        td = TensorDict(observation=obs, batch_size=obs.shape[:-1])
+        labelled = expert(td.clone())["action"]
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            own = parts.actor(TensorDict(observation=norm._apply_transform(obs), batch_size=obs.shape[:-1]))["action"]
+        assert labelled.dtype == own.dtype and labelled.is_floating_point()
+        assert labelled.shape == (*obs.shape[:-1], 1)
+        torch.testing.assert_close(labelled, own, rtol=0, atol=1e-6)
+        assert ((labelled >= expert.low.float()) & (labelled <= expert.high.float())).all()
+    assert labelled.std() > 0  # not a constant action: the comparison sees the network
+    assert rollout.get("action").shape == (2, 30, 1)
+
+
+def test_checkpoint_experts_env_has_the_experts_bounds(ppo_run):
+    expert = CheckpointExpert(ppo_run)
+    assert expert.continuous and expert.recipe == "ppo" and expert.normaliser is not None
+    env = expert.make_env([2])
+    assert env.batch_size == (2,)
+    spec = env.action_spec
+    assert spec.shape == (2, 1)
+    torch.testing.assert_close(spec.space.low[0].double(), expert.low)
+    torch.testing.assert_close(spec.space.high[0].double(), expert.high)
+    observation = env.reset().get("observation")
+    assert spec.is_in(expert(TensorDict(observation=observation, batch_size=[2]))["action"])
+
+
+def test_dagger_clones_the_ppo_expert_by_the_mean_squared_error(ppo_run):
+    """Continuous DAgger end to end: the dataset holds the expert's actions on the visited states, and the
+    per-run learner's mean action moves to them."""
+    expert = CheckpointExpert(ppo_run)
+    env = expert.make_env([2], seed=3)
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    learner = gaussian_policy(observation_dim, 1, network="mlp", runs=2, hidden=(32, 32), low=expert.low,
+                              high=expert.high)
+    records, demonstrations = run_dagger(env, expert, learner, rounds=2, steps_per_round=40, fit_steps=150, lr=0.01,
+                                         objective="mean_squared_error")
+    data = demonstrations.data
+    assert data.batch_size == (2, 80) and data["action"].shape == (2, 80, 1)
+    torch.testing.assert_close(expert(data.select("observation").clone())["action"], data["action"])
+    def error(actor):
+        return BehaviourCloningLoss(actor, "mean_squared_error")(data)["loss_bc"].item()
+
+    start = gaussian_policy(observation_dim, 1, network="mlp", runs=2, hidden=(32, 32), low=expert.low,
+                            high=expert.high)
+    assert error(learner) < 0.1 * error(start)
+    assert records[-1].fit.loss == pytest.approx(error(learner), rel=0.2, abs=1e-6)
 
 
 # --------------------------------------------------------------------------- continuous experts check their actions
