@@ -112,7 +112,7 @@ def test_labels_outside_the_bounds_of_wrong_shape_or_not_finite_are_refused_nami
     actor, data, _, _ = _linear_case(bounded=True)
     wrong = data.clone()
     wrong["action"][0, 1, 1] = 4.5
-    with pytest.raises(ValueError, match=r"label under 'action' lies outside the actor's bounds \[-1, 0\] to \[1, 4\]"):
+    with pytest.raises(ValueError, match=r"label under 'action' lies outside the actor.s bounds .density 0 under its tanh-Gaussian.: \[-1, 0\] to \[1, 4\]"):
         BehaviourCloningLoss(actor)(wrong)
     BehaviourCloningLoss(actor, "mean_squared_error")(wrong)  # a squared error to an unreachable target is defined
     wrong["action"][0, 1, 1] = float("nan")

@@ -58,7 +58,7 @@ from torchrl.objectives import LossModule
 
 from components.checks import check_choice, check_count, check_non_negative, check_positive
 from components.imitation.demonstrations import Demonstrations
-from components.imitation.experts import _ACTION_TOLERANCE
+from components.imitation.experts import bounds_violation
 
 __all__ = ["BehaviourCloningLoss", "fit_behaviour_cloning", "BCFit", "OPTIMIZERS", "BC_OBJECTIVES",
            "TANH_LABEL_MARGIN"]
@@ -182,11 +182,10 @@ def _inside_tanh_bounds(dist, labels: torch.Tensor, key) -> torch.Tensor:
         return labels
     labels = labels if labels.is_floating_point() else labels.to(dist.low.dtype)
     low, high = dist.low.to(labels.dtype), dist.high.to(labels.dtype)
-    if ((labels < low - _ACTION_TOLERANCE) | (labels > high + _ACTION_TOLERANCE)).any():
-        bounds = f"[{', '.join(f'{v:g}' for v in low.tolist())}] to [{', '.join(f'{v:g}' for v in high.tolist())}]"
+    violation = bounds_violation(labels, low, high)
+    if violation:
         raise ValueError(f"BehaviourCloningLoss: an expert label under {key!r} lies outside the actor's bounds "
-                         f"{bounds} (density 0 under its tanh-Gaussian), got values from {labels.min().item():g} "
-                         f"to {labels.max().item():g}")
+                         f"(density 0 under its tanh-Gaussian): {violation}")
     centre, half_range = (high + low) / 2, (high - low) / 2
     inner = (1 - TANH_LABEL_MARGIN) * half_range
     return torch.minimum(torch.maximum(labels, centre - inner), centre + inner)

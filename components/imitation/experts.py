@@ -38,13 +38,25 @@ from components.envs.wrappers import make_discrete_action_env
 from components.modules.policies import gaussian_policy
 from components.modules.q_networks import DecoupledQ, MLPQ
 
-__all__ = ["Expert", "TabularExpert", "CallableExpert", "CheckpointExpert", "CHECKPOINT_RECIPES"]
+__all__ = ["Expert", "TabularExpert", "CallableExpert", "CheckpointExpert", "CHECKPOINT_RECIPES", "ACTION_TOLERANCE",
+           "bounds_violation"]
 
 CHECKPOINT_RECIPES = ("dqn", "ppo", "a2c", "trpo")
 """The recipes whose run folders :class:`CheckpointExpert` loads."""
 
-_ACTION_TOLERANCE = 1e-5
-"""How far (in action units) a continuous expert's action may lie outside its bounds: float rounding of a squash."""
+ACTION_TOLERANCE = 1e-5
+"""How far (in action units) a continuous action may lie outside its bounds: float rounding of a squash."""
+
+
+def bounds_violation(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> str | None:
+    """None if every entry of ``actions`` ``[..., D]`` lies in ``[low, high]`` (up to :data:`ACTION_TOLERANCE`), else
+    the error's wording: ``"<bounds> ..., got values from <min> to <max>"`` (for the expert and for the BC loss)."""
+    wide = actions.double()
+    low, high = low.double(), high.double()
+    if not actions.numel() or not ((wide < low - ACTION_TOLERANCE).any() or (wide > high + ACTION_TOLERANCE).any()):
+        return None
+    bounds = f"[{', '.join(f'{v:g}' for v in low.tolist())}] to [{', '.join(f'{v:g}' for v in high.tolist())}]"
+    return f"{bounds}, got values from {actions.min().item():g} to {actions.max().item():g}"
 
 
 class Expert(TensorDictModuleBase):
@@ -111,16 +123,16 @@ class Expert(TensorDictModuleBase):
         return actions.long()
 
     def _check_continuous(self, actions: torch.Tensor) -> torch.Tensor:
-        bounds = f"[{', '.join(f'{v:g}' for v in self.low.tolist())}] to [{', '.join(f'{v:g}' for v in self.high.tolist())}]"
         if not actions.is_floating_point() or actions.ndim == 0 or actions.shape[-1] != self.action_dim:
-            raise ValueError(f"expert {self.name!r} must return float actions [..., {self.action_dim}] within {bounds}, "
-                             f"got dtype {actions.dtype} and shape {tuple(actions.shape)}")
+            raise ValueError(f"expert {self.name!r} must return float actions [..., {self.action_dim}] within the bounds "
+                             f"low={self.low.tolist()}, high={self.high.tolist()}, got dtype {actions.dtype} and shape "
+                             f"{tuple(actions.shape)}")
         if not torch.isfinite(actions).all():
             raise ValueError(f"expert {self.name!r} returned a NaN or infinite action")
-        wide = actions.double()
-        if actions.numel() and ((wide < self.low - _ACTION_TOLERANCE).any() or (wide > self.high + _ACTION_TOLERANCE).any()):
+        violation = bounds_violation(actions, self.low, self.high)
+        if violation:
             raise ValueError(f"expert {self.name!r} returned actions outside the action space: they must lie in "
-                             f"{bounds}, got values from {actions.min().item():g} to {actions.max().item():g}")
+                             f"{violation}")
         return actions
 
     @dispatch(auto_batch_size=False)
