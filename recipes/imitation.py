@@ -49,7 +49,7 @@ import torch
 from components.checks import check_count, check_positive, check_unit_interval
 from components.envs import TASKS, make_env
 from components.envs.drift_corridor import drift_corridor_offsets
-from components.imitation import (BETA_SCHEDULES, CheckpointExpert, beta_schedule, compare_imitation,
+from components.imitation import (BC_OBJECTIVES, BETA_SCHEDULES, CheckpointExpert, beta_schedule, compare_imitation,
                                   compare_imitation_with_expert, covariate_shift_experiment, expert_episode_length,
                                   loglog_slope)
 from components.io import BaseConfig, RunDir, parse_config, plot_curves
@@ -109,6 +109,10 @@ class Config(BaseConfig):
     eval_episodes: int = 5
     """--expert: greedy episodes per run of each learner's evaluation."""
 
+    objective: str = "likelihood"
+    """--expert: the students' behaviour-cloning loss: likelihood (−ln π(a*|s): the cross-entropy of a softmax,
+    the log-density of a Gaussian) or mean_squared_error (of a Gaussian's mean action; continuous experts only)."""
+
     beta: str = "first"
     """DAgger's β schedule: first (β_1 = 1, then 0), geometric (β_i = decay^(i−1)), a number in [0, 1], or one
     number per round separated by commas (1,0.5,0,0)."""
@@ -140,6 +144,8 @@ class Config(BaseConfig):
             check_count(T, "--horizons")
         check_count(self.depth, "--depth", minimum=2)
         check_unit_interval(self.error, "--error")
+        if self.objective not in BC_OBJECTIVES:
+            raise ValueError(f"--objective must be one of {', '.join(BC_OBJECTIVES)}, got {self.objective!r}")
         for flag in ("rounds", "episodes_per_round", "runs", "fit_steps", "eval_episodes"):
             check_count(getattr(self, flag), "--" + flag.replace("_", "-"))
         if not self.hidden or len(set(self.hidden)) > 1:
@@ -202,7 +208,7 @@ def train(config: Config, run: RunDir, model, observation_map, n_observations, s
             CheckpointExpert(config.expert, joint_actions=True), n_runs=config.runs, rounds=config.rounds,
             episodes_per_round=config.episodes_per_round, hidden=config.hidden, fit_steps=config.fit_steps,
             lr=config.lr, beta=config.beta_value(), decay=config.decay, eval_episodes=config.eval_episodes,
-            seed=config.seed, methods=config.methods())
+            seed=config.seed, methods=config.methods(), objective=config.objective)
     else:
         curves = compare_imitation(model, n_runs=config.runs, error=config.error, rounds=config.rounds,
                                    steps_per_round=steps_per_round, fit_steps=config.fit_steps, lr=config.lr,

@@ -36,6 +36,15 @@ def balance_run(tmp_path_factory):
     return folder
 
 
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory):
+    """A few PPO iterations on cartpole-balance: a continuous expert (its mean action, normalised observations)."""
+    folder = tmp_path_factory.mktemp("ppo") / "balance"
+    run_recipe("ppo", ["--frames", "2048", "--num-envs", "2", "--steps-per-env", "256", "--eval-every", "2048",
+                       "--eval-episodes", "1", "--no-progress", "--out", str(folder)])
+    return folder
+
+
 def test_joint_actions_are_the_decoupled_bins_raveled_and_send_the_same_continuous_action(reacher_run):
     decoupled, joint = CheckpointExpert(reacher_run), CheckpointExpert(reacher_run, joint_actions=True)
     assert decoupled.decoupled and decoupled.n_actions == 3 and joint.n_actions == 3 ** 2
@@ -105,6 +114,20 @@ def test_bad_input_is_named(balance_run, tmp_path):
         compare_imitation_with_expert(expert, **{**SMALL, "eval_episodes": 0})
 
 
+def test_a_continuous_expert_gets_gaussian_students_and_the_objective_reaches_every_fit(ppo_run):
+    """A PPO expert's float actions are learned by tanh-Gaussian students (a softmax student could not score them);
+    the two behaviour-cloning objectives give different students from the same data."""
+    expert = CheckpointExpert(ppo_run)
+    assert expert.continuous
+    results = {objective: compare_imitation_with_expert(expert, **SMALL, seed=1, objective=objective)
+               for objective in ("likelihood", "mean_squared_error")}
+    for result in results.values():
+        assert torch.equal(result.bc_value[0], result.dagger_value[0])
+        assert all(torch.isfinite(v).all() for v in [*result.bc_value, *result.dagger_value])
+    assert results["likelihood"].expert_value == results["mean_squared_error"].expert_value
+    assert not torch.equal(results["likelihood"].bc_value[1], results["mean_squared_error"].bc_value[1])
+
+
 def test_the_finite_comparison_still_gives_its_documented_numbers():
     """compare_imitation now runs through imitation_curves: the recipe docstring's drift-corridor numbers."""
     from components.envs import make_env
@@ -141,6 +164,7 @@ def test_the_recipe_with_an_expert_writes_the_comparisons_numbers(balance_run, t
     (["--task", "cartpole-swingup"], "--task"),
     (["--eval-episodes", "0"], "--eval-episodes"),
     (["--hidden", "64", "32"], "--hidden"),
+    (["--objective", "hinge"], "--objective"),
 ])
 def test_bad_expert_flags_exit_2_naming_the_flag(flags, named, balance_run, tmp_path, capsys):
     if flags[0] != "--expert":

@@ -39,7 +39,7 @@ from components.imitation.demonstrations import collect_demonstrations
 from components.imitation.experts import Expert, TabularExpert
 from components.imitation.learners import exact_policy_value, softmax_table_learner
 from components.loops.evaluation import evaluate_policy
-from components.modules.policies import mlp_categorical_policy
+from components.modules.policies import gaussian_policy, mlp_categorical_policy
 from components.planning.dp import value_iteration
 from components.planning.policy_gradient import policy_objective
 
@@ -195,8 +195,11 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
     after round ``i`` DAgger has used ``i × episodes_per_round × episode_steps`` expert labels per run;
     behaviour cloning gets the same budgets from the expert's own episodes (:func:`imitation_curves`).
 
-    Students (default): a softmax MLP per run (:func:`~components.modules.mlp_categorical_policy` with
-    ``runs=n_runs``) for a discrete expert, fitted by full-batch Adam on the cross-entropy. Every student of a
+    Students (default): an MLP per run, a softmax over a discrete expert's actions
+    (:func:`~components.modules.mlp_categorical_policy` with ``runs=n_runs``) or a tanh-Gaussian within a
+    continuous expert's bounds (:func:`~components.modules.gaussian_policy`, ``network="mlp"``, ``runs=n_runs``),
+    fitted by full-batch Adam on the negative log-likelihood of the expert's labels (``objective=
+    "mean_squared_error"`` in ``fit``: the squared error of a Gaussian's mean action). Every student of a
     run starts from the same weights (``make_learner`` is called on one seeded stream of ``seed``), so
     behaviour cloning's and DAgger's students differ only by their data: DAgger's first round, with β_1 = 1,
     is behaviour cloning's first episode, and gives the same student. Every learner,
@@ -224,8 +227,7 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
 
     Raises:
         ValueError: naming the parameter, for a count, seed, method or budget out of range, an expert without
-            ``make_env``, an env without a time limit and no ``episode_steps``, or a continuous expert without
-            ``make_learner``.
+            ``make_env``, or an env without a time limit and no ``episode_steps``.
     """
     n_runs = check_count(n_runs, "n_runs")
     rounds = check_count(rounds, "rounds")
@@ -253,12 +255,12 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
         raise ValueError(f"bc_episodes must be at most rounds × episodes_per_round = {rounds * episodes_per_round}, "
                          f"got {list(bc_episodes)}")
     if make_learner is None:
-        if getattr(expert, "continuous", False):
-            raise ValueError(f"expert {expert.name!r} has continuous actions: give make_learner (e.g. a "
-                             f"gaussian_policy with runs={n_runs})")
         observation_dim = eval_env.observation_spec["observation"].shape[-1]
 
         def make_learner():
+            if getattr(expert, "continuous", False):
+                return gaussian_policy(observation_dim, expert.action_dim, network="mlp", hidden=hidden, runs=n_runs,
+                                       low=expert.low, high=expert.high)
             return mlp_categorical_policy(observation_dim, expert.n_actions, hidden, runs=n_runs)
     init_seed, random_seed = spawn_seeds(seed, 2, stream="imitation students")
 
