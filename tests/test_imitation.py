@@ -152,6 +152,26 @@ def test_behaviour_cloning_fits_an_mlp_categorical_policy():
     assert torch.equal(policy_probabilities(learner, observation).argmax(-1), action)
 
 
+def test_behaviour_cloning_fits_a_linear_softmax_policy_and_a_q_head_read_as_a_policy():
+    """The other learners the kit has: softmax over linear preferences θ_aᵀ φ(s) (one W per run), and a Q-network's
+    action values read as logits (a Boltzmann policy over Q; an MLPQ writing ``logits``), both fit the labels."""
+    from components.modules import MLPQ, categorical_actor, softmax_linear_policy
+
+    torch.manual_seed(0)
+    features = torch.eye(4).repeat(2, 3, 1)  # [2 runs, 12 samples, 4 one-hot features]
+    action = torch.tensor([[2, 0, 1, 2] * 3, [1, 1, 0, 2] * 3])
+    linear = softmax_linear_policy(4, 3, [2])
+    fit_behaviour_cloning(linear, TensorDict(features=features, action=action, batch_size=[2, 12]), steps=300, lr=0.1)
+    probabilities = policy_probabilities(linear, TensorDict(features=features, batch_size=[2, 12]))
+    assert torch.equal(probabilities.argmax(-1), action)
+    observation = torch.randn(30, 3)
+    action = (observation[:, 0] > 0).long() + (observation[:, 1] > 0).long()  # 0, 1 or 2
+    q_head = categorical_actor(MLPQ(3, 3, (32, 32), action_value_key="logits"), 3)
+    fit_behaviour_cloning(q_head, TensorDict(observation=observation, action=action, batch_size=[30]), steps=500,
+                          lr=0.01)
+    assert (policy_probabilities(q_head, observation).argmax(-1) == action).float().mean() >= 0.95
+
+
 # --------------------------------------------------------------------------- DAgger
 def test_beta_schedules():
     assert beta_schedule("first", 4) == [1.0, 0.0, 0.0, 0.0]
