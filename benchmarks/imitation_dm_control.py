@@ -12,7 +12,8 @@ the same run are the expert's and a uniformly random policy's returns on those s
 Markdown table (mean ± standard error over the runs, per budget) and the wall time::
 
     python benchmarks/imitation_dm_control.py                                  # trains the expert (~7 min), then ~6 min
-    python benchmarks/imitation_dm_control.py --expert runs/dqn/cartpole-swingup-seed0 --runs 10
+    python benchmarks/imitation_dm_control.py --expert runs/dqn/cartpole-swingup-seed0 --seed 1
+    python benchmarks/imitation_dm_control.py --figure docs/images/imitation_cartpole_swingup.png
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import argparse
 import json
 import math
 import pathlib
+import shutil
 import time
 
 from recipes import run_recipe
@@ -67,6 +69,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/benchmarks/imitation_dm_control"))
+    parser.add_argument("--figure", type=pathlib.Path, default=None,
+                        help="also copy the comparison's figure here (the docs': docs/images/imitation_cartpole_swingup.png)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     expert = args.expert or train_expert(args.out / f"dqn-{args.task}-seed{args.seed}", args.task,
@@ -76,6 +80,8 @@ def main(argv: list[str] | None = None) -> dict:
                                        "--episodes-per-round", "1", "--eval-episodes", str(args.eval_episodes),
                                        "--seed", str(args.seed), "--no-covariate-shift", "--no-progress",
                                        "--out", str(args.out / f"imitation-seed{args.seed}")])
+    if args.figure is not None:
+        shutil.copyfile(args.out / f"imitation-seed{args.seed}" / "imitation_curves.png", args.figure)
     print(table(summary, summary["steps_per_round"]))
     print(f"\nwall time: expert {expert_s:.0f} s, comparison {summary['wall_time_s']:.0f} s")
     return summary

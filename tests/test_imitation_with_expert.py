@@ -174,3 +174,23 @@ def test_bad_expert_flags_exit_2_naming_the_flag(flags, named, balance_run, tmp_
     assert exit_info.value.code == 2
     assert named in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_benchmark_prints_the_recipes_numbers_as_a_table(balance_run, tmp_path, capsys):
+    """benchmarks/imitation_dm_control.py (loaded from its file: benchmarks/ is not a package) with a given expert."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "imitation_dm_control.py"
+    spec = importlib.util.spec_from_file_location("imitation_dm_control", path)
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    figure = tmp_path / "figure.png"
+    summary = benchmark.main(["--expert", str(balance_run), "--runs", "2", "--rounds", "1", "--eval-episodes", "1",
+                              "--out", str(tmp_path / "bench"), "--figure", str(figure)])
+    out = capsys.readouterr().out
+    bc, dagger = summary["bc_value_per_run"][0], summary["dagger_value_per_run"][0]
+    assert bc == dagger  # one round: DAgger's data are the expert's first episode
+    assert f"| 1 | {summary['labels'][0]} | {benchmark.mean_se(bc)} | {benchmark.mean_se(dagger)} |" in out
+    assert figure.is_file() and f"expert {summary['expert_value']:.0f}" in out
+    assert benchmark.mean_se([1.0, 3.0]) == "2 ± 1"

@@ -9,7 +9,8 @@ regression, with no reward at all. This tutorial builds the two methods of the l
 :mod:`components.imitation` on a finite task, where every learner's value can be computed exactly:
 behaviour cloning, which is plain supervised learning and drifts, and DAgger (Ross, Gordon & Bagnell, 2011),
 which changes the data so that it does not. It ends with the experiment that tells them apart: how the
-loss against the expert grows with the length of the task.
+loss against the expert grows with the length of the task, and then the same comparison on dm-control, with
+small neural students of a trained DQN agent.
 """
 
 # %%
@@ -203,6 +204,42 @@ fig.tight_layout()
 # exactly the bound's: at small :math:`T` the step of the mistake itself, a linear term, is a large part of
 # behaviour cloning's gap, and once :math:`\varepsilon T` approaches 1 its gap bends towards :math:`T`, since
 # a learner cannot lose more than the whole return.
+#
+# The same story on dm-control
+# ----------------------------
+#
+# Without a model there are no exact values, and the expert is no planner: it is a trained agent. A run of
+# the ``dqn`` recipe (``python -m recipes dqn --task cartpole-swingup --frames 100000``, about 7 minutes here,
+# greedy return 808) is loaded from its folder as a :class:`~components.imitation.CheckpointExpert`: the
+# Q-network's weights only, acting greedily, :math:`a^*(s) = \arg\max_a Q(s, a; w)`. Its decoupled head
+# picks one of three bins per action dimension; ``joint_actions=True`` writes them as one index over every
+# combination, so that a student can be a single softmax. ``expert.make_env`` builds the env the expert acts
+# in (the task, its action repeat of 2, its action set). A run of ``ppo``, ``a2c`` or ``trpo`` loads the same
+# way; its expert's action is the policy's mean action, a float vector, and its students are tanh-Gaussian,
+# fitted by the same loss (the log-density of the expert's action) or by the squared error of their mean
+# action (``objective="mean_squared_error"``).
+#
+# :func:`~components.imitation.compare_imitation_with_expert` then runs what the cells above ran, with a
+# 64-64 MLP per run instead of a table (:func:`~components.modules.mlp_categorical_policy` with
+# ``runs=10``: ten independent networks in one batch). A budget is counted in expert episodes of 500 agent
+# steps; behaviour cloning is fitted on the first 1, 2, ... 5 of the expert's own episodes, DAgger plays one
+# episode per round (the first driven by the expert, the next ones by the learner, every state labelled by
+# the expert). Each student is scored by its mean greedy return over 5 episodes that start from the same
+# states for every student. It takes about 7 minutes, so this page shows the code and the result instead of
+# running them (``benchmarks/imitation_dm_control.py`` does, or ``python -m recipes imitation --expert
+# <folder> --rounds 5 --episodes-per-round 1 --no-covariate-shift``):
+#
+# .. code-block:: python
+#
+#    from components.imitation import CheckpointExpert, compare_imitation_with_expert
+#
+#    expert = CheckpointExpert("runs/dqn/cartpole-swingup-seed0", joint_actions=True)
+#    result = compare_imitation_with_expert(expert, n_runs=10, rounds=5, episodes_per_round=1)
+#
+# .. image:: /images/imitation_cartpole_swingup.png
+#    :alt: greedy return of behaviour cloning and DAgger against the expert's labels on cartpole-swingup
+#
+# IMITATION_RESULTS
 #
 # What the lecture adds, and this page does not show: DAgger needs an expert that can be asked about any
 # state, which is easy for a planner and hard for a human driver ("humans are probably not very good at
