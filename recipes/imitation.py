@@ -24,14 +24,17 @@ corridor J(expert) = 16 and J(random) = 1.594; behaviour cloning reaches 14.224 
 labels per run (the expert shows only the road, so more of its labels teach nothing new), DAgger 14.224 (round
 1 is behaviour cloning's data), then 15.670, 15.672, 15.672. The gaps at T = 5, 10, 20, 40 are 0.243, 0.780,
 2.640, 9.083 for behaviour cloning and 0.126, 0.205, 0.412, 0.820 for DAgger (log-log slopes 1.74 and 0.91).
-``episodes`` in summary.json counts episodes of the expert's expected length (exact on the drift corridor)::
+``episodes`` in summary.json counts episodes of the expert's expected length (exact on the drift corridor).
 
 With ``--expert <run folder>`` the learning curves come from a trained run instead (a ``dqn`` run's greedy
 policy, or a ``ppo``/``a2c``/``trpo`` run's mean action, components.imitation.CheckpointExpert) in that run's own
 env (its dm-control or gymnasium task): one small MLP student per run (--hidden; a softmax over a ``dqn`` expert's
 joint actions, a tanh-Gaussian for a continuous expert), a round is --episodes-per-round episodes of the task's
 length, and each learner's value is its mean greedy return over --eval-episodes episodes, the same start states
-for every learner (components.imitation.compare_imitation_with_expert)::
+for every learner (components.imitation.compare_imitation_with_expert). Measured against a 100k-step ``dqn`` run on
+cartpole-swingup (greedy 808; 10 students, 5 rounds of one episode, seeds 0 and 1, 407 s and 325 s): behaviour
+cloning 471/612 after one episode and 739/769 after five, DAgger the same after one and 812/785 after five, the
+expert 821/817 (docs/benchmarks.rst, "Imitation on dm-control")::
 
     python -m recipes imitation                                  # both methods, both experiments (~25 s)
     python -m recipes imitation --method dagger --beta geometric --decay 0.5

@@ -155,7 +155,7 @@ def imitation_curves(make_env: Callable, expert, make_learner: Callable, evaluat
         evaluate: ``learner -> value per run``.
         rounds, steps_per_round, bc_budgets: DAgger's rounds and labels per round; behaviour cloning's budgets.
         methods: which of :data:`METHODS` to run.
-        fit_steps, lr, beta, decay, seed, **fit: as :func:`~components.imitation.dagger.run_dagger` (``fit`` goes
+        fit_steps, lr, beta, decay, seed, ``**fit``: as :func:`~components.imitation.dagger.run_dagger` (``fit`` goes
             to every :func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`, e.g. ``optimizer``).
 
     Returns:
@@ -220,7 +220,7 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
         eval_episodes: greedy episodes per run of each evaluation.
         seed: the envs' seeds (training ``seed``, evaluation ``seed + 1``) and DAgger's sampling stream.
         methods: which of :data:`METHODS` to run.
-        **fit: passed to every fit (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`).
+        ``**fit``: passed to every fit (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`).
 
     Returns:
         an :class:`ImitationComparison`: ``labels`` and ``bc_labels`` per run, values the mean greedy returns.

@@ -239,7 +239,15 @@ fig.tight_layout()
 # .. image:: /images/imitation_cartpole_swingup.png
 #    :alt: greedy return of behaviour cloning and DAgger against the expert's labels on cartpole-swingup
 #
-# IMITATION_RESULTS
+# Measured (docs/benchmarks.rst has both seeds of the comparison): the expert scores 821 on the evaluation
+# states and a random policy 77. From one expert episode the students reach 471 (seed 0) and 612 (seed 1), the
+# same for both methods: DAgger's first round is behaviour cloning's data. After five episodes behaviour
+# cloning's students reach 739 and 769, DAgger's 812 and 785. But after two, DAgger is behind (528 and 447,
+# against 580 and 617): its second round is played by a student that often loses the pole, and the expert's
+# labels of those states (recoveries, from far off its path) make a dataset that a small network fits less well
+# on the path itself, for a round or two. The drift is real but milder than on the corridor: with the full state
+# observed, an MLP that learned the expert's path acts sensibly in states near it, so behaviour cloning's
+# mistakes do not all lead where it knows nothing.
 #
 # What the lecture adds, and this page does not show: DAgger needs an expert that can be asked about any
 # state, which is easy for a planner and hard for a human driver ("humans are probably not very good at
