@@ -316,7 +316,7 @@ class CheckpointExpert(Expert):
         self.recipe = recipe
         self.config = json.loads((folder / "config.json").read_text())
         self.joint_actions = bool(joint_actions)
-        payload = torch.load(state_file, weights_only=True)
+        payload = torch.load(state_file, weights_only=True, map_location="cpu")  # saved on any device
         name = name or f"{recipe} expert ({folder})"
         keys = dict(observation_key=observation_key, action_key=action_key)
         self.normaliser = None

@@ -44,8 +44,8 @@ from components._import_guard import check_import_order
 
 check_import_order("components.io")
 
-from .config import (ENGINES, BaseConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig, TDControlConfig,
-                     check_counts, parse_config, preset_argv, presets_of)
+from .config import (ENGINES, BaseConfig, DeviceConfig, FiniteTaskConfig, PlanningConfig, Preset, TabularTaskConfig,
+                     TDControlConfig, check_counts, parse_config, preset_argv, presets_of)
 from .loggers import LOGGERS, RunLogger, check_loggers
 from .plots import episodes_vs_steps, plot_curves, use_agg_backend
 from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_jsonable
@@ -53,6 +53,7 @@ from .rundir import RUNS_ROOT, RunDir, RunFolderError, RunTerminated, Timer, to_
 __all__ = [
     "BaseConfig",
     "FiniteTaskConfig",
+    "DeviceConfig",
     "LOGGERS",
     "PlanningConfig",
     "Preset",

@@ -71,9 +71,9 @@ MANIFEST = "manifest.json"
 STATE_FILE = "state.pt"
 LEGACY_FILE = "checkpoint.pt"  # the pickled checkpoints of kit versions before format 1
 
-RUNTIME_FLAGS = frozenset({"out", "resume", "progress", "threads", "debug", "logger", "video", "preset"})
-"""Flags of every recipe that say where and how a run shows its progress, not what it computes: a resumed
-run may change them. A recipe adds its own budget flags (``--frames``, evaluation and checkpoint cadence).
+RUNTIME_FLAGS = frozenset({"out", "resume", "progress", "threads", "debug", "logger", "video", "preset", "device"})
+"""Flags of every recipe that say where and how a run shows its progress, or where it computes, not what it
+computes: a resumed run may change them (a run saved on a GPU resumes on the CPU). A recipe adds its own budget flags (``--frames``, evaluation and checkpoint cadence).
 (``--preset`` only names flags; the values it set are compared one by one.)"""
 
 
@@ -255,7 +255,8 @@ def _verify(path: pathlib.Path) -> Checkpoint:
         if present[name] != files[name]:
             raise CheckpointError(f"{path / name} has {present[name]} bytes, {MANIFEST} says {files[name]} "
                                   f"(truncated or overwritten)")
-    payload = _read(path / STATE_FILE, lambda file: torch.load(file, weights_only=True))
+    # onto the CPU, whatever device saved it: load_state_dict then copies each tensor to its module's device
+    payload = _read(path / STATE_FILE, lambda file: torch.load(file, weights_only=True, map_location="cpu"))
     if manifest.get("transitions") is None:  # an on-policy run: no replay was saved
         replay = {"stored": None}
     else:

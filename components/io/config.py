@@ -147,6 +147,24 @@ def _presets_help(config_cls: type, recipe: str) -> str:
 
 
 @dataclasses.dataclass
+class DeviceConfig(BaseConfig):
+    """Fields of the recipes that train networks: the device they learn on (:mod:`components.loops.devices`)."""
+
+    device: str = "auto"
+    """Where the networks learn: auto (a CUDA GPU if torch sees one, else Apple's mps if available, else the CPU), cpu, cuda, cuda:N or mps. The envs step on the CPU, and a CPU copy of the policy acts in them."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.torch_device()  # an unknown or unavailable device: one line naming what this machine has
+
+    def torch_device(self):
+        """``--device`` as the ``torch.device`` it names on this machine (``auto`` resolved)."""
+        from components.loops.devices import resolve_device
+
+        return resolve_device(self.device, "--device")
+
+
+@dataclasses.dataclass
 class FiniteTaskConfig(BaseConfig):
     """Fields of recipes that run on a built-in finite MDP (``components.envs.list_tasks()``)."""
 

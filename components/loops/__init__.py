@@ -12,6 +12,8 @@ measured; none writes files: progress and metrics go to the objects the caller p
   from plain settings) and :func:`train_tabular_control` (either engine).
 * :mod:`.evaluation` -- :func:`evaluate_policy`: greedy returns of complete episodes.
 * :mod:`.collection` -- TorchRL collectors (single, multi-process, Ray) for the deep recipes.
+* :mod:`.devices` -- :func:`resolve_device` (``--device``), :func:`acting_copy` and :func:`copy_weights_`: the
+  learner on its device, a CPU copy of the policy acting in the envs.
 * :mod:`.episodic` -- :func:`run_episodic_policy_gradient`: REINFORCE, one whole episode per run and one
   update per batch of episodes (:func:`play_episodes`).
 * :mod:`.actor_critic` -- :func:`run_online_actor_critic`: one-step actor-critic (a loss and optimizers) or
@@ -37,6 +39,7 @@ from .online import OnlineProgress, ProgressSignal, last_episode_return, reset_f
 from .tabular_control import TabularControl, build_fused_control, build_tabular_control, train_tabular_control
 from .seeding import global_random_states, restore_global_random_states, seed_everything
 from .threads import single_thread, torch_threads
+from .devices import ACTING_DEVICE, DEVICE_CHOICES, acting_copy, available_devices, copy_weights_, resolve_device
 
 __all__ = [
     "EpisodeCurveLog",
@@ -63,4 +66,10 @@ __all__ = [
     "build_fused_control",
     "build_tabular_control",
     "train_tabular_control",
+    "ACTING_DEVICE",
+    "DEVICE_CHOICES",
+    "acting_copy",
+    "available_devices",
+    "copy_weights_",
+    "resolve_device",
 ]
