@@ -272,7 +272,9 @@ def check_finite(step: int, **tensors) -> None:
         check_finite(step, loss=loss, q_values=q)
 
     Values may be tensors, NumPy arrays, Python numbers, or TensorDicts (every leaf is checked
-    and named like ``batch[('next', 'reward')]``). Keys are checked in the order given.
+    and named like ``batch[('next', 'reward')]``). Keys are checked in the order given. The float tensors'
+    counts of bad entries are read from their device in one transfer per device (one host synchronisation
+    per call on a GPU, whatever the number of tensors).
 
     Raises:
         NonFiniteError: names the step and the key, e.g.
@@ -280,24 +282,36 @@ def check_finite(step: int, **tensors) -> None:
     """
     from tensordict import TensorDictBase
 
+    leaves = []
     for key, value in tensors.items():
         if isinstance(value, TensorDictBase):  # imported lazily: the functional layer needs no tensordict
             # Nested keys are tuples such as ("next", "reward"): name them batch[('next', 'reward')].
-            leaves = [
-                (f"{key}[{sub_key!r}]", leaf)
-                for sub_key, leaf in value.items(include_nested=True, leaves_only=True)
-            ]
+            leaves += [(f"{key}[{sub_key!r}]", leaf)
+                       for sub_key, leaf in value.items(include_nested=True, leaves_only=True)]
         else:
-            leaves = [(key, value)]
-        for name, leaf in leaves:
-            n_bad, n_total = _count_non_finite(leaf)
-            if n_bad:
-                raise NonFiniteError(
-                    f"non-finite value in '{name}' at step {step}: "
-                    f"{n_bad} of {n_total} entries are NaN or inf",
-                    step=step,
-                    key=name,
-                )
+            leaves.append((key, value))
+    bad = [None] * len(leaves)
+    by_device: dict = {}
+    for i, (_, leaf) in enumerate(leaves):
+        if isinstance(leaf, torch.Tensor) and (leaf.is_floating_point() or leaf.is_complex()):
+            by_device.setdefault(leaf.device, []).append(i)
+        else:
+            bad[i] = _count_non_finite(leaf)[0]
+    for indices in by_device.values():
+        counts = torch.stack([(~torch.isfinite(leaves[i][1].detach())).sum() for i in indices]).tolist()
+        for i, count in zip(indices, counts):
+            bad[i] = count
+    for (name, leaf), n_bad in zip(leaves, bad):
+        if n_bad:
+            n_total = leaf.numel() if isinstance(leaf, torch.Tensor) else _count_non_finite(leaf)[1]
+            raise NonFiniteError(
+                f"non-finite value in '{name}' at step {step}: "
+                f"{n_bad} of {n_total} entries are NaN or inf",
+                step=step,
+                key=name,
+            )
+
+
 # ---------------------------------------------------------------------------------------------------
 # Tensor checks: what the functional layer's checked wrappers, the modules and the environments call
 # before the unchecked kernels (which must not branch on data, so that torch.compile can trace them).

@@ -60,10 +60,10 @@ from components.functional import spawn_seeds
 from components.modules import DecoupledQ, EpsilonGreedyActor, LinearSchedule, MLPQ
 from components.objectives import CORRECTIONS, DeepQLoss
 from components.objectives.target_updates import FusedSoftUpdate
-from components.io import BaseConfig, Preset, RunDir, RunTerminated, check_counts, parse_config
+from components.io import DeviceConfig, Preset, RunDir, RunTerminated, check_counts, parse_config
 from components.io.plots import plot_greedy_and_training_returns
 from components.checks import check_finite
-from components.loops import seed_everything
+from components.loops import acting_copy, copy_weights_, seed_everything
 from components.envs.wrappers import make_discrete_action_env, n_actions_of
 from components.loops.collection import COLLECTORS, flat_batch, make_collector, sync_weights
 from components.loops.evaluation import evaluate_policy
@@ -74,7 +74,7 @@ from components.io.video import record_episode
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(DeviceConfig):
     """Deep Q-learning with experience replay and a target network, on a dm-control or gymnasium task."""
 
     task: str = "cartpole-balance"
@@ -135,6 +135,10 @@ class Config(BaseConfig):
 
     storage: str = "memory"
     """Replay storage: memory or memmap (files in the run folder)."""
+
+    replay_on_device: bool = False
+    """Keep the replay memory on --device (memory storage; it must fit there) instead of the CPU, whose sampled
+    batch moves to the device once per gradient step."""
 
     prioritized: bool = True
     """Proportional prioritized replay (Schaul et al. 2016), as DecQN; --no-prioritized samples uniformly.
@@ -238,6 +242,8 @@ class Config(BaseConfig):
         check_counts(("--workers", self.workers), ("--threads", self.threads))
         if self.storage not in ("memory", "memmap"):
             raise ValueError(f"--storage must be memory or memmap, got {self.storage!r}")
+        if self.replay_on_device and self.storage == "memmap":
+            raise ValueError("--replay-on-device needs --storage memory (memory-mapped files stay on the CPU)")
         if self.action_repeat != 1 and kind != "dm_control":
             raise ValueError(f"--action-repeat applies to dm-control tasks; {self.task!r} is not one")
         for name in ("gamma", "lmbda", "epsilon_start", "epsilon_end", "tau", "priority_alpha", "priority_beta"):
@@ -271,8 +277,10 @@ def make_training_env(task: str, action_repeat: int, head: str, action_bins: int
 
 def build_agent(config: Config, seed: int):
     """The env factory, the Q-network, the ε-greedy policy and the loss (what a custom agent would assemble):
-    ``(make_agent_env, env, network, policy, loss)``, ``env`` one copy (for the specs), ``policy`` the network
-    followed by the actor."""
+    ``(make_agent_env, env, network, policy, loss)``, ``env`` one copy (for the specs), ``policy`` the network's
+    acting copy followed by the actor. ``network`` and ``loss`` (with its target network) live on ``--device``;
+    the policy acts in the CPU envs with a CPU copy of the network (the network itself on the CPU:
+    :func:`~components.loops.acting_copy`), refreshed after each batch's gradient steps."""
     make_agent_env = functools.partial(make_training_env, config.task, config.action_repeat, config.head,
                                        config.action_bins)
     env = make_agent_env(seed)  # for the specs
@@ -284,6 +292,8 @@ def build_agent(config: Config, seed: int):
     else:
         n_actions = n_actions_of(env)
         network = MLPQ(observation_dim, n_actions, config.hidden, dueling=config.dueling)
+    device = config.torch_device()
+    network = network.to(device)  # before the loss copies it into its online and target parameters
     decay = max(1, config.epsilon_decay_steps // config.action_repeat)  # the schedule counts agent steps
     # One process: a seeded generator of the actor's own (saved in checkpoints), on a named stream so that
     # it never runs in step with the replay sampler's or torch's global one. Workers hold copies of the
@@ -295,7 +305,7 @@ def build_agent(config: Config, seed: int):
     loss = DeepQLoss(network, gamma=config.gamma, n_steps=1 if config.correction else config.n_steps,
                      correction=config.correction, lmbda=config.lmbda, double=config.double,
                      loss_function=config.loss_function)
-    return make_agent_env, env, network, TensorDictSequential(network, actor), loss
+    return make_agent_env, env, network, TensorDictSequential(acting_copy(network, device), actor), loss
 
 
 def build_replay(config: Config, scratch_dir: pathlib.Path | None = None, cache_boundaries: bool = True):
@@ -305,6 +315,7 @@ def build_replay(config: Config, scratch_dir: pathlib.Path | None = None, cache_
     return make_replay_buffer(config.buffer_size, config.batch_size, slice_len=config.slice_len,
                               prioritized=config.prioritized, alpha=config.priority_alpha, beta=config.priority_beta,
                               storage=config.storage, scratch_dir=scratch_dir, cache_boundaries=cache_boundaries,
+                              device=config.torch_device() if config.replay_on_device else "cpu",
                               generator=torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="replay")[0]))
 
 
@@ -335,9 +346,10 @@ often it evaluates and saves, where Ray runs. Every other field defines the expe
 
 @dataclasses.dataclass
 class Parts:
-    """What :func:`train` runs: the policy (network, then ε-greedy actor), the loss with its target network,
-    Adam and the soft target update, the replay memory, the collector that plays the policy in the training
-    envs, and the envs of the greedy evaluations (``--eval-episodes`` copies side by side)."""
+    """What :func:`train` runs: the policy (the network's acting copy on the CPU, then the ε-greedy actor), the
+    loss with its target network, Adam and the soft target update, the replay memory, the collector that plays
+    the policy in the training envs, the envs of the greedy evaluations (``--eval-episodes`` copies side by
+    side), and the learner's network on ``device`` (the policy's own network when that is the CPU)."""
 
     policy: TensorDictSequential
     actor: EpsilonGreedyActor
@@ -347,13 +359,20 @@ class Parts:
     buffer: object
     collector: object
     eval_env: object
+    network: torch.nn.Module
+    device: torch.device
+
+    def refresh_acting_copy(self) -> None:
+        """Copy the learner's weights into the policy's CPU copy (nothing on the CPU), then to the workers."""
+        copy_weights_(self.network, self.policy[0])
+        sync_weights(self.collector)
 
 
 def build(config: Config, run: RunDir) -> Parts:
     """The parts of ``config`` (the agent of :func:`build_agent`, the evaluation envs, the optimizer, the target
     update, the replay memory of :func:`build_replay`, with --storage memmap in the run folder, and the
     collector, which starts its workers). The caller shuts the collector down."""
-    make_agent_env, env, _, policy, loss = build_agent(config, config.seed)
+    make_agent_env, env, network, policy, loss = build_agent(config, config.seed)
     eval_env = make_discrete_action_env(config.task, [config.eval_episodes], seed=config.seed + 1,
                                         action_repeat=config.action_repeat, action_bins=config.action_bins,
                                         factorized=config.head == "decoupled")
@@ -362,7 +381,8 @@ def build(config: Config, run: RunDir) -> Parts:
     buffer = build_replay(config, scratch_dir=run.path / "replay_storage")
     collector = make_collector(config.collector, make_agent_env, policy, frames_per_batch=config.frames_per_batch,
                                seed=config.seed, workers=config.workers, ray_address=config.ray_address)
-    return Parts(policy, policy[1], loss, optimizer, target_updater, buffer, collector, eval_env)
+    return Parts(policy, policy[1], loss, optimizer, target_updater, buffer, collector, eval_env, network,
+                 config.torch_device())
 
 
 def new_state(config: Config) -> dict:
@@ -379,6 +399,7 @@ def resume(checkpoint, parts: Parts, run: RunDir) -> dict:
     copy the saved run's metrics.csv rows up to it into the new folder; returns the loop's state."""
     state = load_training(checkpoint, loss=parts.loss, actor=parts.actor, optimizer=parts.optimizer,
                           buffer=parts.buffer, collector=parts.collector)
+    parts.refresh_acting_copy()
     state["wall_s_before"] = state["wall_s"]
     copy_saved_metrics(checkpoint, run, state["metrics_rows"])
     return state
@@ -435,7 +456,7 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
                 state["episodes"] += 1
                 state["history"].append((env_steps, ret))
                 log(env_steps=env_steps, episode=state["episodes"], train_return=ret,
-                    epsilon=actor.epsilon.item(), loss=sum(losses) / len(losses) if losses else float("nan"))
+                    epsilon=actor.epsilon.item(), loss=mean_loss(losses))
                 losses.clear()
             run.results.update(progress(config, state))
             if state["agent_steps"] >= config.learning_starts and len(buffer) >= config.batch_size:
@@ -443,12 +464,12 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
                 updating_since = time.perf_counter()
                 for _ in range(due):
                     last_loss = update(config, parts.loss, parts.optimizer, parts.target_updater, buffer,
-                                       state["updates"])
+                                       state["updates"], parts.device)
                     losses.append(last_loss)
                     state["updates"] += 1
                     run.results["updates"] = state["updates"]
                 if due > 0:
-                    sync_weights(collector)  # workers act with the new weights
+                    parts.refresh_acting_copy()  # the CPU copy and the workers act with the new weights
                 state["update_s"] += time.perf_counter() - updating_since
             bar.update(batch.numel() * config.action_repeat)
             signal.show(lambda: {"return": state["history"][-1][1] if state["history"] else None,
@@ -472,12 +493,20 @@ def train(config: Config, run: RunDir, parts: Parts, state: dict) -> dict:
     return state
 
 
-def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int) -> float:
-    """One gradient step on a sampled mini-batch; returns the loss. Its phases carry profiler labels
-    (``dqn.sample``, ``dqn.loss``...: :data:`UPDATE_PHASES`), which ``benchmarks/dqn_vs_sb3.py --what profile``
-    adds up into the breakdown of docs/benchmarks.rst."""
+def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, step: int,
+           device: torch.device | None = None) -> torch.Tensor:
+    """One gradient step on a sampled mini-batch; returns the loss (a detached scalar tensor on the learner's
+    device: read it when it is logged, so that a GPU step does not wait for the host). Its phases carry profiler
+    labels (``dqn.sample``, ``dqn.loss``...: :data:`UPDATE_PHASES`), which ``benchmarks/dqn_vs_sb3.py --what
+    profile`` adds up into the breakdown of docs/benchmarks.rst.
+
+    Between devices: the sample moves to ``device`` once (unless the replay is kept there), the priorities of
+    prioritized replay back to the replay's device once; the only other host synchronisation is the NaN check
+    (:func:`~components.checks.check_finite`, one read for the loss and the TD errors together)."""
     with _phase("dqn.sample"):
         sample = sample_batch(buffer)               # [B] transitions or [B / L, L] slices
+        if device is not None and sample.device != device:
+            sample = sample.to(device, non_blocking=True)
         if config.slice_len is None:
             sample = sample.unsqueeze(-1)           # [B, 1]: transitions as one-step trajectories
         elif config.correction is None and config.n_steps > 1:
@@ -495,8 +524,16 @@ def update(config: Config, loss: DeepQLoss, optimizer, target_updater, buffer, s
         target_updater.step()
     if config.prioritized:  # (the two keys TorchRL reads: reshaping the whole sample costs more than the update)
         with _phase("dqn.priorities"):
-            buffer.update_tensordict_priority(sample.select("index", loss.tensor_keys.priority).reshape(-1))
-    return out["loss_td"].item()
+            priorities = sample.select("index", loss.tensor_keys.priority).reshape(-1)
+            buffer.update_tensordict_priority(priorities.to(buffer.storage.device))
+    return out["loss_td"].detach()
+
+
+def mean_loss(losses: list) -> float:
+    """The mean of the gradient steps' losses (tensors or numbers) as a float, NaN for none: one host read."""
+    if not losses:
+        return float("nan")
+    return torch.stack([torch.as_tensor(value) for value in losses]).double().mean().item()
 
 
 UPDATE_PHASES = ("dqn.sample", "dqn.loss", "dqn.backward", "dqn.adam", "dqn.target_update", "dqn.priorities")

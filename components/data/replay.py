@@ -90,7 +90,8 @@ _quiet_storage_init()
 def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None = None, prioritized: bool = False,
                        alpha: float = 0.6, beta: float = 0.4, storage: str = "memory",
                        scratch_dir: str | pathlib.Path | None = None, trajectory_key: NestedKey = TRAJECTORY_KEY,
-                       generator: torch.Generator | None = None, cache_boundaries: bool = True) -> TensorDictReplayBuffer:
+                       generator: torch.Generator | None = None, cache_boundaries: bool = True,
+                       device: str | torch.device = "cpu") -> TensorDictReplayBuffer:
     """A TorchRL replay buffer of ``capacity`` transitions that samples ``batch_size`` of them at a time.
 
     Args:
@@ -108,6 +109,8 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
             ``cache_values``; ``extend`` clears the cache, so the samples are the same either way). Finding
             them scans the whole storage, and the prioritized sampler then loops in Python over the stored
             episodes: at 250k stored steps that doubled the cost of a dqn gradient step.
+        device: where a ``"memory"`` storage keeps the transitions (default the CPU; a learner's GPU to sample
+            without a host-to-device copy per update); a ``"memmap"`` storage is on the CPU only.
 
     Returns:
         a ``TensorDictReplayBuffer`` (``TensorDictPrioritizedReplayBuffer`` for prioritized transitions).
@@ -116,7 +119,8 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
 
     Raises:
         ValueError: a count that is not a positive integer, ``batch_size`` above ``capacity`` or not a
-            multiple of ``slice_len``, ``alpha`` or ``beta`` outside [0, 1], an unknown ``storage``.
+            multiple of ``slice_len``, ``alpha`` or ``beta`` outside [0, 1], an unknown ``storage``, a
+            ``"memmap"`` storage on another device than the CPU.
     """
     for name, value in (("capacity", capacity), ("batch_size", batch_size)):
         check_count(value, name)
@@ -130,8 +134,11 @@ def make_replay_buffer(capacity: int, batch_size: int, *, slice_len: int | None 
     alpha, beta = check_unit_interval(alpha, "alpha"), check_unit_interval(beta, "beta")
     if storage not in STORAGES:
         raise ValueError(f"storage must be one of {', '.join(map(repr, STORAGES))}, got {storage!r}")
+    device = torch.device(device)
     if storage == "memory":
-        store = LazyTensorStorage(capacity)
+        store = LazyTensorStorage(capacity, device=device)
+    elif device.type != "cpu":
+        raise ValueError(f"storage 'memmap' keeps its files on the CPU: device must be the CPU, got {str(device)!r}")
     else:
         store = LazyMemmapStorage(capacity, scratch_dir=None if scratch_dir is None else str(scratch_dir))
 

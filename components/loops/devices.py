@@ -85,10 +85,10 @@ def resolve_device(device: str | torch.device = "auto", name: str = "--device") 
 
 def acting_copy(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     """The module that acts in the CPU envs for a learner on ``device``: ``module`` itself when ``device`` is the
-    CPU, else a deep copy on the CPU (refresh it with :func:`copy_weights_`)."""
+    CPU, else a deep copy on the CPU that needs no gradients (refresh it with :func:`copy_weights_`)."""
     if torch.device(device) == ACTING_DEVICE:
         return module
-    return copy.deepcopy(module).to(ACTING_DEVICE)
+    return copy.deepcopy(module).to(ACTING_DEVICE).requires_grad_(False)
 
 
 def copy_weights_(learner: torch.nn.Module, acting: torch.nn.Module) -> None:
@@ -96,4 +96,5 @@ def copy_weights_(learner: torch.nn.Module, acting: torch.nn.Module) -> None:
     module). One ``copy_`` per tensor: a device-to-host transfer per tensor, once per call."""
     if learner is acting:
         return
-    TensorDict.from_module(acting).update_(TensorDict.from_module(learner))
+    with torch.no_grad():
+        TensorDict.from_module(acting).update_(TensorDict.from_module(learner))
