@@ -152,9 +152,12 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/benchmark_dqn"))
     parser.add_argument("--figure", type=pathlib.Path, default=None,
                         help="also save the learning curves (one panel per task) to this image file")
+    parser.add_argument("--device", default=None, help="the recipe's --device (default its own: auto)")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: tabulate the finished runs already in --out (<task>-seed<seed>/)")
     args = parser.parse_args(argv)
+    if args.device is not None:
+        extra = [*extra, "--device", args.device]
     if args.window < 1:
         parser.error(f"--window must be a positive integer, got {args.window}")
     checkpoints = [c for c in args.checkpoints if c <= args.frames]

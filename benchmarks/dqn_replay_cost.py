@@ -70,7 +70,8 @@ def time_updates(config: dqn.Config, agent: dict, updates: int) -> float:
     for step in range(updates):
         if step % per_write == 0:
             write(agent, config.frames_per_batch)
-        dqn.update(config, agent["loss"], agent["optimizer"], agent["target_updater"], agent["buffer"], step)
+        dqn.update(config, agent["loss"], agent["optimizer"], agent["target_updater"], agent["buffer"], step,
+                   config.torch_device())
     return (time.perf_counter() - start) * 1000 / updates
 
 

@@ -67,17 +67,23 @@ KIT_EQUAL = ["--task", "CartPole-v1", "--head", "joint", "--hidden", "256", "256
              "--max-grad-norm", "10", "--loss-function", "smooth_l1"]
 
 
+DEVICE = "cpu"
+"""--device: where both learners learn (SB3's ``device=``, the kit's ``--device``); set by :func:`main`."""
+
+
 def sb3_model(seed: int = 0, **overrides):
-    """SB3's DQN on CartPole-v1 with the zoo's settings (``overrides`` replace some), on one CPU thread."""
+    """SB3's DQN on CartPole-v1 with the zoo's settings (``overrides`` replace some), one torch thread, on DEVICE."""
     import torch
     from stable_baselines3 import DQN
 
     torch.set_num_threads(1)
-    return DQN("MlpPolicy", "CartPole-v1", seed=seed, device="cpu", **{**SB3_EQUAL, **overrides})
+    return DQN("MlpPolicy", "CartPole-v1", seed=seed, device=DEVICE, **{**SB3_EQUAL, **overrides})
 
 
 def kit_flags(settings: str, task: str) -> list[str]:
-    return list(KIT_EQUAL) if settings == "equal" else ["--task", task]
+    """The kit's recipe flags of ``settings``; ``--device`` only off the CPU (an older checkout has no such flag)."""
+    flags = list(KIT_EQUAL) if settings == "equal" else ["--task", task]
+    return flags + (["--device", DEVICE] if DEVICE != "cpu" else [])
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -135,9 +141,11 @@ def profile_kit(args) -> None:
 
 
 def _time_kit_updates(dqn, config, loss, optimizer, target_updater, buffer, n, step) -> float:
+    # the learner's device (a checkout from before --device has neither the flag nor the argument)
+    device = (config.torch_device(),) if hasattr(config, "torch_device") else ()
     start = time.perf_counter()
     for i in range(n):
-        dqn.update(config, loss, optimizer, target_updater, buffer, step + i)
+        dqn.update(config, loss, optimizer, target_updater, buffer, step + i, *device)
     return (time.perf_counter() - start) * 1000 / n
 
 
@@ -226,7 +234,7 @@ def measure_blocks(args) -> None:
     for name in args.variants:
         kind, tree = parse_variant(name)
         command = [sys.executable, __file__, "--worker", f"{kind}-collect" if collect else kind, "--settings",
-                   args.settings, "--task", args.task, "--fill", str(args.fill)]
+                   args.settings, "--task", args.task, "--fill", str(args.fill), "--device", args.device]
         workers[name] = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                          env=_env(tree or ROOT), cwd=str(tree or ROOT))
     times = {name: [] for name in workers}
@@ -304,7 +312,7 @@ def measure_runs(args) -> None:
             kind, tree = parse_variant(name)
             if kind == "sb3":
                 command = [sys.executable, __file__, "--worker", "sb3-run", "--seed", str(seed), "--frames",
-                           str(args.frames)]
+                           str(args.frames), "--device", args.device]
                 out = subprocess.run(command, check=True, capture_output=True, text=True, env=_env(ROOT))
                 result = json.loads(out.stdout.strip().splitlines()[-1])
             else:
@@ -341,9 +349,13 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=9, help="--what update: rounds")
     parser.add_argument("--frames", type=int, default=FRAMES, help="--what run: env steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="--what run: seeds")
+    parser.add_argument("--device", default="cpu", help="where both learners learn: cpu, cuda, cuda:N (the docs' "
+                        "numbers: cpu)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    global DEVICE
+    DEVICE = args.device
     if args.worker == "kit":
         return kit_update_worker(args.settings, args.task, args.fill)
     if args.worker == "sb3":
