@@ -23,8 +23,11 @@ its checkpoint into a new folder that holds the whole run (metrics.csv starts wi
 up to the checkpoint); when that checkpoint was written at an episode end the continued run is the same
 as an uninterrupted one. Resume refuses flags that define another experiment (all but the budget and
 runtime flags: ``--frames``, ``--eval-every``, ``--eval-episodes``, ``--checkpoint-every``, ``--out``,
-``--progress``, ``--threads``, ``--video``, ``--ray-address``), and a ``--frames`` already reached says so
-and exits without training. Gradient steps start once ``--learning-starts`` agent steps and at least one
+``--progress``, ``--threads``, ``--video``, ``--ray-address``, ``--device``), and a ``--frames`` already reached
+says so and exits without training. ``--device`` (default auto: a GPU if torch sees one) places the network, its
+target copy and Adam; the envs step on the CPU with a CPU copy of the network, refreshed after each batch's
+gradient steps, and each sampled mini-batch moves to the device once (docs/install.rst, "Training on a GPU").
+Gradient steps start once ``--learning-starts`` agent steps and at least one
 batch (``--batch-size`` steps) are stored. A NaN or infinity in the loss or the TD errors stops the run with the
 step and the key (the last good checkpoint stays). Env steps are simulator control steps (an action
 repeated k times counts k)::
@@ -35,6 +38,7 @@ repeated k times counts k)::
     python -m recipes dqn --head joint --n-steps 1 --no-double      # the lecture's DQN
     python -m recipes dqn --correction retrace --slice-len 8
     python -m recipes dqn --no-prioritized                          # uniform replay
+    python -m recipes dqn --device cuda                             # learn on the GPU, act on the CPU
     python -m recipes dqn --resume runs/dqn/cartpole-balance-seed0 --frames 100000
 """
 
