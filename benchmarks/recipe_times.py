@@ -44,8 +44,9 @@ BASELINE = ("value_iteration", None)
 DEFAULT_LIMIT_S = 60.0
 """The promise of docs/cli.rst: every recipe's default command finishes within this on the reference machine."""
 
-PER_RUN_KEYS = ("out", "progress", "logger")
-"""Config fields that say where a run writes and how it shows progress, not what it computes."""
+PER_RUN_KEYS = ("out", "progress", "logger", "device")
+"""Config fields that say where a run writes, how it shows progress and on which device it computes (the
+times are this CPU machine's: ``auto`` is the CPU here), not what it computes."""
 
 
 def entry_key(recipe: str, preset: str | None) -> str:
