@@ -38,6 +38,19 @@ written at the first batch ending with every env at an episode end after each ``
 steps, at the end and on Ctrl-C; resumed from one at episode ends with the same flags, the continued run is
 the uninterrupted one, weight for weight (the step size anneals over ``--frames``: a run resumed with a
 larger ``--frames`` continues on the stretched schedule).
+
+**Devices** (``--device``, :mod:`components.loops.devices`). The learner -- the policy and the critic, Adam's
+state, the advantage estimator (it runs the critic) and the losses -- is on ``config.torch_device()``; the
+envs, their observation normalisers and the collector stay on the CPU, and the collector and the greedy
+evaluations run an *acting copy* of the policy (:func:`~components.loops.devices.acting_copy`). Per
+iteration, three things cross between the two: the collected batch goes to the device once, before the
+advantages (:func:`train`); the update's logged statistics come back once (one host read in
+:func:`~components.objectives.ppo.optimize_epochs`, a few more decisions in TRPO's line search); and after
+the update the acting copy takes the learner's weights once (:func:`~components.loops.devices.copy_weights_`,
+one copy per tensor). Nothing crosses per env step. On the CPU the acting copy is the learner's policy itself
+and the batch does not move: a CPU run is the run it was before ``--device`` existed. Checkpoints hold the
+learner's weights (loaded onto the CPU, then copied onto the learner's device); a resumed run may use another
+``--device`` (it is a runtime flag) and refreshes the acting copy from what it loaded.
 """
 
 from __future__ import annotations
@@ -59,11 +72,12 @@ from components.envs import make_env, task_kind
 from components.envs.normalize import RunningObservationNorm
 from components.functional import spawn_seeds
 from components.io.checkpoint import check_resume, copy_saved_metrics, load_training, save_training
-from components.io.config import BaseConfig, check_counts, parse_config
+from components.io.config import DeviceConfig, check_counts, parse_config
 from components.io.plots import plot_greedy_and_training_returns
 from components.io.rundir import RunDir, RunTerminated
 from components.io.video import record_episode
 from components.loops.collection import make_collector, sync_weights
+from components.loops.devices import acting_copy, copy_weights_
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import ProgressSignal
 from components.loops.seeding import seed_everything
@@ -80,8 +94,9 @@ BUDGET_FLAGS = ("frames", "eval_every", "eval_episodes", "checkpoint_every")
 
 
 @dataclasses.dataclass
-class OnPolicyConfig(BaseConfig):
-    """The flags the on-policy recipes share (each recipe adds its method's and may change the defaults)."""
+class OnPolicyConfig(DeviceConfig):
+    """The flags the on-policy recipes share (each recipe adds its method's and may change the defaults), with
+    ``--device`` (DeviceConfig: where the networks learn, ``auto`` by default)."""
 
     METHOD: ClassVar[str] = "on-policy actor-critic"
     """The method's name in titles and messages."""
@@ -217,7 +232,13 @@ def orthogonal_init(network: torch.nn.Module, last_gain: float) -> None:
 class OnPolicyParts:
     """What :func:`run_on_policy` runs: the policy and the critic, Adam (over both, or the critic only), the
     advantage estimator, the collector, the evaluation envs, the training env's normaliser and the evaluation's
-    frozen one (or None), and the generator of the mini-batch shuffles."""
+    frozen one (or None), the generator of the mini-batch shuffles, the learner's device and the acting copy of
+    the policy.
+
+    ``actor``, ``critic``, the optimizer's state and ``advantages`` (its critic) are on ``device``; the envs,
+    the normalisers, the shuffle generator (so a run draws the same mini-batches on every device) and
+    ``acting`` (what the collector and the evaluations run) on the CPU. ``acting`` is ``actor`` itself when
+    ``device`` is the CPU, else a CPU copy that :meth:`sync_acting` refreshes."""
 
     actor: torch.nn.Module
     critic: torch.nn.Module
@@ -228,15 +249,27 @@ class OnPolicyParts:
     train_norm: RunningObservationNorm | None
     eval_norm: RunningObservationNorm | None
     shuffle: torch.Generator
+    device: torch.device
+    acting: torch.nn.Module
 
     def networks(self) -> torch.nn.ModuleDict:
-        """The trained weights as one module (the checkpoint's ``loss`` entry)."""
+        """The trained weights (the learner's, on ``device``) as one module (the checkpoint's ``loss`` entry)."""
         return torch.nn.ModuleDict({"actor": self.actor, "critic": self.critic})
+
+    def sync_acting(self) -> None:
+        """Copy the learner's policy into the acting copy (one device-to-host copy per tensor; nothing on the
+        CPU, where they are one module)."""
+        copy_weights_(self.actor, self.acting)
 
 
 def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> OnPolicyParts:
     """The parts of ``config``; ``optimize_actor=False`` gives Adam the critic's parameters only (TRPO steps the
-    policy itself)."""
+    policy itself).
+
+    The networks are initialised on the CPU (the same weights for a seed on every device), then moved to
+    ``config.torch_device()``; Adam and the advantage estimator are built on the moved networks, and the
+    collector on the acting copy (see :class:`OnPolicyParts`)."""
+    device = config.torch_device()
     make_agent_env = functools.partial(make_training_env, config.task, config.num_envs, config.action_repeat,
                                        config.max_steps, config.obs_norm, reward_scale=config.reward_scale)
     env = make_agent_env(config.seed)
@@ -248,18 +281,21 @@ def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> O
     orthogonal_init(actor.module[0].mean, last_gain=0.01)
     critic = MLPQ(observation_dim, 1, config.hidden, activation="tanh", action_value_key="state_value")
     orthogonal_init(critic, last_gain=1.0)
+    actor, critic = actor.to(device), critic.to(device)
+    acting = acting_copy(actor, device)
     trained = [*actor.parameters(), *critic.parameters()] if optimize_actor else list(critic.parameters())
     optimizer = torch.optim.Adam(trained, lr=config.lr, eps=1e-5)
     advantages = GeneralizedAdvantages(critic, gamma=config.gamma, lmbda=config.lmbda,
                                        bootstrap_truncation=config.bootstrap_truncation)
-    collector = make_collector("single", lambda seed: env, actor, frames_per_batch=config.batch_steps,
+    collector = make_collector("single", lambda seed: env, acting, frames_per_batch=config.batch_steps,
                                seed=config.seed)
     eval_env = make_training_env(config.task, config.eval_episodes, config.action_repeat, config.max_steps,
                                  config.obs_norm, config.seed + 1)
     train_norm = _normaliser(env) if config.obs_norm else None
     eval_norm = _normaliser(eval_env) if config.obs_norm else None
     shuffle = torch.Generator().manual_seed(spawn_seeds(config.seed, 1, stream="minibatches")[0])
-    return OnPolicyParts(actor, critic, optimizer, advantages, collector, eval_env, train_norm, eval_norm, shuffle)
+    return OnPolicyParts(actor, critic, optimizer, advantages, collector, eval_env, train_norm, eval_norm, shuffle,
+                         device, acting)
 
 
 def _normaliser(env) -> RunningObservationNorm:
@@ -279,6 +315,9 @@ def resume(checkpoint, parts: OnPolicyParts, run: RunDir) -> dict:
     """Load ``checkpoint`` into the parts (the normaliser's statistics and the shuffle generator included) and
     copy the saved run's metrics rows; returns the loop's state.
 
+    The weights load into the learner (onto its device, whatever device saved them), then the acting copy
+    takes them.
+
     The normaliser is loaded first and frozen while the collector resets the env: the saved statistics already
     count that reset's observation (the step that ended the episode reset it), so the first observation is
     normalised exactly as in the uninterrupted run, and is not counted twice."""
@@ -288,6 +327,7 @@ def resume(checkpoint, parts: OnPolicyParts, run: RunDir) -> dict:
         parts.train_norm.freeze()
     state = load_training(checkpoint, loss=parts.networks(), actor=parts.actor, optimizer=parts.optimizer,
                           buffer=None, collector=parts.collector)
+    parts.sync_acting()
     if parts.train_norm is not None:
         parts.train_norm.unfreeze()
     parts.shuffle.set_state(extra["shuffle"])
@@ -301,7 +341,11 @@ Update = Callable[[object], tuple[dict, int]]
 
 
 def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Update, state: dict) -> dict:
-    """Collect a batch, estimate the advantages, update, anneal, evaluate and save, until --frames."""
+    """Collect a batch, estimate the advantages, update, anneal, evaluate and save, until --frames.
+
+    Per iteration: the episode ends and returns are read from the CPU batch; the batch moves to the learner's
+    device once, before the advantages and the update; after the update the acting copy takes the new
+    weights (:meth:`OnPolicyParts.sync_acting`). The evaluations run the acting copy."""
     total_agent_steps = math.ceil(config.frames / config.action_repeat)
     if state["next_checkpoint"] is None:
         state["next_checkpoint"] = config.checkpoint_every
@@ -324,7 +368,7 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
             parts.eval_norm.load_state_dict(parts.train_norm.state_dict())
             parts.eval_norm.freeze()
         parts.eval_env.set_seed(config.seed + 1 + len(state["evals"]))
-        greedy = evaluate_policy(parts.eval_env, parts.actor, max_steps=100_000).mean().item()
+        greedy = evaluate_policy(parts.eval_env, parts.acting, max_steps=100_000).mean().item()
         state["evals"].append((env_steps, greedy))
         log(env_steps=env_steps, eval_return=greedy)
         state["next_eval"] = env_steps + config.eval_every
@@ -337,7 +381,7 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
         if not state["evals"]:
             evaluate()
         started = time.perf_counter()
-        for batch in parts.collector:  # [num_envs, steps_per_env]
+        for batch in parts.collector:  # [num_envs, steps_per_env], on the CPU
             collected = time.perf_counter()
             state["collect_s"] += collected - started
             state["agent_steps"] += batch.numel()
@@ -351,8 +395,10 @@ def train(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, update: Upd
                 fraction = (state["agent_steps"] - batch.numel()) / total_agent_steps
                 for group in parts.optimizer.param_groups:
                     group["lr"] = config.lr * max(0.0, 1.0 - fraction)
+            batch = batch.to(parts.device)  # the one transfer of the batch (on the CPU: no copy, the same tensors)
             parts.advantages(batch)
             stats, steps = update(batch)
+            parts.sync_acting()
             sync_weights(parts.collector)
             state["update_s"] += time.perf_counter() - collected
             state["iterations"] += 1
@@ -397,7 +443,7 @@ def report(config: OnPolicyConfig, run: RunDir, parts: OnPolicyParts, state: dic
                                                      training_label="training episodes (sampled actions)"),
                     "returns.png")
     if config.video:
-        print(f"video: {record_episode(parts.eval_env, parts.actor, run.path / 'greedy_policy.gif', max_steps=1000)}")
+        print(f"video: {record_episode(parts.eval_env, parts.acting, run.path / 'greedy_policy.gif', max_steps=1000)}")
     final = state["evals"][-1][1]
     print(f"greedy return {final:.1f} after {state['agent_steps'] * config.action_repeat} env steps "
           f"({state['iterations']} iterations, {state['updates']} gradient steps; outputs in {run.path})")
