@@ -34,6 +34,7 @@ The critic coefficient: CleanRL's ``0.5 · vf_coef · mean (v − R)²`` with ``
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -156,7 +157,16 @@ def optimize_epochs(batch: TensorDictBase, loss_module, optimizer: torch.optim.O
     loss module's ``loss_*`` outputs per mini-batch, gradients clipped to ``max_grad_norm`` (CleanRL: 0.5).
 
     The advantages and targets in ``batch`` are not recomputed (see the module); ``generator`` draws the
-    shuffles (seed it to make a run reproducible).
+    shuffles (seed it to make a run reproducible). It is a CPU generator whatever the batch's device (the
+    same mini-batches on every device): each epoch's permutation moves to the batch's device once.
+
+    **One host read per call.** The gradient steps never wait for the device: each step's outputs (and the
+    sum it minimises) are kept as device tensors, and read back together after the last step (one
+    ``tolist``), for the statistics and for the finiteness check. A non-finite loss is therefore reported
+    after the epochs, naming the first gradient step where it occurred (the steps after it ran on non-finite
+    weights; the error stops the run; if one of them fails on those weights, that error is reported as
+    caused by the first non-finite loss). What TorchRL's losses and PyTorch's Adam read per step is theirs
+    (``tests/test_on_policy_device.py`` counts both).
 
     Raises:
         ValueError: counts below 1, a non-positive ``max_grad_norm``, an empty batch, a non-finite loss
@@ -171,27 +181,43 @@ def optimize_epochs(batch: TensorDictBase, loss_module, optimizer: torch.optim.O
     flat = batch.reshape(-1)
     n = len(flat)
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
-    sums: dict[str, float] = {}
-    first: dict[str, float] = {}
-    steps = 0
-    for _ in range(epochs):
-        order = torch.randperm(n, generator=generator)
-        for start in range(0, n, minibatch_size):
-            output = loss_module(flat[order[start:start + minibatch_size]].copy())
-            total = sum(output.get(key) for key in output.keys() if key.startswith("loss_"))
-            if not torch.isfinite(total):
-                bad = [k for k in output.keys() if k.startswith("loss_") and not torch.isfinite(output.get(k))]
-                raise ValueError(f"optimize_epochs: non-finite {', '.join(bad)} at gradient step {steps}")
-            optimizer.zero_grad()
-            total.backward()
-            if max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
-            optimizer.step()
-            values = {key: float(output.get(key).detach().float().mean()) for key in output.keys()}
-            if not first:
-                first = values
-            for key, value in values.items():
-                sums[key] = sums.get(key, 0.0) + value
-            steps += 1
-    return EpochStats({k: v / steps for k, v in sums.items()}, first, values, steps)
+    keys: list[str] = []
+    rows: list[torch.Tensor] = []  # per gradient step, on the device: [the minimised sum, the mean of each output]
+    try:
+        for _ in range(epochs):
+            order = torch.randperm(n, generator=generator).to(flat.device)
+            for start in range(0, n, minibatch_size):
+                output = loss_module(flat[order[start:start + minibatch_size]].copy())
+                if not keys:
+                    keys = list(output.keys())
+                total = sum(output.get(key) for key in keys if key.startswith("loss_"))
+                optimizer.zero_grad()
+                total.backward()
+                if max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+                optimizer.step()
+                rows.append(torch.stack([total.detach().float(),
+                                         *(output.get(key).detach().float().mean() for key in keys)]))
+    except Exception as error:  # a step on weights made non-finite by an earlier one: name that one
+        if rows:
+            _check_finite(torch.stack(rows).tolist(), keys, cause=error)
+        raise
+    table = torch.stack(rows).tolist()  # the one host read
+    _check_finite(table, keys)
+    sums = dict.fromkeys(keys, 0.0)
+    for _, *values in table:  # summed in step order, as Python floats
+        for key, value in zip(keys, values):
+            sums[key] += value
+    steps = len(table)
+    return EpochStats({k: v / steps for k, v in sums.items()}, dict(zip(keys, table[0][1:])),
+                      dict(zip(keys, table[-1][1:])), steps)
 
+
+def _check_finite(table: list[list[float]], keys: list[str], cause: BaseException | None = None) -> None:
+    """Raise naming the first gradient step of ``table`` (rows ``[the minimised sum, *the outputs]``) whose sum
+    is not finite, and its non-finite ``loss_*`` outputs."""
+    for step, (total, *values) in enumerate(table):
+        if not math.isfinite(total):
+            bad = [key for key, value in zip(keys, values) if key.startswith("loss_") and not math.isfinite(value)]
+            raise ValueError(f"optimize_epochs: non-finite {', '.join(bad) or 'loss sum'} at gradient step "
+                             f"{step}") from cause
