@@ -64,7 +64,8 @@ def conjugate_gradient(matrix_vector_product: Callable[[torch.Tensor], torch.Ten
 
     stopping after ``iterations`` products or once ``r_kᵀ r_k < residual_tol``. In exact arithmetic it
     solves an ``n``-dimensional system in ``n`` iterations; TRPO stops at 10 (an approximate natural gradient
-    is enough: the line search checks the real KL).
+    is enough: the line search checks the real KL). The convergence test is read on the host, once per
+    iteration (on a GPU: a synchronisation per iteration, at most ``iterations``).
 
     Raises:
         ValueError: ``iterations`` below 1, a negative ``residual_tol``, or ``b`` not a 1-d floating tensor.
@@ -206,6 +207,14 @@ class TrustRegionUpdate:
     def step(self, batch: TensorDictBase) -> TrustRegionStep:
         """One TRPO update of the actor on ``batch`` (its ``action``, stored ``action_log_prob`` and ``advantage``).
 
+        **Host reads.** Unlike a first-order update, TRPO has to decide on the host, and each decision reads a
+        few numbers from the learner's device: whether the gradient is finite and non-zero (one read), whether
+        the conjugate gradient has converged (one read per iteration, at most ``cg_iterations``), the
+        curvature ``xᵀFx`` with the expected and the current surrogate (one read), then one read per try of
+        the line search (its KL and surrogate; at most ``max_backtracks + 1``). At most
+        ``cg_iterations + max_backtracks + 3`` reads per step, whatever the batch's size; the critic's
+        regression (:func:`~components.objectives.ppo.optimize_epochs`) adds one.
+
         Raises:
             ValueError: a non-finite surrogate gradient or a Fisher matrix that is not positive along the
                 natural gradient (naming which).
@@ -217,29 +226,30 @@ class TrustRegionUpdate:
         surrogate = self.surrogate(batch)
         grads = torch.autograd.grad(surrogate, self.parameters)
         g = torch.cat([x.reshape(-1) for x in grads]).detach()
-        if not torch.isfinite(g).all():
+        finite, nonzero = torch.stack([torch.isfinite(g).all(), g.any()]).tolist()  # host read 1
+        if not finite:
             raise ValueError("TRPO: the surrogate's gradient is not finite (check the advantages and log-probabilities)")
-        if not g.any():  # nothing to improve: no direction to step in
+        if not nonzero:  # nothing to improve: no direction to step in
             return TrustRegionStep(False, 0.0, 0.0, 0.0, 0)
 
         def fvp(v):
             return fisher_vector_product(lambda: self.mean_kl(batch, old), self.parameters, v,
                                          damping=self.damping).detach()
 
-        direction = conjugate_gradient(fvp, g, iterations=self.cg_iterations)
+        direction = conjugate_gradient(fvp, g, iterations=self.cg_iterations)  # host reads: one per iteration
         curvature = direction @ fvp(direction)
-        if not (curvature > 0):
-            raise ValueError(f"TRPO: the damped Fisher matrix is not positive along the natural gradient "
-                             f"(xᵀFx = {float(curvature):.3g}); raise damping")
         full_step = torch.sqrt(2 * self.max_kl / curvature) * direction
-        expected = float(g @ full_step)
+        curvature_value, expected, old_value = torch.stack(  # host read: one
+            [curvature, g @ full_step, surrogate.detach()]).tolist()
+        if not (curvature_value > 0):
+            raise ValueError(f"TRPO: the damped Fisher matrix is not positive along the natural gradient "
+                             f"(xᵀFx = {curvature_value:.3g}); raise damping")
 
-        old_value = float(surrogate.detach())
         with torch.no_grad():
             for k in range(self.max_backtracks + 1):
                 vector_to_parameters(start + self.backtrack_ratio ** k * full_step, self.parameters)
-                kl = float(self.mean_kl(batch, old))
-                improvement = float(self.surrogate(batch)) - old_value
+                kl, value = torch.stack([self.mean_kl(batch, old), self.surrogate(batch)]).tolist()  # one per try
+                improvement = value - old_value
                 if kl <= self.max_kl and improvement > 0:
                     return TrustRegionStep(True, kl, improvement, expected, k)
             vector_to_parameters(start, self.parameters)
