@@ -258,8 +258,10 @@ class OnPolicyParts:
 
     def sync_acting(self) -> None:
         """Copy the learner's policy into the acting copy (one device-to-host copy per tensor; nothing on the
-        CPU, where they are one module)."""
-        copy_weights_(self.actor, self.acting)
+        CPU, where they are one module). Under ``no_grad``: the copy writes into leaf parameters that require
+        gradients, which autograd refuses otherwise."""
+        with torch.no_grad():
+            copy_weights_(self.actor, self.acting)
 
 
 def build_on_policy(config: OnPolicyConfig, *, optimize_actor: bool = True) -> OnPolicyParts:
