@@ -43,7 +43,7 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torch.nn.utils import parameters_to_vector, vector_to_parameters
+from torch.nn.utils import parameters_to_vector
 
 from components.checks import check_count, check_interval, check_non_negative, check_positive
 from components.objectives.ppo import optimize_epochs
@@ -136,6 +136,21 @@ def fisher_vector_product(mean_kl: Callable[[], torch.Tensor], parameters: list[
     flat_grad = torch.cat([g.reshape(-1) for g in grads])
     product = torch.autograd.grad(flat_grad @ vector, parameters)
     return torch.cat([p.reshape(-1) for p in product]) + damping * vector
+
+
+def _write_parameters(vector: torch.Tensor, parameters: list[torch.nn.Parameter]) -> None:
+    """Copy the flat ``vector`` into ``parameters`` (in ``parameters_to_vector``'s order), in place.
+
+    Each parameter keeps its own storage and device. (``torch.nn.utils.vector_to_parameters`` instead points
+    every parameter's ``.data`` at a slice of ``vector``: the network then computes on views of a temporary
+    whose alignment differs from a fresh tensor's, so a copy of it -- a CPU acting copy, a run resumed from a
+    checkpoint -- can compute other last bits.)"""
+    offset = 0
+    with torch.no_grad():
+        for parameter in parameters:
+            n = parameter.numel()
+            parameter.copy_(vector[offset:offset + n].view_as(parameter))
+            offset += n
 
 
 @dataclasses.dataclass
@@ -247,12 +262,12 @@ class TrustRegionUpdate:
 
         with torch.no_grad():
             for k in range(self.max_backtracks + 1):
-                vector_to_parameters(start + self.backtrack_ratio ** k * full_step, self.parameters)
+                _write_parameters(start + self.backtrack_ratio ** k * full_step, self.parameters)
                 kl, value = torch.stack([self.mean_kl(batch, old), self.surrogate(batch)]).tolist()  # one per try
                 improvement = value - old_value
                 if kl <= self.max_kl and improvement > 0:
                     return TrustRegionStep(True, kl, improvement, expected, k)
-            vector_to_parameters(start, self.parameters)
+            _write_parameters(start, self.parameters)
         return TrustRegionStep(False, 0.0, 0.0, expected, self.max_backtracks + 1)
 
     @staticmethod
