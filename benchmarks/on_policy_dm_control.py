@@ -9,7 +9,8 @@ Run::
 For every method, task and seed it runs ``python -m recipes <method> --task T --seed S --frames F`` in this
 process (one after the other; split the runs over processes that share ``--out``, one per core, and tabulate
 them with ``--report``), with a greedy (mean-action) evaluation of ``--eval-episodes`` episodes every
-``--eval-every`` env steps. It prints a Markdown table per method: per task the final greedy return (the mean
+``--eval-every`` env steps, the networks learning on ``--device`` (default ``auto``: a GPU if torch sees one;
+the envs step on the CPU either way). It prints a Markdown table per method: per task the final greedy return (the mean
 of the last ``--window`` evaluations), the mean return of the last 10 training episodes (sampled actions: what
 CleanRL's curves show), each seed's numbers, the wall time per 1M env steps and the share of it spent
 collecting (stepping the envs with the policy) and updating; and CleanRL's ``ppo_continuous_action`` at 1M
@@ -45,8 +46,8 @@ def run(method: str, task: str, seed: int, args, extra: list[str]) -> None:
         print(f"{folder}: finished earlier, kept")
         return
     run_recipe(method, ["--task", task, "--seed", str(seed), "--frames", str(args.frames), "--eval-every",
-                        str(args.eval_every), "--eval-episodes", str(args.eval_episodes), "--no-progress",
-                        "--out", str(folder), *extra])
+                        str(args.eval_every), "--eval-episodes", str(args.eval_episodes), "--device", args.device,
+                        "--no-progress", "--out", str(folder), *extra])
 
 
 def read(folder: pathlib.Path, window: int) -> dict | None:
@@ -93,6 +94,8 @@ def main(argv=None) -> None:
     parser.add_argument("--eval-every", type=int, default=50_000)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--window", type=int, default=3)
+    parser.add_argument("--device", default="auto",
+                        help="where the networks learn: auto, cpu, cuda, cuda:N or mps (the recipes' --device)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/benchmarks/on_policy"))
     parser.add_argument("--report", action="store_true", help="tabulate the finished runs only")
     args, extra = parser.parse_known_args(argv)

@@ -17,6 +17,7 @@ checkpoints and ``--resume`` are the on-policy template's (components.io.on_poli
 
     python -m recipes a2c                                  # cartpole-balance, a first look (20k env steps)
     python -m recipes a2c --task cartpole-swingup --frames 1000000
+    python -m recipes a2c --device cuda                    # learn on a GPU (the envs step on the CPU)
 """
 
 from __future__ import annotations

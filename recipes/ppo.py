@@ -26,6 +26,7 @@ and no reward normalisation. The loop, evaluations, checkpoints and ``--resume``
     python -m recipes ppo                                  # cartpole-balance, a first look (20k env steps)
     python -m recipes ppo --task cartpole-swingup --frames 1000000
     python -m recipes ppo --no-bootstrap-truncation       # CleanRL's treatment of the time limit
+    python -m recipes ppo --device cuda                    # learn on a GPU (the envs step on the CPU)
     python -m recipes ppo --resume runs/ppo/cartpole-balance-seed0 --frames 100000
 """
 

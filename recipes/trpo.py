@@ -19,6 +19,7 @@ are the on-policy template's (components.io.on_policy)::
     python -m recipes trpo                                 # cartpole-balance, a first look (20k env steps)
     python -m recipes trpo --task cartpole-swingup --frames 1000000
     python -m recipes trpo --max-kl 0.02
+    python -m recipes trpo --device cuda                   # learn on a GPU (the envs step on the CPU)
 """
 
 from __future__ import annotations
