@@ -251,9 +251,10 @@ def test_a2c_reads_the_host_a_fixed_number_of_times_per_iteration(monkeypatch):
 def test_trpo_reads_the_host_a_bounded_number_of_times_per_iteration(monkeypatch):
     """TRPO decides on the host: the gradient's check, each conjugate-gradient iteration's convergence test,
     the curvature, each line-search try (TrustRegionUpdate.step: at most cg_iterations + max_backtracks + 3),
-    and optimize_epochs' one read for the critic: a bound that does not grow with the critic's mini-batches."""
+    besides GAE's checks, the batch's advantage standardisation (2: its checks) and optimize_epochs' one read
+    for the critic: a bound that does not grow with the critic's mini-batches (measured: 23)."""
     cg, backtracks = 15, 10  # the recipe's defaults
-    bound = GAE_READS + cg + backtracks + 3 + 1
+    bound = GAE_READS + 2 + cg + backtracks + 3 + 1
     reads = [_iteration_reads(monkeypatch, "trpo", ["--critic-epochs", str(epochs), "--critic-minibatch-size",
                                                     str(minibatch)])
              for epochs, minibatch in ((1, 64), (3, 16))]  # 2 and 24 gradient steps of the critic
