@@ -198,7 +198,8 @@ def _count_reads(monkeypatch, function) -> dict[str, int]:
 
             def counted(self, *args, _real=real, **kwargs):
                 caller = sys._getframe(1).f_code.co_filename
-                counts["kit" if caller.startswith(str(ROOT)) else "torchrl" if "/torchrl/" in caller
+                installed = "site-packages" in caller  # (a virtual environment may sit inside the checkout)
+                counts["kit" if caller.startswith(str(ROOT)) and not installed else "torchrl" if "/torchrl/" in caller
                        else "torch" if "/torch/" in caller else "other"] += 1
                 return _real(self, *args, **kwargs)
 
