@@ -55,14 +55,14 @@ from components.envs.drift_corridor import drift_corridor_offsets
 from components.imitation import (BC_OBJECTIVES, BETA_SCHEDULES, CheckpointExpert, beta_schedule, compare_imitation,
                                   compare_imitation_with_expert, covariate_shift_experiment, expert_episode_length,
                                   loglog_slope)
-from components.io import BaseConfig, RunDir, parse_config, plot_curves
+from components.io import DeviceConfig, RunDir, parse_config, plot_curves
 from components.loops import seed_everything
 
 METHOD_CHOICES = ("bc", "dagger", "both")
 
 
 @dataclasses.dataclass
-class Config(BaseConfig):
+class Config(DeviceConfig):
     """Behaviour cloning and DAgger on a finite task with exact values, or against a trained run's policy; the
     covariate-shift experiment on the drift corridor."""
 
@@ -211,13 +211,13 @@ def train(config: Config, run: RunDir, model, observation_map, n_observations, s
             CheckpointExpert(config.expert, joint_actions=True), n_runs=config.runs, rounds=config.rounds,
             episodes_per_round=config.episodes_per_round, hidden=config.hidden, fit_steps=config.fit_steps,
             lr=config.lr, beta=config.beta_value(), decay=config.decay, eval_episodes=config.eval_episodes,
-            seed=config.seed, methods=config.methods(), objective=config.objective)
+            seed=config.seed, methods=config.methods(), objective=config.objective, device=config.torch_device())
     else:
         curves = compare_imitation(model, n_runs=config.runs, error=config.error, rounds=config.rounds,
                                    steps_per_round=steps_per_round, fit_steps=config.fit_steps, lr=config.lr,
                                    beta=config.beta_value(), decay=config.decay, seed=config.seed,
                                    observation_map=observation_map, n_observations=n_observations,
-                                   methods=config.methods(), name=config.task)
+                                   methods=config.methods(), name=config.task, device=config.torch_device())
     bar.update()
     shift = None
     if config.covariate_shift:
@@ -225,7 +225,7 @@ def train(config: Config, run: RunDir, model, observation_map, n_observations, s
                                            rounds=config.rounds, episodes_per_round=config.episodes_per_round,
                                            n_runs=config.runs, fit_steps=config.fit_steps, lr=config.lr,
                                            beta=config.beta_value(), decay=config.decay, seed=config.seed,
-                                           methods=config.methods())
+                                           methods=config.methods(), device=config.torch_device())
         bar.update()
     return curves, shift
 

@@ -194,3 +194,50 @@ def test_the_benchmark_prints_the_recipes_numbers_as_a_table(balance_run, tmp_pa
     assert f"| 1 | {summary['labels'][0]} | {benchmark.mean_se(bc)} | {benchmark.mean_se(dagger)} |" in out
     assert figure.is_file() and f"expert {summary['expert_value']:.0f}" in out
     assert benchmark.mean_se([1.0, 3.0]) == "2 ± 1"
+
+
+# --------------------------------------------------------------------------- --device
+FINITE_TINY = ["--horizons", "3", "6", "--rounds", "2", "--episodes-per-round", "2", "--runs", "3", "--fit-steps",
+               "40", "--error", "0.1", "--no-progress"]
+
+
+@pytest.mark.parametrize("device", ["cpu", "auto"])
+def test_the_recipe_takes_a_device_and_gives_the_same_numbers_here(tmp_path, device):
+    default = run_recipe("imitation", [*FINITE_TINY, "--out", str(tmp_path / "default")])
+    given = run_recipe("imitation", [*FINITE_TINY, "--device", device, "--out", str(tmp_path / device)])
+    for key in ("bc_value", "dagger_value", "bc_gap", "dagger_gap", "expert_value"):
+        assert given[key] == default[key], key
+
+
+@pytest.mark.parametrize("device, named", [("tpu", "must be one of"), ("cuda:3", "not available")])
+def test_an_unknown_or_unavailable_device_exits_2_naming_it(tmp_path, capsys, device, named):
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe("imitation", ["--device", device, "--out", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--device" in err and named in err and "available here: cpu" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_learners_apart_from_their_acting_copies_learn_the_same(tmp_path, monkeypatch, balance_run):
+    """The GPU layout forced on the CPU: DAgger's learner plays as a copy refreshed after every fit, and the
+    evaluations score copies; the numbers are those of the shared learner (a stale copy would play the previous
+    round's policy)."""
+    import copy
+
+    from components.imitation import comparison, dagger
+
+    expert = CheckpointExpert(balance_run, joint_actions=True)
+    shared = compare_imitation_with_expert(expert, **SMALL, seed=4)
+    copies = []
+
+    def always_copy(module, device):
+        copies.append(copy.deepcopy(module))
+        return copies[-1]
+
+    monkeypatch.setattr(dagger, "acting_copy", always_copy)
+    monkeypatch.setattr(comparison, "acting_copy", always_copy)
+    split = compare_imitation_with_expert(expert, **SMALL, seed=4, device="cpu")
+    assert copies
+    assert all(torch.equal(a, b) for a, b in zip(split.dagger_value, shared.dagger_value))
+    assert all(torch.equal(a, b) for a, b in zip(split.bc_value, shared.bc_value))

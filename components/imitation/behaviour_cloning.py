@@ -215,7 +215,9 @@ def fit_behaviour_cloning(learner, demonstrations: Demonstrations | TensorDictBa
     steps or until ``max |∇_θ L| < tol`` (over all runs: a batch stops together, as the planners do; with
     ``tol = 0`` every run takes the same number of steps, so a run trained alone ends where it ends in the
     batch). Adam works per parameter entry, and the loss sums over runs, so runs stay independent. The learner
-    keeps the parameters it had (it is trained further, not reset): DAgger retrains the same learner.
+    keeps the parameters it had (it is trained further, not reset): DAgger retrains the same learner. The data
+    move once to the device of the learner's parameters (a GPU learner fits there; the demonstrations stay on
+    the CPU).
 
     Args:
         learner: a probabilistic actor (see :class:`BehaviourCloningLoss`); its parameters are trained in place.
@@ -255,6 +257,8 @@ def fit_behaviour_cloning(learner, demonstrations: Demonstrations | TensorDictBa
                          f"{type(demonstrations).__name__}")
     loss_module = BehaviourCloningLoss(learner, objective)
     parameters = [p for p in learner.parameters() if p.requires_grad]
+    if parameters and data.device != parameters[0].device:  # the labels go where the learner learns, once
+        data = data.to(parameters[0].device)
     optim = (torch.optim.Adam(parameters, lr=lr) if optimizer == "adam" else torch.optim.SGD(parameters, lr=lr))
     loss, converged, taken = float("nan"), False, 0
     with torch.enable_grad():

@@ -38,6 +38,7 @@ from components.imitation.dagger import run_dagger
 from components.imitation.demonstrations import collect_demonstrations
 from components.imitation.experts import Expert, TabularExpert
 from components.imitation.learners import exact_policy_value, softmax_table_learner
+from components.loops.devices import acting_copy
 from components.loops.evaluation import evaluate_policy
 from components.modules.policies import gaussian_policy, mlp_categorical_policy
 from components.planning.dp import value_iteration
@@ -77,7 +78,7 @@ def compare_imitation(model: FiniteModel, *, n_runs: int = 10, error: float = 0.
                       steps_per_round: int, fit_steps: int = 300, lr: float = 0.1, beta="first", decay: float = 0.5,
                       seed: int = 0, observation_map: torch.Tensor | None = None, n_observations: int | None = None,
                       methods: Sequence[str] = METHODS, bc_budgets: Sequence[int] | None = None,
-                      name: str = "finite-mdp") -> ImitationComparison:
+                      name: str = "finite-mdp", device: torch.device | str = "cpu") -> ImitationComparison:
     """Behaviour cloning and DAgger against the optimal expert of ``model``, exact values at equal label budgets.
 
     Args:
@@ -93,6 +94,8 @@ def compare_imitation(model: FiniteModel, *, n_runs: int = 10, error: float = 0.
         methods: which of :data:`METHODS` to run.
         bc_budgets: the label budgets behaviour cloning is fitted at (default: every round's, ``labels``);
             each at most ``rounds × steps_per_round``.
+        name: the env's name.
+        device: where the learners' tables learn (the env, the expert and the model stay on the CPU).
 
     Returns:
         an :class:`ImitationComparison`.
@@ -119,7 +122,7 @@ def compare_imitation(model: FiniteModel, *, n_runs: int = 10, error: float = 0.
 
     def learner():
         return softmax_table_learner(model.n_states if n_observations is None else n_observations, model.n_actions,
-                                     [n_runs], error=error, observation_map=observation_map)
+                                     [n_runs], error=error, observation_map=observation_map).to(device)
 
     bc_value, dagger_value, betas = imitation_curves(
         lambda: FiniteMDP(model, [n_runs], seed=seed, name=name), expert, learner,
@@ -184,7 +187,7 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
                                   hidden: Sequence[int] = (64, 64), make_learner: Callable | None = None,
                                   fit_steps: int = 500, lr: float = 1e-3, beta="first", decay: float = 0.5,
                                   eval_episodes: int = 5, seed: int = 0, methods: Sequence[str] = METHODS,
-                                  **fit) -> ImitationComparison:
+                                  device: torch.device | str = "cpu", **fit) -> ImitationComparison:
     """Behaviour cloning and DAgger against a trained expert in its own env, at equal budgets of expert episodes.
 
     The experiment of lecture note 004 without a model: ``n_runs`` independent students learn from
@@ -264,14 +267,17 @@ def compare_imitation_with_expert(expert: Expert, *, n_runs: int = 10, rounds: i
             return mlp_categorical_policy(observation_dim, expert.n_actions, hidden, runs=n_runs)
     init_seed, random_seed = spawn_seeds(seed, 2, stream="imitation students")
 
+    device = torch.device(device)
+
     def fresh_learner():  # every student of run i starts from the same weights: BC's and DAgger's differ by their data
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(init_seed)
-            return make_learner()
+            return make_learner().to(device)
 
     def evaluate(policy):
         eval_env.set_seed(seed + 1)
-        return evaluate_policy(eval_env, policy, episodes=eval_episodes).mean(-1)
+        acting = policy if policy is expert or not isinstance(policy, torch.nn.Module) else acting_copy(policy, device)
+        return evaluate_policy(eval_env, acting, episodes=eval_episodes).mean(-1)
 
     def random_policy(td):
         return eval_env.rand_action(td)

@@ -74,7 +74,7 @@ class CovariateShiftResult:
 def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, error: float = 0.03, depth: int = 3,
                                rounds: int = 4, episodes_per_round: int = 10, n_runs: int = 10, fit_steps: int = 300,
                                lr: float = 0.1, beta="first", decay: float = 0.5, seed: int = 0,
-                               methods: Sequence[str] = METHODS) -> CovariateShiftResult:
+                               methods: Sequence[str] = METHODS, device="cpu") -> CovariateShiftResult:
     """Behaviour cloning and DAgger on the drift corridor at each horizon, equal label budgets, exact values.
 
     Each horizon is one :func:`~components.imitation.comparison.compare_imitation` on
@@ -93,6 +93,7 @@ def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, err
         beta, decay: DAgger's β schedule (:func:`~components.imitation.dagger.beta_schedule`; default ``"first"``).
         seed: the env's seed and DAgger's sampling stream (a named stream per horizon).
         methods: which of ``"bc"``, ``"dagger"`` to run (the other's fields are None).
+        device: where the learners' tables learn (:func:`~components.imitation.comparison.compare_imitation`).
 
     Returns:
         a :class:`CovariateShiftResult`.
@@ -118,7 +119,7 @@ def covariate_shift_experiment(horizons: Sequence[int] = (5, 10, 20, 40), *, err
                                        steps_per_round=steps, fit_steps=fit_steps, lr=lr, beta=beta, decay=decay,
                                        seed=env_seed, observation_map=drift_corridor_offsets(T, depth),
                                        n_observations=depth + 1, methods=methods, bc_budgets=[rounds * steps],
-                                       name="drift-corridor")
+                                       name="drift-corridor", device=device)
         expert_value = comparison.expert_value
         out["labels"].append(comparison.labels[-1])
         out["expert_value"].append(expert_value)

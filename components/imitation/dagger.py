@@ -42,6 +42,7 @@ from components.checks import check_choice, check_count, check_positive, check_s
 from components.functional.sampling import spawn_seeds
 from components.imitation.behaviour_cloning import BC_OBJECTIVES, OPTIMIZERS, BCFit, fit_behaviour_cloning
 from components.imitation.demonstrations import Demonstrations, collect_demonstrations
+from components.loops.devices import acting_copy, copy_weights_
 
 __all__ = ["BETA_SCHEDULES", "beta_schedule", "MixturePolicy", "DaggerRound", "run_dagger"]
 
@@ -161,7 +162,8 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
     end), labels every visited state with ``expert``, adds them to the dataset and refits ``learner`` on all of
     it (:func:`~components.imitation.behaviour_cloning.fit_behaviour_cloning`, continuing from its current
     parameters, or with ``from_scratch`` from the parameters it started with, as the paper's "train π̂_{i+1}
-    on D").
+    on D"). A learner on a GPU fits there and plays in the CPU env as a CPU copy of itself
+    (:func:`~components.loops.acting_copy`), refreshed after every fit.
 
     Args:
         env: the env, batch ``[n_runs]`` for independent runs (the learner batched the same way).
@@ -206,16 +208,19 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
                          f"states, but {rounds} rounds of {steps_per_round} steps add {rounds * steps_per_round}: "
                          f"give it a capacity of at least {len(demonstrations) + rounds * steps_per_round}")
     records = []
+    parameter = next(learner.parameters(), None)
+    acting = acting_copy(learner, parameter.device if parameter is not None else "cpu")  # acts in the CPU env
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spawn_seeds(seed, 1, stream="dagger")[0])
         for i, beta_i in enumerate(betas, start=1):
             before = demonstrations.labels
-            policy = MixturePolicy(expert, learner, beta_i)
+            policy = MixturePolicy(expert, acting, beta_i)
             collect_demonstrations(env, expert, steps_per_round, policy=policy, into=demonstrations)
             if initial_state is not None:
                 learner.load_state_dict(initial_state)
             fit = fit_behaviour_cloning(learner, demonstrations, steps=fit_steps, optimizer=optimizer, lr=lr,
                                         objective=objective)
+            copy_weights_(learner, acting)  # the next round runs π̂_{i+1}
             value = None
             if evaluate is not None:
                 with torch.no_grad():

@@ -123,7 +123,8 @@ def learner_table(actor) -> torch.Tensor:
 def state_probabilities(actor, n_states: int, run_shape: Sequence[int] | torch.Size = ()) -> torch.Tensor:
     """``π(·|s)`` of ``actor`` in every state ``s = 0..S−1``, ``[*run_shape, S, A]`` (states under ``observation``)."""
     n_states = check_count(n_states, "n_states")
-    states = torch.arange(n_states).expand(*run_shape, n_states)
+    parameter = next(actor.parameters(), None)  # the states go where the actor computes
+    states = torch.arange(n_states, device=None if parameter is None else parameter.device).expand(*run_shape, n_states)
     return policy_probabilities(actor, TensorDict({"observation": states}, batch_size=states.shape))
 
 
@@ -134,4 +135,5 @@ def exact_policy_value(model: FiniteModel, actor, run_shape: Sequence[int] | tor
     Barto, 2nd ed., §4.1, eq. 4.4 solved at once; §13.2, eq. 13.4).
     """
     with torch.no_grad():
-        return policy_objective(model, state_probabilities(actor, model.n_states, run_shape))
+        probabilities = state_probabilities(actor, model.n_states, run_shape).to(model.P.device)
+        return policy_objective(model, probabilities)
