@@ -12,6 +12,13 @@ exact value ``J(θ)`` of the learned stochastic policies on finite MDPs; greedy 
 checkpoint. :class:`PolicyProgress` follows the training (``on_episode_end``): progress, the probability
 history, and checkpoints every minute and when the run is stopped; :func:`train_episodic` is the training of
 whole episodes both recipes run (REINFORCE; actor-critic with λ-returns on a network).
+
+``--device`` (:class:`~components.io.config.DeviceConfig`): the learner -- the actor, the critic, the losses,
+the optimizers' state -- is on the device (:meth:`PolicyAgents.to
+<components.loops.policy_agents.PolicyAgents.to>`), the envs on the CPU. The episodes of :func:`train_episodic`,
+the greedy evaluations, the probe and the video are played there by the acting copy of the actor
+(``agents.acting``; the actor itself on the CPU); what moves when is said in
+:mod:`components.loops.episodic` (whole episodes) and :mod:`components.loops.actor_critic` (online).
 """
 
 from __future__ import annotations
@@ -23,13 +30,14 @@ from typing import ClassVar, Literal
 import torch
 
 from components.functional import standard_error
-from components.io.config import BaseConfig, check_counts
+from components.io.config import DeviceConfig, check_counts
 from components.io.plots import plot_curves
 from components.loops.episodes import EpisodeStats
 from components.loops.episodic import play_episodes, run_episodic_policy_gradient
 from components.loops.evaluation import evaluate_policy
 from components.loops.online import CHECKPOINT_EVERY_S
-from components.loops.policy_agents import policy_kind
+from components.loops.devices import ACTING_DEVICE
+from components.loops.policy_agents import CPU_ONLY_KINDS, policy_kind
 from components.modules.policies import policy_probabilities
 from components.planning import SHORT_CORRIDOR_OPTIMAL_P, SHORT_CORRIDOR_OPTIMAL_VALUE, policy_objective
 from components.text import format_table
@@ -47,8 +55,9 @@ BOOK_P_RIGHT = 1.0 / (1.0 + math.exp(2.94))
 
 
 @dataclasses.dataclass
-class PolicyGradientConfig(BaseConfig):
-    """The fields and checks the policy-gradient recipes (``reinforce``, ``actor_critic``) share.
+class PolicyGradientConfig(DeviceConfig):
+    """The fields and checks the policy-gradient recipes (``reinforce``, ``actor_critic``) share, ``--device``
+    among them (the tile-coded policies of dm-control tasks learn on the CPU: ``auto`` is the CPU there).
 
     Each recipe subclasses it with its own fields (step sizes, ``--baseline``, ``--lmbda``) and its own
     ``TASK_SETTINGS``: per kind of task (:func:`~components.loops.policy_agents.policy_kind`), the values the
@@ -119,6 +128,18 @@ class PolicyGradientConfig(BaseConfig):
             return policy_kind(self.task)
         except ValueError as error:
             raise ValueError(f"--task: {error}") from None
+
+    def torch_device(self):
+        """``--device`` as a ``torch.device`` (:meth:`DeviceConfig.torch_device`), except that ``auto`` is the CPU
+        for a tile-coded policy (:data:`~components.loops.policy_agents.CPU_ONLY_KINDS`), and another device
+        is an error there."""
+        device = super().torch_device()
+        if device == ACTING_DEVICE or self.task_kind() not in CPU_ONLY_KINDS:
+            return device
+        if self.device.strip().lower() == "auto":
+            return ACTING_DEVICE
+        raise ValueError(f"--device {self.device!r}: {self.task!r}'s tile-coded policy learns on the CPU only "
+                         f"(available for it: cpu)")
 
     def task_settings(self) -> dict:
         """This recipe's ``TASK_SETTINGS`` for the task's kind."""
@@ -264,10 +285,11 @@ class GreedyProbe:
 
     @classmethod
     def record(cls, agents, max_steps: int) -> "GreedyProbe":
-        """One greedy episode of every run of ``agents`` (at most ``max_steps`` agent steps) and ``π(·|S_t)`` at its states."""
-        trajectory, mask = play_episodes(agents.env, agents.actor, max_steps, greedy=True)
+        """One greedy episode of every run of ``agents`` (at most ``max_steps`` agent steps) and ``π(·|S_t)`` at its
+        states, both by the acting copy (``agents.acting``, on the CPU: keep it in sync with the learner)."""
+        trajectory, mask = play_episodes(agents.env, agents.acting, max_steps, greedy=True)
         with torch.no_grad():
-            probabilities = policy_probabilities(agents.actor, trajectory)
+            probabilities = policy_probabilities(agents.acting, trajectory)
         observations = trajectory.get("observation")
         observations = observations.reshape(*mask.shape, -1).float()
         return cls(observations, probabilities.float(), mask)
@@ -317,8 +339,9 @@ class GreedyProbe:
 
 def evaluate_learned_policy(agents, *, episodes: int, max_steps: int) -> tuple[torch.Tensor, GreedyProbe]:
     """``(greedy returns [n_runs], probe)``: the mean return of ``episodes`` greedy episodes of every run
-    (:func:`~components.loops.evaluate_policy`) and the :class:`GreedyProbe` of its learned probabilities."""
-    returns = evaluate_policy(agents.env, agents.actor, episodes=episodes, max_steps=max_steps).mean(1)
+    (:func:`~components.loops.evaluate_policy`) and the :class:`GreedyProbe` of its learned probabilities, played
+    by the acting copy (``agents.acting``) in the CPU env."""
+    returns = evaluate_policy(agents.env, agents.acting, episodes=episodes, max_steps=max_steps).mean(1)
     return returns, GreedyProbe.record(agents, max_steps)
 
 
@@ -340,7 +363,8 @@ def train_episodic(run, agents, loss, optimizers, *, episodes: int, max_steps: i
                    episodes_before: int = 0) -> EpisodicTraining:
     """Train a batch of policy-gradient agents on whole episodes, as the recipes do: a progress bar,
     :func:`~components.loops.run_episodic_policy_gradient` with a :class:`PolicyProgress` (checkpoints, the
-    probability history), the final checkpoint, then the greedy evaluation where the task has no model.
+    probability history), the final checkpoint, then the greedy evaluation where the task has no model. The
+    acting copy (``agents.acting``) plays the episodes; the trajectories go to ``agents.device`` for the update.
 
     Args:
         run: the :class:`~components.io.RunDir`.
@@ -358,7 +382,8 @@ def train_episodic(run, agents, loss, optimizers, *, episodes: int, max_steps: i
     tracker = PolicyProgress(run, agents, env_steps_per_step=env_steps_per_step, env_steps_before=env_steps_before,
                              episodes_before=episodes_before)
     stats = run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=episodes,
-                                         max_steps=max_steps, progress=bar, on_episode_end=tracker)
+                                         max_steps=max_steps, progress=bar, on_episode_end=tracker,
+                                         acting_actor=agents.acting, device=agents.device)
     bar.close()
     tracker.save()
     greedy = probe = None

@@ -16,6 +16,16 @@ loss's ``step_count`` key (0 at an episode's first step). Finished runs are rese
 (:func:`~components.loops.online.reset_finished`, as :func:`~components.loops.online.run_online_control`
 does), and each run stops learning when it has finished its ``episodes`` (its transitions are masked
 out of the update); the batch steps on until every run is done.
+
+**Devices** (``device``, :mod:`components.loops.devices`). The learner updates after every step, so the policy
+that acts must have its weights of this very step: on a device the learner acts there itself (a CPU copy
+would need the weights copied back after every step). The env steps on the CPU, and per step two transfers
+are inherent in an online learner: the sampled action comes back to the CPU for ``env.step``, and the step's
+outcome (``"next"``: S', R, the done flags) goes to the device, where the update runs and where S' is read to
+act at the next step. At the steps where some run's episode ends, the root with the reset observations goes to
+the device as well (once, whole). The step counts ``t`` and the learning mask live on the device; the episode
+statistics read the CPU's copy of the outcome, so nothing is read back for them. With ``device`` None or the
+CPU nothing moves: the loop is the CPU loop it was.
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from components.checks import check_count, check_finite
+from components.loops.devices import ACTING_DEVICE
 from components.loops.episodes import EpisodeStats
 from components.loops.online import EpisodeBar, ProgressSignal, last_episode_return, reset_finished
 from components.loops.threads import single_thread
@@ -34,7 +45,8 @@ __all__ = ["run_online_actor_critic"]
 
 
 def run_online_actor_critic(env, actor, loss_or_updater, optimizers=None, *, episodes: int,
-                            max_steps: int | None = None, progress=None, on_episode_end=None) -> EpisodeStats:
+                            max_steps: int | None = None, progress=None, on_episode_end=None,
+                            device: torch.device | str | None = None) -> EpisodeStats:
     """Run an online actor-critic until every run has finished ``episodes`` episodes.
 
     Args:
@@ -53,6 +65,9 @@ def run_online_actor_critic(env, actor, loss_or_updater, optimizers=None, *, epi
         progress: an optional tqdm-like bar, advanced by finished episodes of the slowest run, its postfix
             showing the mean return of the runs' last finished episodes.
         on_episode_end: optional ``on_episode_end(stats)`` called after every step in which an episode ended.
+        device: where ``actor`` and the learner (its critic, optimizers or traces) are: the actor acts there and
+            the update runs there, the env steps on the CPU (see the module for what moves). Default None: the
+            CPU, nothing moves.
 
     Returns:
         the :class:`~components.loops.episodes.EpisodeStats` of all runs.
@@ -75,32 +90,43 @@ def run_online_actor_critic(env, actor, loss_or_updater, optimizers=None, *, epi
     stats = EpisodeStats(n_runs, episodes)
     with single_thread():
         _loop(env, actor, loss_or_updater, is_updater, optimizers, stats, episodes, max_steps, progress,
-              on_episode_end)
+              on_episode_end, ACTING_DEVICE if device is None else torch.device(device))
     return stats
 
 
 def _loop(env, actor, learner, is_updater: bool, optimizers: Sequence | None, stats: EpisodeStats, episodes: int,
-          max_steps, progress, on_episode_end) -> None:
+          max_steps, progress, on_episode_end, device: torch.device) -> None:
     n_runs = env.batch_size.numel()
     keys = learner.tensor_keys
     bar, signal = EpisodeBar(progress, episodes), ProgressSignal(progress)
-    step_count = torch.zeros(n_runs, dtype=torch.long)  # t of every run's episode: I = γ^t
+    apart = device != ACTING_DEVICE  # the learner acts on another device than the env's
+    step_count = torch.zeros(n_runs, dtype=torch.long, device=device)  # t of every run's episode: I = γ^t
     if is_updater:
         learner.reset()
     td = env.reset()
+    acting_td = td.to(device) if apart else td  # the learner's view of the root (on the CPU: td itself)
+    learning = stats.finished < episodes  # runs past their budget stop learning (changes when an episode ends)
+    learning_here = learning.to(device)
     while not stats.all_finished:
         if max_steps is not None and stats.steps >= max_steps:
             break
         with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-            td = actor(td)
+            acting_td = actor(acting_td)
+        if apart:
+            td.set(env.action_key, acting_td.get(env.action_key).to(ACTING_DEVICE))  # to the CPU env
+        else:
+            td = acting_td
         td = env.step(td)
         next_td = td.get("next")
+        if apart:
+            step_td = acting_td.set("next", next_td.to(device))  # the step's outcome to the learner
+        else:
+            step_td = td
 
-        learning = stats.finished < episodes  # runs past their budget stop learning
         if learning.any():
-            transition = td.copy()  # shallow: the loss writes its outputs there, not into td
+            transition = step_td.copy()  # shallow: the loss writes its outputs there, not into td
             transition.set(keys.step_count, step_count.clone())
-            transition.set(keys.mask, learning)
+            transition.set(keys.mask, learning_here)
             if is_updater:
                 learner.step(transition)
             else:
@@ -114,10 +140,11 @@ def _loop(env, actor, learner, is_updater: bool, optimizers: Sequence | None, st
                     optimizer.step()
 
         done = next_td.get("done").reshape(n_runs)
+        done_here = step_td.get(("next", "done")).reshape(n_runs)  # done itself on the CPU
         stats.update(next_td.get("reward"), done)
         if is_updater:
-            learner.reset(done | ~learning)  # new episodes start with z = 0
-        step_count = torch.where(done, torch.zeros_like(step_count), step_count + 1)
+            learner.reset(done_here | ~learning_here)  # new episodes start with z = 0
+        step_count = torch.where(done_here, torch.zeros_like(step_count), step_count + 1)
         any_done = bool(done.any())
         if any_done:
             if on_episode_end is not None:
@@ -127,6 +154,13 @@ def _loop(env, actor, learner, is_updater: bool, optimizers: Sequence | None, st
         root = step_mdp(td, keep_other=False, exclude_action=True, exclude_reward=True)  # S ← S'
         if any_done:
             reset_finished(env, root, done)
+            learning = stats.finished < episodes
+            learning_here = learning.to(device)
         td = root
+        if apart:  # S' is on the device already, unless some runs were reset
+            acting_td = (root.to(device) if any_done else
+                         step_mdp(step_td, keep_other=False, exclude_action=True, exclude_reward=True))
+        else:
+            acting_td = td
         bar.update(stats.finished)
     signal.show(lambda: {"return": last_episode_return(stats)}, force=True)

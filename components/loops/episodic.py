@@ -22,6 +22,14 @@ run's first done" (``("collector", "mask")``) marks exactly one episode per run.
 **Time limit.** An episode still running after ``max_steps`` steps is cut there: its last step is marked
 ``("next", "truncated")`` and ``("next", "done")``, and its return is the sum of the rewards up to the
 cut (the reward-to-go stops there; nothing is bootstrapped).
+
+**Devices** (:mod:`components.loops.devices`). The episodes are played in the CPU env by ``acting_actor``
+(the actor itself by default; a CPU copy of it for a learner on a GPU). Per batch of episodes, two things cross
+between the CPU and ``device``: the trajectory goes to the device once, after the episode statistics are read
+from it on the CPU, for the loss and the update (the loss rescores the actions with ``actor.get_dist``, so the
+gradients reach the learner); after the update the acting copy takes the learner's weights once
+(:func:`~components.loops.devices.copy_weights_`, one copy per tensor). Nothing crosses per env step, and the
+NaN check of the loss is the update's one read back to the host. On the CPU nothing moves and nothing is copied.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from components.checks import check_count, check_finite
 from components.data.episodes import collect_episodes
+from components.loops.devices import copy_weights_
 from components.loops.episodes import EpisodeStats
 from components.loops.online import ProgressSignal, last_episode_return
 
@@ -69,7 +78,8 @@ def play_episodes(env, policy, max_steps: int, *, greedy: bool = False) -> tuple
 
 
 def run_episodic_policy_gradient(env, actor, loss_module, optimizers, *, episodes: int, max_steps: int,
-                                 progress=None, on_episode_end=None) -> EpisodeStats:
+                                 progress=None, on_episode_end=None, acting_actor=None,
+                                 device: torch.device | str | None = None) -> EpisodeStats:
     """Play ``episodes`` episodes in every run, with one policy-gradient update after each batch of episodes.
 
     Args:
@@ -85,7 +95,13 @@ def run_episodic_policy_gradient(env, actor, loss_module, optimizers, *, episode
         max_steps: the longest episode; one still running then is cut (truncated, see the module).
         progress: an optional tqdm-like bar, advanced by one per batch of episodes, its postfix showing the
             mean return of the last episodes.
-        on_episode_end: optional ``on_episode_end(stats)`` called after each update.
+        on_episode_end: optional ``on_episode_end(stats)`` called after each update (and after the acting
+            copy took its weights).
+        acting_actor: the policy that plays the episodes in the (CPU) env, a copy of ``actor`` with the same
+            parameters (:func:`~components.loops.devices.acting_copy`); it takes ``actor``'s weights after every
+            update. Default: ``actor`` itself (the learner acts; nothing is copied).
+        device: where the trajectory goes for the loss and the update: the learner's device (``actor``'s,
+            ``loss_module``'s and the optimizers'). Default None: it stays where the env made it (the CPU).
 
     Returns:
         the :class:`~components.loops.episodes.EpisodeStats` of all runs: the undiscounted return and length
@@ -101,12 +117,16 @@ def run_episodic_policy_gradient(env, actor, loss_module, optimizers, *, episode
     n_runs = env.batch_size.numel()
     stats = EpisodeStats(n_runs, episodes)
     signal = ProgressSignal(progress)
+    acting_actor = actor if acting_actor is None else acting_actor
+    device = None if device is None else torch.device(device)
     for episode in range(episodes):
-        trajectory, mask = play_episodes(env, actor, max_steps)
+        trajectory, mask = play_episodes(env, acting_actor, max_steps)
         rewards = trajectory.get(("next", "reward")).reshape(mask.shape)
         returns = torch.where(mask, rewards, torch.zeros_like(rewards)).sum(-1)
         stats.record(returns.reshape(n_runs), mask.sum(-1).reshape(n_runs), steps=mask.shape[-1])
 
+        if device is not None and trajectory.device != device:
+            trajectory = trajectory.to(device)  # the batch's one transfer to the learner
         output = loss_module(trajectory)
         total = sum(output.get(key) for key in output.keys() if key.startswith("loss_"))
         check_finite(episode, loss=total)
@@ -115,6 +135,7 @@ def run_episodic_policy_gradient(env, actor, loss_module, optimizers, *, episode
         total.backward()
         for optimizer in optimizers:
             optimizer.step()
+        copy_weights_(actor, acting_actor)  # the next episodes are played with the new weights
 
         if progress is not None:
             progress.update(1)

@@ -23,6 +23,15 @@ run ``i``'s term, so weighting that term by ``α_i`` is multiplying the gradient
 ``α_i``: :func:`per_run_step_sizes` does it with a gradient hook, and ``SGD(lr=1)`` then makes each run's
 update exactly its own, at its own step size. A critic step size of 0 with ``v̂ = 0`` at the start is no
 baseline at all: REINFORCE with and without a baseline can share a batch.
+
+**Devices** (``--device``, :mod:`components.loops.devices`). :func:`build_policy_agents` builds everything on
+the CPU (the same initial weights for a seed on every device); :meth:`PolicyAgents.to` then moves the learner
+(the actor, the critic and the probe states) to the device and makes :attr:`PolicyAgents.acting`, the policy
+that acts in the CPU envs (the evaluations, the greedy probe, the video; the episodic loop's episodes): the
+actor itself on the CPU, else a CPU copy without gradients (:func:`~components.loops.devices.acting_copy`),
+which :meth:`PolicyAgents.sync_acting` refreshes from the learner. Build the losses, the optimizers and the
+per-run step sizes after the move: they then live where the parameters are. Tile-coded policies (dm-control
+tasks) learn on the CPU only (:data:`CPU_ONLY_KINDS`).
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import ProbabilisticActor
 
 from components.envs import make_env, task_kind
+from components.loops.devices import ACTING_DEVICE, acting_copy, copy_weights_
 from components.envs.wrappers import observation_ranges, with_discrete_actions
 from components.modules import (LinearV, PreferenceFloor, RunMLP, TileCoderGroups, VTable, action_feature_softmax_policy,
                                 categorical_actor,
@@ -44,10 +54,14 @@ from components.modules import (LinearV, PreferenceFloor, RunMLP, TileCoderGroup
                                 softmax_table_policy, tile_groups)
 
 __all__ = ["POLICY_KINDS", "PolicyAgents", "build_policy_agents", "corridor_action_features", "per_run_step_sizes",
-           "policy_kind", "setting_of_runs", "logit_of", "step_size_optimizers"]
+           "policy_kind", "setting_of_runs", "logit_of", "step_size_optimizers", "CPU_ONLY_KINDS"]
 
 POLICY_KINDS = ("corridor", "finite", "network", "tiles")
 """What :func:`policy_kind` returns: the short corridor, other finite MDPs, gymnasium tasks, dm-control tasks."""
+
+CPU_ONLY_KINDS = ("tiles",)
+"""The kinds whose modules cannot leave the CPU: the tile coder's bucket tables are plain tensors, not buffers
+(:class:`~components.modules.TileCoderGroups`), so ``.to(device)`` would leave them behind."""
 
 #: The book's action features of Example 13.1 (rows: the env's actions, 0 = left, 1 = right).
 CORRIDOR_FEATURES = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
@@ -79,7 +93,7 @@ def corridor_action_features() -> TensorDictModule:
     state (Example 13.1: the agent cannot tell the states apart), and ``state_feature`` = 0, the constant
     feature of the critic ``v̂(s, w) = w``."""
     def features(observation):
-        return (CORRIDOR_FEATURES.to(torch.get_default_dtype()).expand(*observation.shape, 2, 2),
+        return (CORRIDOR_FEATURES.to(observation.device, torch.get_default_dtype()).expand(*observation.shape, 2, 2),
                 torch.zeros_like(observation))
     return TensorDictModule(features, in_keys=["observation"], out_keys=["action_features", "state_feature"])
 
@@ -92,13 +106,14 @@ def setting_of_runs(settings: int, runs: int) -> torch.Tensor:
 def per_run_step_sizes(module: torch.nn.Module, step_sizes: torch.Tensor) -> list:
     """Multiply the gradient of every per-run parameter of ``module`` (leading dim ``n_runs``) by its run's step
     size ``step_sizes [n_runs]``: run ``i``'s loss term weighted by ``α_i`` (see the module). Use with
-    ``SGD(lr=1)``. Returns the hook handles."""
+    ``SGD(lr=1)``. The weights are put where each parameter is (register the hooks after moving the module).
+    Returns the hook handles."""
     handles = []
     for parameter in module.parameters():
         if parameter.shape[:1] != step_sizes.shape:
             raise ValueError(f"per-run step sizes need parameters with a leading run dim of {len(step_sizes)}, got "
                              f"shape {list(parameter.shape)} (a network shared by all runs takes one step size)")
-        weight = step_sizes.to(parameter.dtype).reshape(-1, *([1] * (parameter.ndim - 1)))
+        weight = step_sizes.to(parameter.device, parameter.dtype).reshape(-1, *([1] * (parameter.ndim - 1)))
         handles.append(parameter.register_hook(lambda grad, weight=weight: grad * weight))
     return handles
 
@@ -120,6 +135,8 @@ class PolicyAgents:
         probe: inputs whose action probabilities the report shows (the corridor: its one feature row; a table:
             every state), or None where there is nothing to show (networks, tiles).
         actor_head: the module holding θ (the optimizer's and the checkpoint's).
+        device: where the learner (actor, critic, probe) is; the env steps on the CPU (see the module).
+        acting: the policy that acts in the CPU env: ``actor`` itself on the CPU, else its CPU copy (:meth:`to`).
     """
 
     task: str
@@ -132,24 +149,59 @@ class PolicyAgents:
     n_actions: int
     probe: object = None
     actor_head: torch.nn.Module | None = None
+    device: torch.device = ACTING_DEVICE
+    acting: torch.nn.Module | None = None
 
     def __post_init__(self):
         if self.actor_head is None:
             self.actor_head = policy_head(self.actor)
+        if self.acting is None:
+            self.acting = self.actor
+
+    def to(self, device: torch.device | str) -> "PolicyAgents":
+        """Move the learner -- the actor, the critic and the probe states -- to ``device`` (in place; returns
+        self) and make :attr:`acting` its acting copy on the CPU (the actor itself when ``device`` is the CPU:
+        nothing moves, nothing is copied). Call it before building the losses and optimizers.
+
+        Raises:
+            ValueError: a tile-coded policy (:data:`CPU_ONLY_KINDS`) on another device than the CPU.
+        """
+        device = torch.device(device)
+        if device != ACTING_DEVICE and self.kind in CPU_ONLY_KINDS:
+            raise ValueError(f"--device {device}: {self.task!r}'s tile-coded policy learns on the CPU only "
+                             f"(use --device cpu)")
+        self.actor = self.actor.to(device)
+        if self.critic is not None:
+            self.critic = self.critic.to(device)
+        if self.probe is not None:
+            self.probe = self.probe.to(device)
+        self.device = device
+        self.acting = acting_copy(self.actor, device)
+        return self
+
+    def sync_acting(self) -> None:
+        """Copy the learner's actor into :attr:`acting` (one device-to-host copy per tensor; nothing on the CPU)."""
+        copy_weights_(self.actor, self.acting)
 
     def probabilities(self) -> torch.Tensor | None:
-        """``π(·|s)`` ``[n_runs, A]`` on the corridor, ``[n_runs, S, A]`` on a table; None otherwise."""
+        """``π(·|s)`` ``[n_runs, A]`` on the corridor, ``[n_runs, S, A]`` on a table; None otherwise. Read from
+        the learner (its current weights, on its device), returned on the CPU (one copy; none on the CPU)."""
         if self.probe is None:
             return None
         with torch.no_grad():
-            return policy_probabilities(self.actor, self.probe)
+            return policy_probabilities(self.actor, self.probe).to(ACTING_DEVICE)
 
     def state_dict(self) -> dict:
-        """The parameters, as tensors (a checkpoint that loads with ``torch.load(weights_only=True)``)."""
-        state = {"actor": self.actor_head.state_dict()}
+        """The learner's parameters, as CPU tensors (a checkpoint that loads with ``torch.load(weights_only=True)``
+        on any machine)."""
+        state = {"actor": _on_cpu(self.actor_head.state_dict())}
         if self.critic is not None:
-            state["critic"] = self.critic.state_dict()
+            state["critic"] = _on_cpu(self.critic.state_dict())
         return state
+
+
+def _on_cpu(state: dict) -> dict:
+    return {name: value.to(ACTING_DEVICE) if isinstance(value, torch.Tensor) else value for name, value in state.items()}
 
 
 def build_policy_agents(task: str, n_runs: int, *, seed: int = 0, baseline: bool = False, gamma: float | None = None,
