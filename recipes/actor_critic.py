@@ -36,6 +36,14 @@ the recipe writes the learned action probabilities at the states of each run's g
     python -m recipes actor_critic --task CartPole-v1          # MLP actor and critic, Adam, one-step (45 s)
     python -m recipes actor_critic --task CartPole-v1 --lmbda 0.95   # λ-returns of whole episodes (29 s)
     python -m recipes actor_critic --task cartpole-balance --video   # tile-coded softmax, dm-control (35 s)
+    python -m recipes actor_critic --task CartPole-v1 --device cuda  # learn (and act) on the GPU
+
+``--device`` (default auto: a GPU if torch sees one): the actor, the critic, the loss, the optimizers and the
+traces on the device. The online learner updates after every step, so it acts with its current weights on the
+device: per step the sampled action comes back to the CPU env and the step's outcome (S', R, done) goes to the
+device, where the update runs and S' is acted on (two transfers per step; components.loops.actor_critic). With --lmbda on a network (whole episodes) a CPU
+copy acts, as in reinforce. The greedy evaluations and the video run a CPU copy of the trained actor. On the
+CPU nothing moves: the same run as before the flag. Tile-coded policies (dm-control) learn on the CPU.
 """
 
 from __future__ import annotations
@@ -143,20 +151,23 @@ class Config(PolicyGradientConfig):
 
 def build(config: Config, settings: list[ActorCriticSetting]):
     """The agents of ``settings`` (one batch: runs x settings, a critic for each) and their learner: ActorCriticLoss
-    with its optimizers (one-step), or ActorCriticTraces (--lmbda) with per-run step sizes and no optimizer."""
+    with its optimizers (one-step), or ActorCriticTraces (--lmbda) with per-run step sizes and no optimizer. The
+    agents are built on the CPU and moved to ``--device`` first; the loss, the optimizers and the traces (and
+    their step sizes) are then built where the parameters are."""
     agents = build_policy_agents(config.task, config.runs * len(settings), seed=config.seed, baseline=True,
                                  state_critic=True, gamma=config.gamma, max_steps=config.max_steps,
                                  p_init=config.initial_p_right, floor=config.floor,
                                  hidden=config.hidden, action_bins=config.action_bins,
-                                 action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
+                                 action_repeat=config.action_repeat, tilings=config.tilings,
+                                 tiles=config.tiles).to(config.torch_device())  # before the loss and optimizers
     alphas, alphas_w = [s.alpha for s in settings], [s.alpha_w for s in settings]
     if config.lmbda is None or config.episodic:
         loss = ActorCriticLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
                                reduction="sum", lmbda=config.lmbda if config.episodic else None)  # each run's own update
         return agents, loss, step_size_optimizers(agents, alphas, alphas_w, config.runs, config.optimizer)
 
-    def per_run(values):
-        return torch.tensor(values, dtype=torch.get_default_dtype()).repeat_interleave(config.runs)
+    def per_run(values):  # on the device, as the traces' parameters and δ
+        return torch.tensor(values, dtype=torch.get_default_dtype(), device=agents.device).repeat_interleave(config.runs)
 
     traces = ActorCriticTraces(agents.actor, agents.critic, gamma=agents.gamma, lmbda_actor=config.lmbda,
                                lmbda_critic=config.lmbda, alpha_actor=per_run(alphas), alpha_critic=per_run(alphas_w),
@@ -178,8 +189,9 @@ def train(config: Config, run: RunDir, settings: list[ActorCriticSetting]) -> tu
     bar = run.progress(total=config.episodes, desc="episodes per run", unit="ep")
     tracker = OnlinePolicyProgress(run, agents, episodes=config.episodes, env_steps_per_step=config.action_repeat)
     stats = run_online_actor_critic(agents.env, agents.actor, learner, optimizers, episodes=config.episodes,
-                                    progress=bar, on_episode_end=tracker)
+                                    progress=bar, on_episode_end=tracker, device=agents.device)
     bar.close()
+    agents.sync_acting()  # the learner acted on its device; the evaluations and the video run the CPU copy
     tracker(stats)
     tracker.save()
     greedy = probe = None
@@ -198,7 +210,7 @@ def report(config: Config, run: RunDir, settings, agents, training: EpisodicTrai
         method = f"actor-critic with traces, λ = {config.lmbda:g}"
     return report_policy_gradient(run, agents, training.stats, settings, title=f"{method}: {config.task}",
                                   history=training.history, greedy_returns=training.greedy, probe=training.probe,
-                                  video_policy=agents.actor if config.video else None,
+                                  video_policy=agents.acting if config.video else None,
                                   video_steps=config.max_steps or 1000)
 
 

@@ -31,6 +31,12 @@ baseline −11.83 ± 0.10 (mean over all 1000 episodes −12.77 against REINFORC
     python -m recipes reinforce --task gridworld-4x3 --baseline      # a softmax table and a V-table
     python -m recipes reinforce --task CartPole-v1                   # an MLP policy, Adam
     python -m recipes reinforce --task cartpole-balance --video      # tile-coded softmax, dm-control
+    python -m recipes reinforce --task CartPole-v1 --device cuda     # learn on the GPU, act on the CPU
+
+``--device`` (default auto: a GPU if torch sees one): the actor, the critic, the loss and the optimizers on the
+device; a CPU copy of the actor plays each batch of episodes in the CPU envs, the trajectory moves to the device
+once per batch for the update, and the copy then takes the new weights (components.loops.episodic). On the CPU
+the actor acts itself: the same run as before the flag. Tile-coded policies (dm-control) learn on the CPU.
 """
 
 from __future__ import annotations
@@ -136,13 +142,16 @@ class Config(PolicyGradientConfig):
 
 def build(config: Config, settings: list[Setting]):
     """The agents of ``settings`` (one batch: runs x settings), the loss, and the optimizers: SGD at lr = 1 with the
-    step sizes as per-run weights (gradient hooks), or Adam at lr = α for a network (one setting)."""
+    step sizes as per-run weights (gradient hooks), or Adam at lr = α for a network (one setting). The agents are
+    built on the CPU, then moved to ``--device`` (``agents.acting`` acts on the CPU); the loss and the optimizers
+    are built on the moved modules."""
     per_setting = len(settings)
     agents = build_policy_agents(config.task, config.runs * per_setting, seed=config.seed,
                                  baseline=config.baseline, gamma=config.gamma, max_steps=config.max_steps,
                                  p_init=config.initial_p_right, floor=config.floor,
                                  hidden=config.hidden, action_bins=config.action_bins,
-                                 action_repeat=config.action_repeat, tilings=config.tilings, tiles=config.tiles)
+                                 action_repeat=config.action_repeat, tilings=config.tilings,
+                                 tiles=config.tiles).to(config.torch_device())  # before the loss and optimizers
     loss = PolicyGradientLoss(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=config.discount_steps,
                               reduction="sum")  # each run's own update
     alphas_w = [s.alpha_w for s in settings] if agents.critic is not None else None
@@ -183,7 +192,7 @@ def report(config: Config, run: RunDir, settings: list[Setting], agents, trainin
     method = "REINFORCE with baseline" if config.baseline else "REINFORCE"
     return report_policy_gradient(run, agents, training.stats, settings, title=f"{method}: {config.task}",
                                   history=training.history, greedy_returns=training.greedy, probe=training.probe,
-                                  video_policy=agents.actor if config.video else None,
+                                  video_policy=agents.acting if config.video else None,
                                   video_steps=config.max_steps or 1000)
 
 
