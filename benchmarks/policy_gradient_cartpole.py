@@ -18,6 +18,11 @@ Markdown table (episodes each seed took, or "not within the budget") and the wal
 
     python benchmarks/policy_gradient_cartpole.py                       # 5 seeds, 600 episodes at most
     python benchmarks/policy_gradient_cartpole.py --methods reinforce_baseline --budget 400
+    python benchmarks/policy_gradient_cartpole.py --device cuda         # learn on the GPU, act on the CPU
+
+``--device`` (default cpu, where the documented numbers were measured; auto, cuda, cuda:N, mps): the networks,
+the losses and Adam on the device; a CPU copy of each policy plays the episodes and the greedy evaluations, the
+trajectories move to the device once per update (:func:`~components.loops.run_episodic_policy_gradient`).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import time
 import torch
 
 from components.envs import make_env
-from components.loops import GreedyMilestones, run_episodic_policy_gradient, seed_everything
+from components.loops import GreedyMilestones, resolve_device, run_episodic_policy_gradient, seed_everything
 from components.loops.policy_agents import build_policy_agents
 from components.objectives import ActorCriticLoss, PolicyGradientLoss
 
@@ -44,15 +49,16 @@ class Reached(Exception):
 
 
 def train_until_solved(method: str, seeds: int, budget: int, *, seed: int = 0, every: int = 25, eval_episodes: int = 3,
-                       alpha: float = 0.001, alpha_w: float = 0.003) -> GreedyMilestones:
-    """Train ``seeds`` runs of ``method`` on CartPole-v1 for at most ``budget`` episodes; the milestones."""
+                       alpha: float = 0.001, alpha_w: float = 0.003, device: str = "cpu") -> GreedyMilestones:
+    """Train ``seeds`` runs of ``method`` on CartPole-v1 for at most ``budget`` episodes, learning on ``device``
+    (the acting copy of the policies plays and is evaluated on the CPU); the milestones."""
     seed_everything(seed)
-    agents = build_policy_agents("CartPole-v1", seeds, seed=seed, baseline=True)
+    agents = build_policy_agents("CartPole-v1", seeds, seed=seed, baseline=True).to(resolve_device(device))
     loss_class, options = METHODS[method]
     loss = loss_class(agents.actor, agents.critic, gamma=agents.gamma, discount_steps=False, reduction="sum", **options)
     optimizers = [torch.optim.Adam(agents.actor.parameters(), lr=alpha),
                   torch.optim.Adam(agents.critic.parameters(), lr=alpha_w)]
-    milestones = GreedyMilestones(make_env("CartPole-v1", batch_size=[seeds], seed=seed + 1_000_003), agents.actor,
+    milestones = GreedyMilestones(make_env("CartPole-v1", batch_size=[seeds], seed=seed + 1_000_003), agents.acting,
                                   every=every, threshold=THRESHOLD, episodes=eval_episodes, max_steps=500)
 
     def evaluate(stats):
@@ -62,7 +68,7 @@ def train_until_solved(method: str, seeds: int, budget: int, *, seed: int = 0, e
 
     try:
         run_episodic_policy_gradient(agents.env, agents.actor, loss, optimizers, episodes=budget, max_steps=500,
-                                     on_episode_end=evaluate)
+                                     on_episode_end=evaluate, acting_actor=agents.acting, device=agents.device)
     except Reached:
         pass
     return milestones
@@ -88,13 +94,20 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--alpha", type=float, default=0.001, help="Adam's learning rate of the actor")
     parser.add_argument("--alpha-w", type=float, default=0.003, help="Adam's learning rate of the critic")
+    parser.add_argument("--device", default="cpu",
+                        help="where the networks learn: cpu (the documented numbers), auto, cuda, cuda:N or mps")
     args = parser.parse_args(argv)
+    try:
+        resolve_device(args.device)
+    except ValueError as error:
+        parser.error(str(error))
     print(f"random policy: return {random_return(args.seeds, args.seed):.1f} (one episode per copy)")
     print(f"\n| method | episodes to a greedy {THRESHOLD:g} per seed | seeds reached | wall time |\n|---|---|---|---|")
     for method in args.methods:
         start = time.perf_counter()
         milestones = train_until_solved(method, args.seeds, args.budget, seed=args.seed, every=args.every,
-                                        eval_episodes=args.eval_episodes, alpha=args.alpha, alpha_w=args.alpha_w)
+                                        eval_episodes=args.eval_episodes, alpha=args.alpha, alpha_w=args.alpha_w,
+                                        device=args.device)
         episodes = ", ".join(str(int(k)) if k else f"> {args.budget}" for k in milestones.reached)
         print(f"| {method} | {episodes} | {int((milestones.reached > 0).sum())} of {args.seeds} | "
               f"{time.perf_counter() - start:.0f} s |", flush=True)
