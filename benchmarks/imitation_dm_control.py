@@ -28,13 +28,13 @@ import time
 from recipes import run_recipe
 
 
-def train_expert(folder: pathlib.Path, task: str, frames: int, seed: int) -> pathlib.Path:
+def train_expert(folder: pathlib.Path, task: str, frames: int, seed: int, device: str = "auto") -> pathlib.Path:
     """A ``dqn`` run with the recipe's defaults on ``task`` for ``frames`` env steps, in ``folder`` (reused if finished)."""
     summary = folder / "summary.json"
     if summary.is_file() and json.loads(summary.read_text()).get("status") == "finished":
         return folder
     run_recipe("dqn", ["--task", task, "--frames", str(frames), "--eval-every", str(frames // 5), "--seed", str(seed),
-                       "--no-progress", "--out", str(folder)])
+                       "--device", device, "--no-progress", "--out", str(folder)])
     return folder
 
 
@@ -69,16 +69,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/benchmarks/imitation_dm_control"))
+    parser.add_argument("--device", default="auto", help="where the expert and the students learn (the docs': cpu)")
     parser.add_argument("--figure", type=pathlib.Path, default=None,
                         help="also copy the comparison's figure here (the docs': docs/images/imitation_cartpole_swingup.png)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     expert = args.expert or train_expert(args.out / f"dqn-{args.task}-seed{args.seed}", args.task,
-                                         args.expert_frames, args.seed)
+                                         args.expert_frames, args.seed, args.device)
     expert_s = time.perf_counter() - start
     summary = run_recipe("imitation", ["--expert", str(expert), "--runs", str(args.runs), "--rounds", str(args.rounds),
                                        "--episodes-per-round", "1", "--eval-episodes", str(args.eval_episodes),
-                                       "--seed", str(args.seed), "--no-covariate-shift", "--no-progress",
+                                       "--seed", str(args.seed), "--device", args.device, "--no-covariate-shift",
+                                       "--no-progress",
                                        "--out", str(args.out / f"imitation-seed{args.seed}")])
     if args.figure is not None:
         shutil.copyfile(args.out / f"imitation-seed{args.seed}" / "imitation_curves.png", args.figure)

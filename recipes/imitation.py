@@ -34,7 +34,8 @@ length, and each learner's value is its mean greedy return over --eval-episodes 
 for every learner (components.imitation.compare_imitation_with_expert). Measured against a 100k-step ``dqn`` run on
 cartpole-swingup (greedy 808; 10 students, 5 rounds of one episode, seeds 0 and 1, 407 s and 325 s): behaviour
 cloning 471/612 after one episode and 739/769 after five, DAgger the same after one and 812/785 after five, the
-expert 821/817 (docs/benchmarks.rst, "Imitation on dm-control")::
+expert 821/817; against a 1M-step ``ppo`` run (greedy 865) with tanh-Gaussian students, behaviour cloning 796/762
+after five episodes and DAgger 865/865 from round 3 on (docs/benchmarks.rst, "Imitation on dm-control")::
 
     python -m recipes imitation                                  # both methods, both experiments (~25 s)
     python -m recipes imitation --method dagger --beta geometric --decay 0.5

@@ -249,6 +249,10 @@ fig.tight_layout()
 # observed, an MLP that learned the expert's path acts sensibly in states near it, so behaviour cloning's
 # mistakes do not all lead where it knows nothing.
 #
+# With a PPO expert (greedy 865) and tanh-Gaussian students the lecture's picture is plain: from DAgger's third
+# round on every student drives as the expert does (865), while behaviour cloning's stay between 735 and 813
+# after three to five episodes, on both seeds of the comparison.
+#
 # What the lecture adds, and this page does not show: DAgger needs an expert that can be asked about any
 # state, which is easy for a planner and hard for a human driver ("humans are probably not very good at
 # collecting correction data in this manner"); the other ways to address drift it lists (noise injected
