@@ -171,3 +171,24 @@ def test_resume_refuses_another_experiment(tmp_path):
     assert not (tmp_path / "second").exists()
     summary = json.loads((tmp_path / "first" / "summary.json").read_text())
     assert summary["env_steps"] == 100
+
+
+@pytest.mark.slow
+def test_ppo_learns_cartpole_swingup_far_above_a_random_policy(tmp_path):
+    """The recipe's defaults on cartpole-swingup for 100k env steps (about 2 minutes). Measured with
+    `python -m recipes ppo --task cartpole-swingup --frames 100000 --eval-every 50000 --eval-episodes 10 --seed S`:
+    greedy returns 164.8, 167.1, 196.0 and 212.3 for seeds 0-3 (mean 185, standard deviation 23); the bound is
+    that mean less three standard deviations, 116. A uniformly random policy, measured here on 10 episodes, scores
+    about 39 (cartpole-balance would not do: doing nothing there already scores about 700)."""
+    from components.envs import make_env
+    from components.loops import evaluate_policy
+
+    summary = ppo.main(["--task", "cartpole-swingup", "--frames", "100000", "--eval-every", "50000",
+                        "--eval-episodes", "10", "--no-progress", "--out", str(tmp_path / "run")])
+    env = make_env("cartpole-swingup", batch_size=[10], seed=1)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        random_return = float(evaluate_policy(env, lambda td: env.rand_action(td)).mean())
+    assert summary["task"] == "cartpole-swingup" and summary["env_steps"] >= 100_000
+    assert summary["greedy_return"] >= 185 - 3 * 23, summary["greedy_return"]
+    assert summary["greedy_return"] >= 3 * random_return, (summary["greedy_return"], random_return)
