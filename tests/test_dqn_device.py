@@ -6,7 +6,6 @@ of the shared network (a stale copy, or one refreshed at the wrong time, acts di
 
 from __future__ import annotations
 
-import copy
 
 import pytest
 import torch
@@ -14,6 +13,7 @@ import torch
 from components.data import sample_batch
 from components.io import parse_config
 from recipes import dqn
+from fakes import force_acting_copy
 
 TINY = ["--task", "cartpole-balance", "--action-repeat", "4", "--hidden", "16", "--batch-size", "32",
         "--buffer-size", "5000", "--learning-starts", "100", "--updates-per-step", "0.25", "--eval-every", "1000",
@@ -41,15 +41,8 @@ def _metrics(tmp_path, name):
 
 def _force_split(monkeypatch) -> list:
     """The GPU layout on the CPU: the policy acts with a deep copy of the network, not the network itself;
-    returns the copies made."""
-    copies = []
-
-    def always_copy(module, device):
-        copies.append(copy.deepcopy(module))
-        return copies[-1]
-
-    monkeypatch.setattr(dqn, "acting_copy", always_copy)
-    return copies
+    returns the (network, copy) pairs made."""
+    return force_acting_copy(monkeypatch, dqn)
 
 
 @pytest.mark.parametrize("device", ["cpu", "auto", "CPU"])

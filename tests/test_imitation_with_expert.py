@@ -223,20 +223,12 @@ def test_learners_apart_from_their_acting_copies_learn_the_same(tmp_path, monkey
     """The GPU layout forced on the CPU: DAgger's learner plays as a copy refreshed after every fit, and the
     evaluations score copies; the numbers are those of the shared learner (a stale copy would play the previous
     round's policy)."""
-    import copy
-
     from components.imitation import comparison, dagger
+    from fakes import force_acting_copy
 
     expert = CheckpointExpert(balance_run, joint_actions=True)
     shared = compare_imitation_with_expert(expert, **SMALL, seed=4)
-    copies = []
-
-    def always_copy(module, device):
-        copies.append(copy.deepcopy(module))
-        return copies[-1]
-
-    monkeypatch.setattr(dagger, "acting_copy", always_copy)
-    monkeypatch.setattr(comparison, "acting_copy", always_copy)
+    copies = force_acting_copy(monkeypatch, dagger, comparison)
     split = compare_imitation_with_expert(expert, **SMALL, seed=4, device="cpu")
     assert copies
     assert all(torch.equal(a, b) for a, b in zip(split.dagger_value, shared.dagger_value))

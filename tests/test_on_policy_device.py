@@ -10,7 +10,6 @@ exactly as on a GPU; a run with it must be the unsplit run, number for number.
 from __future__ import annotations
 
 import collections
-import copy
 import csv
 import json
 import pathlib
@@ -26,6 +25,7 @@ from components.io.on_policy import build_on_policy  # noqa: E402
 from components.loops.devices import available_devices, resolve_device  # noqa: E402
 from components.loops.seeding import seed_everything  # noqa: E402
 from recipes import a2c, ppo, trpo  # noqa: E402
+from fakes import force_acting_copy  # noqa: E402
 
 RECIPES = {"ppo": ppo, "a2c": a2c, "trpo": trpo}
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -64,15 +64,7 @@ def _assert_same_run(a: dict, b: dict, folder_a, folder_b):
 @pytest.fixture
 def forced_split(monkeypatch):
     """``acting_copy`` always copies (as for a GPU learner), on the CPU; records the copies made."""
-    made = []
-
-    def always_copy(module, device):
-        acting = copy.deepcopy(module)
-        made.append((module, acting))
-        return acting
-
-    monkeypatch.setattr(on_policy, "acting_copy", always_copy)
-    return made
+    return force_acting_copy(monkeypatch, on_policy)
 
 
 @pytest.mark.parametrize("recipe", ["ppo", "a2c", "trpo"])

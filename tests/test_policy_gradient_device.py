@@ -11,7 +11,6 @@ than ``cpu`` (the tensors stay in host memory).
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 
@@ -22,6 +21,7 @@ from components.io import parse_config
 from components.loops import policy_agents, run_online_actor_critic, seed_everything
 from components.loops.devices import available_devices, resolve_device
 from recipes import actor_critic, reinforce
+from fakes import force_acting_copy
 
 CPU = torch.device("cpu")
 RECIPES = {"reinforce": reinforce, "actor_critic": actor_critic}
@@ -124,15 +124,7 @@ def test_the_built_parts_are_on_the_requested_device(tmp_path, recipe, flags):
 @pytest.fixture
 def forced_split(monkeypatch):
     """``acting_copy`` always copies (as for a GPU learner), on the CPU; records the copies made."""
-    made = []
-
-    def always_copy(module, device):
-        acting = copy.deepcopy(module)
-        made.append((module, acting))
-        return acting
-
-    monkeypatch.setattr(policy_agents, "acting_copy", always_copy)
-    return made
+    return force_acting_copy(monkeypatch, policy_agents)
 
 
 @pytest.mark.parametrize("flags", RUNS["reinforce"], ids=["corridor", "table", "cartpole"])
