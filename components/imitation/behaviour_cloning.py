@@ -59,6 +59,7 @@ from torchrl.objectives import LossModule
 from components.checks import check_choice, check_count, check_non_negative, check_positive
 from components.imitation.demonstrations import Demonstrations
 from components.imitation.experts import bounds_violation
+from components.loops.devices import module_device
 
 __all__ = ["BehaviourCloningLoss", "fit_behaviour_cloning", "BCFit", "OPTIMIZERS", "BC_OBJECTIVES",
            "TANH_LABEL_MARGIN"]
@@ -257,8 +258,8 @@ def fit_behaviour_cloning(learner, demonstrations: Demonstrations | TensorDictBa
                          f"{type(demonstrations).__name__}")
     loss_module = BehaviourCloningLoss(learner, objective)
     parameters = [p for p in learner.parameters() if p.requires_grad]
-    if parameters and data.device != parameters[0].device:  # the labels go where the learner learns, once
-        data = data.to(parameters[0].device)
+    if data.device != module_device(learner):  # the labels go where the learner learns, once
+        data = data.to(module_device(learner))
     optim = (torch.optim.Adam(parameters, lr=lr) if optimizer == "adam" else torch.optim.SGD(parameters, lr=lr))
     loss, converged, taken = float("nan"), False, 0
     with torch.enable_grad():

@@ -42,7 +42,7 @@ from components.checks import check_choice, check_count, check_positive, check_s
 from components.functional.sampling import spawn_seeds
 from components.imitation.behaviour_cloning import BC_OBJECTIVES, OPTIMIZERS, BCFit, fit_behaviour_cloning
 from components.imitation.demonstrations import Demonstrations, collect_demonstrations
-from components.loops.devices import acting_copy, copy_weights_
+from components.loops.devices import acting_copy, copy_weights_, module_device
 
 __all__ = ["BETA_SCHEDULES", "beta_schedule", "MixturePolicy", "DaggerRound", "run_dagger"]
 
@@ -208,8 +208,7 @@ def run_dagger(env, expert: TensorDictModuleBase, learner, *, rounds: int, steps
                          f"states, but {rounds} rounds of {steps_per_round} steps add {rounds * steps_per_round}: "
                          f"give it a capacity of at least {len(demonstrations) + rounds * steps_per_round}")
     records = []
-    parameter = next(learner.parameters(), None)
-    acting = acting_copy(learner, parameter.device if parameter is not None else "cpu")  # acts in the CPU env
+    acting = acting_copy(learner, module_device(learner))  # acts in the CPU env
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spawn_seeds(seed, 1, stream="dagger")[0])
         for i, beta_i in enumerate(betas, start=1):

@@ -31,6 +31,7 @@ from tensordict.utils import NestedKey
 
 from components.checks import check_count, check_unit_interval
 from components.envs.model import FiniteModel
+from components.loops.devices import module_device
 from components.modules.policies import categorical_actor, policy_probabilities
 from components.modules.tables import QTable
 from components.planning.policy_gradient import policy_objective
@@ -123,8 +124,7 @@ def learner_table(actor) -> torch.Tensor:
 def state_probabilities(actor, n_states: int, run_shape: Sequence[int] | torch.Size = ()) -> torch.Tensor:
     """``π(·|s)`` of ``actor`` in every state ``s = 0..S−1``, ``[*run_shape, S, A]`` (states under ``observation``)."""
     n_states = check_count(n_states, "n_states")
-    parameter = next(actor.parameters(), None)  # the states go where the actor computes
-    states = torch.arange(n_states, device=None if parameter is None else parameter.device).expand(*run_shape, n_states)
+    states = torch.arange(n_states, device=module_device(actor)).expand(*run_shape, n_states)  # where the actor computes
     return policy_probabilities(actor, TensorDict({"observation": states}, batch_size=states.shape))
 
 

@@ -25,7 +25,7 @@ import copy
 import torch
 from tensordict import TensorDict
 
-__all__ = ["DEVICE_CHOICES", "available_devices", "resolve_device", "acting_copy", "copy_weights_",
+__all__ = ["DEVICE_CHOICES", "available_devices", "resolve_device", "acting_copy", "copy_weights_", "module_device",
            "ACTING_DEVICE"]
 
 DEVICE_CHOICES = ("auto", "cpu", "cuda", "cuda:N", "mps")
@@ -81,6 +81,12 @@ def resolve_device(device: str | torch.device = "auto", name: str = "--device") 
     if "mps" not in available:
         raise ValueError(f"{name} {device!r} is not available on this machine; available here: {', '.join(available)}")
     return torch.device("mps")
+
+
+def module_device(module: torch.nn.Module) -> torch.device:
+    """Where ``module`` computes: the device of its first parameter (the CPU for a module without parameters)."""
+    parameter = next(module.parameters(), None)
+    return ACTING_DEVICE if parameter is None else parameter.device
 
 
 def acting_copy(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
